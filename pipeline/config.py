@@ -1,0 +1,180 @@
+"""Typed configuration of the world, resolved once and written next to every output."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Difficulty and physics of one world. Every length is in metres, every angle in degrees."""
+
+    room_size: float = 8.0  # side of the square room
+    wall_height: float = 2.5
+    n_pillars: int = 4
+    pillar_radius: float = 0.25
+    n_distractors: int = 2  # boxes of the target's shape and size in other colours
+    n_partitions: int = 0  # interior wall segments that occlude the target
+    partition_length: float = 2.5
+    target_size: float = 0.6  # footprint side of the target (and distractor) boxes
+    box_height: float = 1.0
+    min_start_distance: float = 2.5  # from the drone's start to the target's centre
+    max_steps: int = 200  # agent steps before truncation
+    # Flight.
+    altitude: float = 0.5
+    forward_speed: float = 1.0  # m/s commanded by the forward actions
+    yaw_rate: float = 90.0  # deg/s commanded by the yaw actions
+    agent_hz: int = 10
+    control_hz: int = 60
+    physics_hz: int = 240
+    # Camera (forward, gimbal-levelled, 4:3 field of view like the paper's 640x480 sensor).
+    fov_deg: float = 60.0  # vertical; horizontal is wider by the 4:3 aspect
+    depth_range: float = 10.0  # far plane: depth maps linearly onto 0..255 over [0, depth_range]
+    image_size: int = 84
+    # Reward (the same for every task, computed from the simulator state).
+    success_bonus: float = 10.0
+    collision_penalty: float = 10.0
+    time_penalty: float = 0.01
+    progress_scale: float = 1.0  # per metre of distance to the target gained
+    success_distance: float = 0.2  # drone centre to the target box surface
+
+    def __post_init__(self) -> None:
+        positive = [
+            "room_size", "wall_height", "pillar_radius", "partition_length", "target_size",
+            "box_height", "altitude", "forward_speed", "agent_hz", "control_hz", "physics_hz",
+            "fov_deg", "depth_range", "image_size", "max_steps", "success_distance",
+        ]
+        for name in positive:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"EnvConfig.{name} must be a positive number, got {value!r}")
+        for name in ["n_pillars", "n_distractors", "n_partitions"]:
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 0:
+                raise ValueError(f"EnvConfig.{name} must be a non-negative integer, got {value!r}")
+        for name in ["min_start_distance", "yaw_rate", "success_bonus", "collision_penalty",
+                     "time_penalty", "progress_scale"]:
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"EnvConfig.{name} must be a non-negative number, got {value!r}")
+        if self.fov_deg >= 170:
+            raise ValueError(f"EnvConfig.fov_deg must be below 170, got {self.fov_deg}")
+        if self.physics_hz % self.control_hz or self.control_hz % self.agent_hz:
+            raise ValueError(
+                "EnvConfig.control_hz must divide physics_hz and agent_hz must divide control_hz, "
+                f"got physics_hz={self.physics_hz} control_hz={self.control_hz} agent_hz={self.agent_hz}"
+            )
+        if self.altitude >= self.wall_height or self.altitude >= self.box_height:
+            raise ValueError(
+                f"EnvConfig.altitude ({self.altitude}) must be below wall_height and box_height"
+            )
+        if self.depth_range * 1000 > 65535:
+            raise ValueError(f"EnvConfig.depth_range must be at most 65.535 m (uint16 mm), got {self.depth_range}")
+        if self.image_size < 36:
+            raise ValueError(f"EnvConfig.image_size must be at least 36 (NatureCNN), got {self.image_size}")
+        # Every object claims a disc of its footprint plus half the clearance between neighbours
+        # (0.6 m); half the floor is the most they may take, or rejection sampling stalls.
+        clearance = 0.3
+        free = self.room_size ** 2
+        discs = {
+            "n_pillars": self.n_pillars * math.pi * (self.pillar_radius + clearance) ** 2,
+            "n_distractors": self.n_distractors * math.pi * (self.target_size / math.sqrt(2) + clearance) ** 2,
+            "n_partitions": self.n_partitions * (self.partition_length + clearance) * 2 * clearance,
+        }
+        target = math.pi * (self.target_size / math.sqrt(2) + clearance) ** 2
+        if sum(discs.values()) + target > 0.5 * free:
+            worst = max(discs, key=discs.get)
+            raise ValueError(
+                f"EnvConfig.{worst}: the obstacles ({self.n_pillars} pillars, {self.n_distractors} "
+                f"distractors, {self.n_partitions} partitions) do not fit a {self.room_size} m room"
+            )
+        if self.min_start_distance > 0.8 * (self.room_size - 1.0):
+            raise ValueError(
+                f"EnvConfig.min_start_distance ({self.min_start_distance}) does not fit a "
+                f"{self.room_size} m room"
+            )
+        if self.partition_length > self.room_size - 2.0 and self.n_partitions:
+            raise ValueError(f"EnvConfig.partition_length ({self.partition_length}) does not fit the room")
+
+    @property
+    def far_mm(self) -> int:
+        return int(round(self.depth_range * 1000))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> EnvConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"EnvConfig: unknown field(s) {unknown}")
+        return cls(**data)
+
+
+PRESETS: dict[str, EnvConfig] = {
+    # A small, quick world for tests and `make smoke`: episodes end in a few dozen steps.
+    "tiny": EnvConfig(room_size=4.0, n_pillars=1, n_distractors=0, n_partitions=0,
+                      min_start_distance=1.2, max_steps=40),
+    "default": EnvConfig(),
+}
+
+
+def env_config(preset: str | EnvConfig | dict | None = None, **overrides: Any) -> EnvConfig:
+    """Resolve a preset name, a dict or an EnvConfig, then apply overrides."""
+    if preset is None:
+        base = PRESETS["default"]
+    elif isinstance(preset, EnvConfig):
+        base = preset
+    elif isinstance(preset, dict):
+        base = EnvConfig.from_dict(preset)
+    elif preset in PRESETS:
+        base = PRESETS[preset]
+    else:
+        raise ValueError(f"unknown env config preset {preset!r}; choose from {sorted(PRESETS)}")
+    if overrides:
+        base = dataclasses.replace(base, **overrides)
+    return base
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyper-parameters shared by baselines and fine-tuning (so the two compare like for like)."""
+
+    n_envs: int = 2
+    n_steps: int = 2048  # per env: one iteration = n_envs * n_steps env steps
+    batch_size: int = 256
+    n_epochs: int = 4
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    success_threshold: float = 0.9
+    patience: int = 5  # consecutive iterations at or above the threshold
+    max_steps: int = 1_000_000
+    share_features: bool = False  # separate actor and critic networks, as the paper's psi and phi
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+TRAIN_PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": dict(n_envs=1, n_steps=128, batch_size=64, n_epochs=2, max_steps=256),
+    "default": {},
+}
+
+
+def ppo_config(preset: str = "default", **overrides: Any) -> PPOConfig:
+    if preset not in TRAIN_PRESETS:
+        raise ValueError(f"unknown training preset {preset!r}; choose from {sorted(TRAIN_PRESETS)}")
+    values = {**TRAIN_PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+    return PPOConfig(**values)
+
+
+__all__ = ["EnvConfig", "PPOConfig", "PRESETS", "env_config", "ppo_config"]

@@ -1,0 +1,59 @@
+"""The one path from the raw sensor data (rgb8, depth in mm) to every observation view.
+
+The env and the dataset reader both call these functions, so a view rebuilt from a
+dataset equals the env's bit for bit, by construction.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import spaces
+
+from pipeline.config import EnvConfig
+
+IMAGE_VIEWS = ("depth", "rgb", "rgbd")
+VIEWS = ("nav",) + IMAGE_VIEWS
+NAV_GRID = (12, 16)  # rows, columns: the paper's 640x480 depth image downsampled by 1/40
+NAV_DIM = NAV_GRID[0] * NAV_GRID[1] + 2  # + distance and bearing to the target
+CHANNELS = {"depth": 1, "rgb": 3, "rgbd": 4}
+
+
+def check_view(view: str) -> str:
+    if view not in VIEWS:
+        raise ValueError(f"unknown view {view!r}; choose from {list(VIEWS)}")
+    return view
+
+
+def observation_space(view: str, cfg: EnvConfig) -> spaces.Box:
+    check_view(view)
+    if view == "nav":
+        low = np.zeros(NAV_DIM, dtype=np.float32)
+        low[-1] = -1.0  # bearing
+        return spaces.Box(low, np.ones(NAV_DIM, dtype=np.float32), dtype=np.float32)
+    n = cfg.image_size
+    return spaces.Box(0, 255, (n, n, CHANNELS[view]), dtype=np.uint8)
+
+
+def depth_u8(depth_mm: np.ndarray, far_mm: int) -> np.ndarray:
+    """Millimetres -> 0..255 linear over [0, far], rounded; (..., h, w) -> (..., h, w, 1)."""
+    mm = np.minimum(depth_mm.astype(np.uint32), far_mm)
+    return ((mm * 255 + far_mm // 2) // far_mm).astype(np.uint8)[..., None]
+
+
+def image_view(view: str, rgb: np.ndarray, depth_mm: np.ndarray, far_mm: int) -> np.ndarray:
+    """An image view from rgb8 (..., h, w, 3) and depth_mm (..., h, w); works on batches."""
+    if view == "rgb":
+        return rgb
+    if view == "depth":
+        return depth_u8(depth_mm, far_mm)
+    if view == "rgbd":
+        return np.concatenate([rgb, depth_u8(depth_mm, far_mm)], axis=-1)
+    raise ValueError(f"{view!r} is not an image view; choose from {list(IMAGE_VIEWS)}")
+
+
+def nav_view(depth_mm_grid: np.ndarray, far_mm: int, distance: float, bearing: float,
+             max_distance: float) -> np.ndarray:
+    """194 float32: the 16x12 depth grid over [0, 1], distance over [0, 1], bearing over [-1, 1]."""
+    depths = np.minimum(depth_mm_grid, far_mm).astype(np.float32).ravel() / np.float32(far_mm)
+    extra = np.array([min(distance / max_distance, 1.0), bearing / np.pi], dtype=np.float32)
+    return np.concatenate([depths, np.clip(extra, -1.0, 1.0)])

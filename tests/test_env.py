@@ -1,0 +1,190 @@
+"""The simulator: real pybullet, no mocks."""
+
+import math
+
+import gymnasium as gym
+import numpy as np
+import pybullet as p
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import pipeline
+from pipeline.config import EnvConfig, env_config
+from pipeline.env import DroneEnv
+from pipeline.views import depth_u8
+
+EMPTY = env_config("default", n_pillars=0, n_distractors=0)
+
+
+@pytest.mark.parametrize("env_id", sorted(pipeline.ENV_IDS.values()))
+def test_check_env(env_id):
+    env = gym.make(env_id, config="tiny")
+    gym_check_env(env.unwrapped)
+    sb3_check_env(env.unwrapped, warn=True)
+    env.close()
+
+
+def _rollout(seed, actions, view="rgbd"):
+    env = DroneEnv(view=view, config="tiny")
+    out = [env.reset(seed=seed)]
+    for a in actions:
+        obs, r, te, tr, info = env.step(a)
+        out.append((obs, r, te, tr, info))
+        if te or tr:
+            out.append(env.reset())
+    env.close()
+    return out
+
+
+def _same(a, b):
+    if isinstance(a, np.ndarray):
+        return isinstance(b, np.ndarray) and a.dtype == b.dtype and np.array_equal(a, b)
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, (tuple, list)):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def test_same_seed_same_episode_other_seed_other_world():
+    actions = np.random.default_rng(0).integers(5, size=100)
+    first, again = _rollout(3, actions), _rollout(3, actions)
+    assert _same(first, again)
+    assert sum(isinstance(x[1], float) for x in first) == 100
+    other = _rollout(4, actions)
+    assert not np.array_equal(first[0][0], other[0][0])
+    a, b = DroneEnv(config="tiny"), DroneEnv(config="tiny")
+    a.reset(seed=3)
+    b.reset(seed=4)
+    assert not np.allclose(a.world.layout.target, b.world.layout.target)
+    a.close()
+    b.close()
+
+
+def test_rgbd_is_rgb_stacked_with_depth():
+    env = DroneEnv(view="rgbd", config="default", extra_views=("rgb", "depth", "depth_mm", "rgb8"))
+    obs, info = env.reset(seed=1)
+    for _ in range(3):
+        obs, *_, info = env.step(0)
+    v = info["views"]
+    assert obs.shape == (84, 84, 4) and obs.dtype == np.uint8
+    assert np.array_equal(obs, np.concatenate([v["rgb"], v["depth"]], axis=-1))
+    assert np.array_equal(v["rgb"], v["rgb8"])
+    assert np.array_equal(v["depth"], depth_u8(v["depth_mm"], env.cfg.far_mm))
+    env.close()
+
+
+def _velocity(env):
+    return np.array(p.getBaseVelocity(env.drone.body, physicsClientId=env.client)[0])
+
+
+def test_hover_forward_yaw_and_free_fall(layout):
+    env = DroneEnv(view="nav", config=env_config(EMPTY, max_steps=1000))
+    env.reset(options={"layout": layout(start=(-3, 0), yaw=0, target=(3.2, 3.2))})
+    heights = []
+    for _ in range(100):  # 10 s hovering: the yaw actions command no translation
+        env.step(3 if len(heights) % 2 else 4)
+        heights.append(env.pose()[0][2])
+    assert max(abs(h - env.cfg.altitude) for h in heights) < 0.10
+    assert np.hypot(*(env.pose()[0][:2] - np.array([-3, 0]))) < 0.10
+
+    env.reset(options={"layout": layout(start=(-3, 0), yaw=0, target=(3.2, 3.2))})
+    for _ in range(20):
+        env.step(0)
+    vel = _velocity(env)
+    assert vel[0] == pytest.approx(env.cfg.forward_speed, rel=0.05) and abs(vel[1]) < 0.05
+
+    env.reset(options={"layout": layout(start=(-3, 0), yaw=0, target=(3.2, 3.2))})
+    for _ in range(10):  # 1 s of yaw left at 90 deg/s
+        env.step(3)
+    assert math.degrees(env.yaw()) == pytest.approx(90.0, abs=10.0)
+
+    env.reset(options={"layout": layout(start=(-3, 0), yaw=0, target=(3.2, 3.2))})
+    env.drone.motors_on = False
+    env.step(3)  # the rotors spin down (motor lag)
+    v0, t0 = _velocity(env)[2], env.sim_time
+    env.step(3)
+    accel = (_velocity(env)[2] - v0) / (env.sim_time - t0)
+    assert accel == pytest.approx(-9.81, rel=0.05)
+    env.close()
+
+
+def test_depth_reads_the_distance_to_a_wall(layout):
+    env = DroneEnv(view="depth", config=EMPTY, extra_views=("depth_mm", "nav"))
+    obs, info = env.reset(options={"layout": layout(start=(-1, 0), yaw=0, target=(-3, 3))})
+    expected = env.cfg.room_size / 2 - (-1) - env.camera.offset  # from the camera to the +x wall
+    centre = obs[40:44, 40:44, 0].astype(float).mean() / 255 * env.cfg.depth_range
+    assert centre == pytest.approx(expected, abs=env.cfg.depth_range / 255 + 0.02)
+    assert info["views"]["depth_mm"][42, 42] / 1000 == pytest.approx(expected, abs=0.02)
+    nav = info["views"]["nav"]
+    assert nav[6 * 16 + 8] * env.cfg.depth_range == pytest.approx(expected, abs=0.05)
+    env.close()
+
+
+def test_red_target_in_front_shows_red(layout):
+    env = DroneEnv(view="rgb", config=EMPTY)
+    obs, _ = env.reset(options={"layout": layout(start=(-1, 0), yaw=0, target=(0.5, 0))})
+    r, g, b = obs[35:50, 35:50].reshape(-1, 3).astype(int).mean(axis=0)
+    assert r > 120 and g < 50 and b < 50
+    env.close()
+
+
+def test_collision_success_and_truncation(layout):
+    env = DroneEnv(view="nav", config=env_config(EMPTY, n_pillars=1))
+    env.reset(options={"layout": layout(start=(-2, 0), yaw=0, target=(2.5, 2.5), pillars=[(-0.8, 0)])})
+    for _ in range(40):
+        obs, r, terminated, truncated, info = env.step(0)
+        if terminated or truncated:
+            break
+    assert terminated and info["outcome"] == "collision" and info["is_success"] is False
+    assert r < -env.cfg.collision_penalty + 1
+
+    env.reset(options={"layout": layout(start=(-2, 0), yaw=0, target=(0, 0))})
+    for _ in range(40):
+        obs, r, terminated, truncated, info = env.step(0)
+        if terminated or truncated:
+            break
+    assert terminated and info["outcome"] == "success" and info["is_success"] is True
+    assert r > env.cfg.success_bonus - 1
+
+    env = DroneEnv(view="nav", config=env_config(EMPTY, max_steps=25))
+    env.reset(options={"layout": layout(start=(-2, 0), yaw=0, target=(2.5, 2.5))})
+    for step in range(1, 26):
+        obs, r, terminated, truncated, info = env.step(3)
+        assert not terminated
+        assert truncated == (step == 25)
+    assert info["outcome"] == "truncated" and info["is_success"] is False
+    env.close()
+
+
+@pytest.mark.parametrize("kwargs, field", [
+    ({"room_size": -1.0}, "room_size"),
+    ({"n_pillars": 200}, "n_pillars"),
+    ({"n_distractors": -1}, "n_distractors"),
+    ({"max_steps": 0}, "max_steps"),
+    ({"target_size": float("nan")}, "target_size"),
+])
+def test_bad_config_names_the_field(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        EnvConfig(**kwargs)
+
+
+def test_bad_task_view_and_preset():
+    with pytest.raises(ValueError, match="search-thermal"):
+        DroneEnv(task="search-thermal")
+    with pytest.raises(ValueError, match="lidar"):
+        DroneEnv(view="lidar")
+    with pytest.raises(ValueError, match="huge"):
+        DroneEnv(config="huge")
+    with pytest.raises(ValueError, match="bogus"):
+        EnvConfig.from_dict({"bogus": 1})
+
+
+def test_200_envs_leave_no_client_connected():
+    clients = []
+    for _ in range(200):
+        env = DroneEnv(config="tiny")
+        clients.append(env.client)
+        env.close()
+    assert not any(p.isConnected(c) for c in set(clients))
