@@ -37,3 +37,10 @@ lint: install
 
 bench: install
 	$(DRONEKT) bench env --config $(CONFIG)
+
+source: install
+	$(DRONEKT) train --task navigation --seed $(SEED) --config $(CONFIG) --out $(SOURCE)
+
+baseline: install
+	$(DRONEKT) train --task search-$(SENSOR) --seed $(SEED) --config $(CONFIG) \
+		--out $(RUNS)/baseline/search-$(SENSOR)-$(CONFIG)-s$(SEED)

@@ -10,4 +10,4 @@ for _task, _env_id in ENV_IDS.items():
     if _env_id not in gym.registry:
         gym.register(id=_env_id, entry_point="pipeline.env:DroneEnv", kwargs={"task": _task})
 
-__all__ = ["DroneEnv", "ENV_IDS", "TASKS", "__version__"]
+__all__ = ["ENV_IDS", "TASKS", "DroneEnv", "__version__"]

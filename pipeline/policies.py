@@ -1,0 +1,79 @@
+"""The networks: the paper's FCN (source) and CNNs (targets), all as SB3 actor-critic policies.
+
+One function builds a policy for PPO; Phase 2 pre-trains the very same object, so its
+weights load into PPO as they are.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import torch
+from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
+from torch import nn
+
+ARCHS = ("nature_cnn", "impala")
+
+
+class ResidualBlock(nn.Module):
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.conv0 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.conv1(torch.relu(self.conv0(torch.relu(x))))
+
+
+class ImpalaCNN(BaseFeaturesExtractor):
+    """The IMPALA residual CNN (Espeholt et al. 2018): 3 stages of conv, max-pool, 2 residual blocks."""
+
+    def __init__(self, observation_space: gym.spaces.Box, features_dim: int = 256,
+                 channels: tuple[int, ...] = (16, 32, 32)) -> None:
+        super().__init__(observation_space, features_dim)
+        layers: list[nn.Module] = []
+        n_in = observation_space.shape[0]
+        for c in channels:
+            layers += [nn.Conv2d(n_in, c, 3, padding=1), nn.MaxPool2d(3, stride=2, padding=1),
+                       ResidualBlock(c), ResidualBlock(c)]
+            n_in = c
+        layers += [nn.ReLU(), nn.Flatten()]
+        self.cnn = nn.Sequential(*layers)
+        with torch.no_grad():
+            n_flat = self.cnn(torch.zeros(1, *observation_space.shape)).shape[1]
+        self.linear = nn.Sequential(nn.Linear(n_flat, features_dim), nn.ReLU())
+
+    def forward(self, observations: torch.Tensor) -> torch.Tensor:
+        return self.linear(self.cnn(observations))
+
+
+def policy_spec(task: str, arch: str | None = None, share_features: bool = False) -> tuple[str, dict[str, Any]]:
+    """(SB3 policy name, policy_kwargs) for a task. Navigation: the paper's FCN of 2x256."""
+    if task == "navigation":
+        if arch not in (None, "mlp"):
+            raise ValueError(f"the navigation task uses the 'mlp' architecture, got arch={arch!r}")
+        return "MlpPolicy", {"net_arch": {"pi": [256, 256], "vf": [256, 256]}}
+    arch = arch or "nature_cnn"
+    if arch not in ARCHS:
+        raise ValueError(f"unknown architecture {arch!r}; choose from {list(ARCHS)}")
+    extractor = NatureCNN if arch == "nature_cnn" else ImpalaCNN
+    return "CnnPolicy", {"features_extractor_class": extractor,
+                         "features_extractor_kwargs": {"features_dim": 256},
+                         "share_features_extractor": share_features,
+                         "net_arch": {"pi": [], "vf": []}}
+
+
+def logits_and_value(policy, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The raw action logits (before Softmax) and the value of a batch of observations.
+
+    `obs` is what `policy.obs_to_tensor` returns (channels first for images, not normalised).
+    """
+    features = policy.extract_features(obs)
+    if policy.share_features_extractor:
+        latent_pi, latent_vf = policy.mlp_extractor(features)
+    else:
+        pi_features, vf_features = features
+        latent_pi = policy.mlp_extractor.forward_actor(pi_features)
+        latent_vf = policy.mlp_extractor.forward_critic(vf_features)
+    return policy.action_net(latent_pi), policy.value_net(latent_vf).squeeze(-1)

@@ -1,0 +1,241 @@
+"""PPO runs (baselines, the source agent, Phase 3) with the paper's stopping rule, and evaluation."""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
+
+from pipeline.config import EnvConfig, PPOConfig, env_config
+from pipeline.env import TASKS, DroneEnv, check_task
+from pipeline.policies import policy_spec
+from pipeline.runinfo import SEED_BASE, machine, read_json, start_run, write_json
+from pipeline.views import observation_space
+
+PROGRESS_COLUMNS = [
+    "iteration", "timesteps", "wall_seconds", "success_rate", "episodes", "ep_return_mean", "ep_len_mean",
+    "policy_loss", "value_loss", "entropy_loss", "approx_kl", "clip_fraction", "explained_variance",
+]
+_LOSS_KEYS = {"policy_loss": "train/policy_gradient_loss", "value_loss": "train/value_loss",
+              "entropy_loss": "train/entropy_loss", "approx_kl": "train/approx_kl",
+              "clip_fraction": "train/clip_fraction", "explained_variance": "train/explained_variance"}
+
+
+class StoppingRule:
+    """The paper's rule: success rate >= threshold in `patience` consecutive iterations.
+
+    An iteration in which no episode ended has no success rate and breaks the streak.
+    """
+
+    def __init__(self, threshold: float = 0.9, patience: int = 5) -> None:
+        self.threshold = threshold
+        self.patience = patience
+        self.streak = 0
+
+    def update(self, success_rate: float | None) -> bool:
+        ok = success_rate is not None and not math.isnan(success_rate) and success_rate >= self.threshold
+        self.streak = self.streak + 1 if ok else 0
+        return self.met
+
+    @property
+    def met(self) -> bool:
+        return self.streak >= self.patience
+
+
+class IterationCallback(BaseCallback):
+    """Counts episodes per rollout, writes one progress.csv row per iteration, applies the rule."""
+
+    def __init__(self, run_dir: Path, rule: StoppingRule, stop_on_rule: bool = True) -> None:
+        super().__init__()
+        self.path = run_dir / "progress.csv"
+        self.rule = rule
+        self.stop_on_rule = stop_on_rule
+        self.iteration = 0
+        self.pending: dict[str, Any] | None = None  # the last rollout's row, waiting for its losses
+        self.rows: list[dict[str, Any]] = []
+        self.converged_row: dict[str, Any] | None = None
+
+    def _on_training_start(self) -> None:
+        self.t0 = time.perf_counter()
+        with open(self.path, "w", newline="") as f:
+            csv.writer(f).writerow(PROGRESS_COLUMNS)
+
+    def _on_rollout_start(self) -> None:
+        self._flush()
+        self.successes, self.returns, self.lengths = [], [], []
+
+    def _on_step(self) -> bool:
+        for done, info in zip(self.locals["dones"], self.locals["infos"]):
+            if done:
+                self.successes.append(bool(info.get("is_success", False)))
+                if "episode" in info:
+                    self.returns.append(info["episode"]["r"])
+                    self.lengths.append(info["episode"]["l"])
+        return not (self.stop_on_rule and self.rule.met)
+
+    def _on_rollout_end(self) -> None:
+        self.iteration += 1
+        rate = float(np.mean(self.successes)) if self.successes else float("nan")
+        self.rule.update(rate)
+        self.logger.record("rollout/success_rate", rate)
+        self.pending = {
+            "iteration": self.iteration, "timesteps": self.num_timesteps, "success_rate": rate,
+            "episodes": len(self.successes),
+            "ep_return_mean": float(np.mean(self.returns)) if self.returns else float("nan"),
+            "ep_len_mean": float(np.mean(self.lengths)) if self.lengths else float("nan"),
+        }
+
+    def _flush(self) -> None:
+        """Write the pending row once its update has run (SB3 trains after on_rollout_end)."""
+        if self.pending is None:
+            return
+        row = dict(self.pending, wall_seconds=round(time.perf_counter() - self.t0, 3))
+        values = self.model.logger.name_to_value
+        row.update({k: float(values[v]) if v in values else float("nan") for k, v in _LOSS_KEYS.items()})
+        with open(self.path, "a", newline="") as f:
+            csv.writer(f).writerow([row[c] for c in PROGRESS_COLUMNS])
+        self.rows.append(row)
+        if self.rule.met and self.converged_row is None:
+            self.converged_row = row
+        self.pending = None
+
+    def _on_training_end(self) -> None:
+        self._flush()
+
+
+def make_vec_env(task: str, cfg: EnvConfig, n_envs: int, seed: int, subprocess: bool | None = None):
+    """n_envs envs (in subprocesses when there is more than one), each seeded in the training range."""
+    check_task(task)
+    fns = [lambda: DroneEnv(task=task, config=cfg) for _ in range(n_envs)]
+    if subprocess is None:
+        subprocess = n_envs > 1
+    vec = SubprocVecEnv(fns) if subprocess else DummyVecEnv(fns)
+    vec.seed(SEED_BASE["train"] + seed * 1000)
+    return VecMonitor(vec)
+
+
+def build_model(task: str, env, ppo: PPOConfig, seed: int, arch: str | None = None,
+                tensorboard_log: str | None = None, env_cfg: EnvConfig | None = None) -> PPO:
+    policy, kwargs = policy_spec(task, arch, ppo.share_features)
+    model = PPO(policy, env, n_steps=ppo.n_steps, batch_size=ppo.batch_size, n_epochs=ppo.n_epochs,
+                learning_rate=ppo.learning_rate, gamma=ppo.gamma, gae_lambda=ppo.gae_lambda,
+                clip_range=ppo.clip_range, ent_coef=ppo.ent_coef, vf_coef=ppo.vf_coef,
+                max_grad_norm=ppo.max_grad_norm, policy_kwargs=kwargs, seed=seed, device="cpu",
+                tensorboard_log=tensorboard_log, verbose=0)
+    # Saved inside model.zip, so that a lone checkpoint still says what it is.
+    model.dronekt = {"task": task, "view": TASKS[task], "arch": arch or ("mlp" if task == "navigation" else
+                                                                         "nature_cnn"),
+                     "share_features": ppo.share_features,
+                     "env_config": (env_cfg or env_config()).to_dict()}
+    return model
+
+
+@dataclass
+class RunResult:
+    run_dir: Path
+    summary: dict[str, Any]
+
+
+def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOConfig, arch: str | None = None,
+          init_from: PPO | None = None, progress_bar: bool = False, extra_config: dict | None = None,
+          extra_summary: dict | None = None) -> RunResult:
+    """PPO until the stopping rule is met or ppo.max_steps env steps; writes a complete run folder."""
+    check_task(task)
+    out = start_run(out, {"task": task, "seed": seed, "arch": arch, "env": env_cfg.to_dict(),
+                          "ppo": ppo.to_dict(), **(extra_config or {})})
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    t_start = time.perf_counter()
+    env = make_vec_env(task, env_cfg, ppo.n_envs, seed)
+    try:
+        model = build_model(task, env, ppo, seed, arch, tensorboard_log=str(out / "tb"), env_cfg=env_cfg)
+        if init_from is not None:
+            model.policy.load_state_dict(init_from.policy.state_dict())
+        rule = StoppingRule(ppo.success_threshold, ppo.patience)
+        callback = IterationCallback(out, rule)
+        model.learn(total_timesteps=ppo.max_steps, callback=callback, progress_bar=progress_bar,
+                    tb_log_name="ppo")
+    finally:
+        env.close()
+    model.save(out / "model.zip")
+    end = callback.converged_row or (callback.rows[-1] if callback.rows else
+                                     {"timesteps": 0, "wall_seconds": 0.0, "iteration": 0})
+    summary = {
+        "task": task, "seed": seed, "arch": model.dronekt["arch"], "converged": callback.converged_row is not None,
+        "wall_seconds": end["wall_seconds"], "timesteps": int(end["timesteps"]), "iterations": end["iteration"],
+        "total_wall_seconds": round(time.perf_counter() - t_start, 3),
+        "final_success_rate": callback.rows[-1]["success_rate"] if callback.rows else None,
+        "machine": machine(), **(extra_summary or {}),
+    }
+    write_json(out / "summary.json", summary)
+    return RunResult(out, summary)
+
+
+# ---- checkpoints and evaluation --------------------------------------------------------------
+def model_path(path: str | Path) -> Path:
+    """A run folder or a model.zip -> the model.zip, with a clear error if there is none."""
+    path = Path(path)
+    zip_path = path / "model.zip" if path.is_dir() else path
+    if not zip_path.is_file():
+        raise FileNotFoundError(f"{zip_path}: no such checkpoint (give a run folder with model.zip or a .zip)")
+    return zip_path
+
+
+def load_agent(path: str | Path, task: str | None = None) -> tuple[PPO, dict[str, Any]]:
+    """Load a checkpoint and its description; refuse one whose observation space is not the task's."""
+    zip_path = model_path(path)
+    try:
+        model = PPO.load(zip_path, device="cpu")
+    except Exception as err:  # a zip that is not an SB3 model: say which file
+        raise ValueError(f"{zip_path}: not a readable SB3 PPO checkpoint ({err})") from err
+    meta = getattr(model, "dronekt", None)
+    if meta is None:
+        run_cfg = zip_path.parent / "config.json"
+        if not run_cfg.is_file():
+            raise ValueError(f"{zip_path}: not a dronekt checkpoint (no task recorded, no config.json beside it)")
+        cfg = read_json(run_cfg)
+        meta = {"task": cfg["task"], "view": TASKS[cfg["task"]], "arch": cfg.get("arch"), "env_config": cfg["env"]}
+    if task is not None:
+        check_task(task)
+        expected = observation_space(TASKS[task], env_config(meta["env_config"])).shape
+        got = model.observation_space.shape
+        if got not in (expected, expected[-1:] + expected[:-1]):  # SB3 keeps images channels-first
+            raise ValueError(f"{zip_path}: a {meta['task']} checkpoint with observations {got}; "
+                             f"task {task} needs {expected}")
+        if meta["task"] != task:
+            raise ValueError(f"{zip_path}: a checkpoint of task {meta['task']}, not {task}")
+    return model, meta
+
+
+def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: bool = False,
+             env_cfg: EnvConfig | None = None, seed_base: int = SEED_BASE["eval"]) -> dict[str, Any]:
+    """Fly `episodes` episodes on fresh worlds (the evaluation seed range)."""
+    cfg = env_cfg or env_config(meta["env_config"])
+    env = DroneEnv(task=meta["task"], config=cfg)
+    successes, returns, lengths = [], [], []
+    try:
+        for k in range(episodes):
+            obs, _ = env.reset(seed=seed_base + k)
+            total, done, info, steps = 0.0, False, {}, 0
+            while not done:
+                action, _ = model.predict(obs, deterministic=deterministic)
+                obs, reward, terminated, truncated, info = env.step(int(action))
+                total += reward
+                steps += 1
+                done = terminated or truncated
+            successes.append(bool(info.get("is_success")))
+            returns.append(total)
+            lengths.append(steps)
+    finally:
+        env.close()
+    return {"success_rate": float(np.mean(successes)), "mean_return": float(np.mean(returns)),
+            "mean_length": float(np.mean(lengths)), "episodes": episodes, "deterministic": deterministic}

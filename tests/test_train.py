@@ -1,0 +1,92 @@
+"""Training runs: the stopping rule, the run folder, checkpoints and their errors (real PPO)."""
+
+import csv
+import json
+
+import pytest
+from stable_baselines3 import PPO
+
+from pipeline.cli import main
+from pipeline.config import env_config, ppo_config
+from pipeline.train import PROGRESS_COLUMNS, StoppingRule, evaluate, load_agent, train
+
+
+@pytest.mark.parametrize("rates, met_at", [
+    ([0.9] * 5, 4),
+    ([0.95] * 4 + [0.5] + [0.9] * 5, 9),
+    ([0.89, 0.9, 0.9, 0.9, 0.9, 0.9], 5),
+    ([0.9, 0.9, float("nan"), 0.9, 0.9, 0.9, 0.9, 0.9], 7),
+    ([0.9, None, 1.0, 1.0, 1.0, 1.0], None),
+    ([1.0] * 4, None),
+])
+def test_stopping_rule(rates, met_at):
+    rule = StoppingRule(0.9, 5)
+    met = [rule.update(r) for r in rates]
+    assert met.index(True) == met_at if met_at is not None else not any(met)
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "nav"
+    # threshold 0: every iteration in which an episode ends counts, so the rule stops the run at 5.
+    ppo = ppo_config("tiny", max_steps=10_000, success_threshold=0.0)
+    return train("navigation", 0, out, env_config("tiny"), ppo)
+
+
+def test_tiny_run_writes_every_file(tiny_run):
+    out = tiny_run.run_dir
+    for name in ["config.json", "command.txt", "git_revision.txt", "model.zip", "progress.csv", "summary.json"]:
+        assert (out / name).is_file(), name
+    assert any((out / "tb").rglob("events.out.tfevents.*"))
+    rows = list(csv.DictReader(open(out / "progress.csv")))
+    assert list(rows[0].keys()) == PROGRESS_COLUMNS
+    assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4, 5]
+    assert all(float(r["value_loss"]) > 0 for r in rows)  # each row holds its own update's losses
+    summary = json.loads((out / "summary.json").read_text())
+    for key in ["task", "seed", "converged", "wall_seconds", "timesteps", "iterations", "machine"]:
+        assert key in summary
+    assert summary["converged"] is True and summary["iterations"] == 5 and summary["timesteps"] == 5 * 128
+    config = json.loads((out / "config.json").read_text())
+    assert config["env"]["room_size"] == env_config("tiny").room_size
+
+
+def test_step_budget_ends_a_run_not_converged(tmp_path):
+    result = train("navigation", 1, tmp_path / "r", env_config("tiny"), ppo_config("tiny", max_steps=256))
+    assert result.summary["converged"] is False and result.summary["timesteps"] == 256
+
+
+def test_run_loads_with_plain_ppo_and_evaluates(tiny_run):
+    model = PPO.load(tiny_run.run_dir / "model.zip")
+    assert model.observation_space.shape == (194,)
+    agent, meta = load_agent(tiny_run.run_dir, task="navigation")
+    result = evaluate(agent, meta, episodes=3)
+    assert result["episodes"] == 3 and 0.0 <= result["success_rate"] <= 1.0
+
+
+def test_evaluate_cli_json(tiny_run, capsys):
+    assert main(["evaluate", str(tiny_run.run_dir), "--episodes", "2", "--json"]) == 0
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert set(json.loads(line)) >= {"success_rate", "mean_return", "episodes"}
+
+
+def test_bad_checkpoints_and_tasks(tiny_run, tmp_path, capsys):
+    assert main(["evaluate", str(tmp_path / "missing")]) == 2
+    assert "missing" in capsys.readouterr().err
+    assert main(["evaluate", str(tiny_run.run_dir), "--task", "search-rgb"]) == 2
+    err = capsys.readouterr().err
+    assert "model.zip" in err and "navigation" in err and "(84, 84, 3)" in err
+    junk = tmp_path / "junk.zip"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(ValueError, match="junk.zip"):
+        load_agent(junk)
+    with pytest.raises(SystemExit):
+        main(["train", "--task", "search-thermal"])
+    assert "search-thermal" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="search-thermal"):
+        train("search-thermal", 0, tmp_path / "x", env_config("tiny"), ppo_config("tiny"))
+
+
+@pytest.mark.slow
+def test_navigation_from_scratch_meets_the_rule(tmp_path):
+    result = train("navigation", 0, tmp_path / "nav", env_config("default"), ppo_config("default"))
+    assert result.summary["converged"], result.summary
