@@ -44,3 +44,7 @@ source: install
 baseline: install
 	$(DRONEKT) train --task search-$(SENSOR) --seed $(SEED) --config $(CONFIG) \
 		--out $(RUNS)/baseline/search-$(SENSOR)-$(CONFIG)-s$(SEED)
+
+# The generated protobuf module is committed; this regenerates it (a test checks it is current).
+schemas: install
+	cd schemas && ../$(BIN)/python -m grpc_tools.protoc -I. --python_out=. dronekt.proto

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 
@@ -18,7 +19,8 @@ def _train(args: argparse.Namespace) -> None:
     from pipeline.train import train
 
     ppo = ppo_config(args.config, max_steps=args.max_steps, n_envs=args.workers)
-    out = args.out or f"runs/{'source' if args.task == 'navigation' else 'baseline'}/{args.task}-{args.config}-s{args.seed}"
+    kind = "source" if args.task == "navigation" else "baseline"
+    out = args.out or f"runs/{kind}/{args.task}-{args.config}-s{args.seed}"
     result = train(args.task, args.seed, out, env_config(args.config), ppo, arch=args.arch,
                    progress_bar=not args.no_progress and sys.stdout.isatty())
     s = result.summary
@@ -32,12 +34,63 @@ def _evaluate(args: argparse.Namespace) -> None:
     from pipeline.train import evaluate, load_agent
 
     model, meta = load_agent(args.checkpoint, args.task)
-    result = evaluate(model, meta, args.episodes, args.deterministic)
+    if args.log:  # the same flights, logged as a dataset
+        from pipeline.collect import collect
+
+        manifest = collect(args.checkpoint, args.episodes, args.log, workers=1, deterministic=args.deterministic,
+                           kind="eval")
+        eps = manifest["episodes"]
+        result = {"success_rate": manifest["success_rate"], "mean_return": sum(e["return"] for e in eps) / len(eps),
+                  "mean_length": manifest["counts"]["steps"] / len(eps), "episodes": len(eps),
+                  "deterministic": args.deterministic, "log": args.log}
+    else:
+        result = evaluate(model, meta, args.episodes, args.deterministic)
     if args.json:
         print(json.dumps(result))
     else:
         print(f"{meta['task']}: success rate {result['success_rate']:.1%} over {args.episodes} episodes, "
               f"mean return {result['mean_return']:.2f}, mean length {result['mean_length']:.1f}")
+
+
+def _collect(args: argparse.Namespace) -> None:
+    from pipeline.collect import collect
+    from pipeline.config import env_config
+
+    cfg = env_config(args.config) if args.config else None
+    m = collect(args.source, args.episodes, args.out, workers=args.workers, seed=args.seed, resume=args.resume,
+                env_cfg=cfg, progress=not args.no_progress and sys.stderr.isatty())
+    print(f"{args.out}: {m['counts']['episodes']} episodes, {m['counts']['steps']} steps, success rate "
+          f"{m['success_rate']:.1%}, {m['bytes'] / 1e6:.1f} MB, {m['collect_seconds']:.1f} s")
+
+
+def _dataset(args: argparse.Namespace) -> None:
+    from pipeline.dataset import Dataset, export_npz
+
+    ds = Dataset(args.path)
+    m = ds.manifest
+    if args.action == "info":
+        lengths = [e.length for e in ds.episodes]
+        print(f"dataset {ds.root} (format {m['format_version']}, {m.get('kind', 'collect')}, "
+              f"{'complete' if m.get('complete') else 'INCOMPLETE'})")
+        print(f"  episodes {len(ds.episodes)}, steps {len(ds)}, shards {len(ds.shards)}, "
+              f"{m['bytes'] / 1e6:.1f} MB, success rate {m['success_rate']:.1%}")
+        if lengths:
+            print(f"  episode length mean {sum(lengths) / len(lengths):.1f}, min {min(lengths)}, max {max(lengths)}")
+        print(f"  views {', '.join(ds.views)} ({ds.env_config.image_size}x{ds.env_config.image_size}); "
+              f"source_obs {m.get('source_obs_dim')}; actions {m.get('action_names')}")
+        print(f"  source {m['source']['path']} ({m['source']['task']}, sha256 {m['source']['sha256'][:12]})")
+        print(f"  collected in {m.get('collect_seconds', float('nan')):.1f} s at code {m.get('code_revision')}")
+        print(f"  env config {m['env_config']}")
+    elif args.action == "validate":
+        for line in ds.validate():
+            print(f"  {line}")
+        print(f"{ds.root}: valid ({len(ds.episodes)} episodes, {len(ds)} steps)")
+    else:
+        if not args.out:
+            raise ValueError("dataset export needs an output path: dronekt dataset export DIR OUT.npz")
+        for key, (shape, dtype) in export_npz(ds, args.out).items():
+            print(f"  {key}: {shape} {dtype}")
+        print(f"wrote {args.out}")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,7 +117,25 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--deterministic", action="store_true", help="argmax actions instead of sampling")
     e.add_argument("--task", choices=list(TASKS), help="refuse a checkpoint of another task")
     e.add_argument("--json", action="store_true", help="one JSON line")
+    e.add_argument("--log", metavar="DIR", help="also write the flights as a dataset (same format as collect)")
     e.set_defaults(func=_evaluate)
+
+    c = sub.add_parser("collect", help="Phase 1: the source agent flies, every step is logged to MCAP")
+    c.add_argument("--source", required=True, help="the source run folder or model.zip")
+    c.add_argument("--episodes", type=int, default=100)
+    c.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    c.add_argument("--out", required=True, help="dataset folder")
+    c.add_argument("--seed", type=int, default=0, help="selects the block of collection world seeds")
+    c.add_argument("--resume", action="store_true", help="finish an interrupted collection")
+    c.add_argument("--config", help="env preset (default: the source run's env config)")
+    c.add_argument("--no-progress", action="store_true")
+    c.set_defaults(func=_collect)
+
+    d = sub.add_parser("dataset", help="inspect, check or export a dataset")
+    d.add_argument("action", choices=["info", "validate", "export"])
+    d.add_argument("path", help="dataset folder")
+    d.add_argument("out", nargs="?", help="export: the .npz to write")
+    d.set_defaults(func=_dataset)
 
     b = sub.add_parser("bench", help="print speed figures")
     b.add_argument("what", choices=["env"])
@@ -79,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (ValueError, FileNotFoundError) as err:  # bad input: one clear line, no traceback
+    except (ValueError, FileNotFoundError, KeyError) as err:  # bad input: one clear line, no traceback
         print(f"dronekt {args.command}: error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -13,3 +13,22 @@ def make_layout(start=(0.0, 0.0), yaw=0.0, target=(1.5, 1.5), pillars=(), distra
 @pytest.fixture
 def layout():
     return make_layout
+
+
+@pytest.fixture(scope="session")
+def tiny_source(tmp_path_factory):
+    """A navigation source agent on the tiny world (barely trained: labels need not be good here)."""
+    from pipeline.config import env_config, ppo_config
+    from pipeline.train import train
+
+    out = tmp_path_factory.mktemp("source") / "navigation"
+    return train("navigation", 0, out, env_config("tiny"), ppo_config("tiny", max_steps=256)).run_dir
+
+
+@pytest.fixture(scope="session")
+def tiny_dataset(tiny_source, tmp_path_factory):
+    from pipeline.collect import collect
+
+    out = tmp_path_factory.mktemp("datasets") / "tiny"
+    collect(tiny_source, episodes=6, out=out, workers=1, episodes_per_shard=3)
+    return out

@@ -1,0 +1,203 @@
+"""Phase 1: the source agent flies; every step is logged with the target's views (section 2.1).
+
+For every step t the shard stores o_t^T (rgb8 and depth in mm, from which every target view
+derives), the source observation o_t^S, y_t = pi_psi(o_t^S) (raw logits), v_t = V_phi(o_t^S),
+the action a_t ~ Softmax(y_t), the reward, the episode end, the drone's pose and the target.
+The same writer logs evaluation flights (`dronekt evaluate --log`).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pipeline.config import EnvConfig, env_config
+from pipeline.dataset import MANIFEST, ShardWriter, write_manifest
+from pipeline.env import ACTION_NAMES, DroneEnv
+from pipeline.policies import logits_and_value
+from pipeline.runinfo import SEED_BASE, git_revision, read_json, sha256
+from pipeline.train import load_agent, model_path
+from pipeline.views import IMAGE_VIEWS
+from schemas.dronekt_pb2 import Step
+
+EPISODES_PER_SHARD = 10
+
+
+def policy_outputs(model, obs: np.ndarray) -> tuple[np.ndarray, float]:
+    """Raw logits and value of one observation."""
+    with torch.no_grad():
+        tensor, _ = model.policy.obs_to_tensor(obs)
+        logits, value = logits_and_value(model.policy, tensor)
+    return logits[0].numpy().astype(np.float32), float(value[0])
+
+
+def sample_action(logits: np.ndarray, rng: np.random.Generator) -> int:
+    z = logits.astype(np.float64) - logits.max()
+    probs = np.exp(z) / np.exp(z).sum()
+    return int(rng.choice(len(probs), p=probs))
+
+
+def fly_episode(env: DroneEnv, writer: ShardWriter, index: int, seed: int, actor, labeller=None,
+                actor_name: str = "source", deterministic: bool = False) -> dict[str, Any]:
+    """One episode into `writer`. `actor` flies; `labeller` (default: the actor) labels each state
+    from its own view of it (its logits and value become the training labels)."""
+    labeller = labeller or actor
+    actor_view = actor.dronekt["view"]
+    label_view = labeller.dronekt["view"]
+    obs, info = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    t0 = writer.next_episode_ns()
+    target = env.target_position().tolist()
+    total, t, done, start_ns = 0.0, 0, False, None
+    while not done:
+        views = {env.view: obs, **info["views"]}
+        position, quaternion = env.pose()
+        ns = t0 + int(round(env.sim_time * 1e9))
+        start_ns = ns if start_ns is None else start_ns
+        y, v = policy_outputs(labeller, views[label_view])
+        if labeller is actor:
+            act_logits = y
+        else:
+            act_logits, _ = policy_outputs(actor, views[actor_view])
+        action = int(np.argmax(act_logits)) if deterministic else sample_action(act_logits, rng)
+        obs, reward, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        total += reward
+        step = Step(episode=index, step=t, source_obs=np.asarray(views.get("nav", []), np.float32).tolist(),
+                    logits=y.tolist(), value=v, action=action, reward=reward, terminated=terminated,
+                    truncated=truncated, outcome=info.get("outcome", ""), actor=actor_name,
+                    actor_logits=[] if labeller is actor else act_logits.tolist(), target_position=target)
+        writer.write_step(ns, step, views["rgb8"], views["depth_mm"], position, quaternion)
+        t += 1
+    entry = {"index": index, "shard": writer.path.name, "seed": seed, "length": t, "return": round(total, 6),
+             "success": bool(info["is_success"]), "outcome": info["outcome"], "start_ns": start_ns,
+             "end_ns": writer.last_ns}
+    writer.end_episode(entry)
+    return entry
+
+
+@dataclass(frozen=True)
+class ShardJob:
+    shard: str
+    episodes: tuple[int, ...]
+    seed_base: int
+
+
+def _worker_init() -> None:
+    torch.set_num_threads(1)  # one core per worker: the renderer, not the network, is the cost
+
+
+def logging_env(task: str, cfg: EnvConfig) -> DroneEnv:
+    """An env that also returns the raw camera data and the navigation view at every step."""
+    extra = ("rgb8", "depth_mm") + (() if task == "navigation" else ("nav",))
+    return DroneEnv(task=task, config=cfg, extra_views=extra)
+
+
+def _collect_shard(args: tuple) -> tuple[dict, list[dict]]:
+    job, root, source_zip, cfg_dict, description, deterministic = args
+    model, _ = load_agent(source_zip)
+    cfg = env_config(cfg_dict)
+    env = logging_env(model.dronekt["task"], cfg)
+    writer = ShardWriter(Path(root) / job.shard, description, cfg)
+    try:
+        actor = "source" if description["kind"] == "collect" else "policy"
+        episodes = [fly_episode(env, writer, i, job.seed_base + i, model, actor_name=actor,
+                                deterministic=deterministic) for i in job.episodes]
+        entry = writer.close()
+    except BaseException:
+        writer.abort()
+        raise
+    finally:
+        env.close()
+    return entry, episodes
+
+
+def describe(source_zip: Path, meta: dict, cfg: EnvConfig, seed_base: int, kind: str) -> dict[str, Any]:
+    return {"kind": kind, "env_config": cfg.to_dict(), "source": {"path": str(source_zip), "sha256": sha256(source_zip),
+            "task": meta["task"], "arch": meta.get("arch")},
+            "seed_base": seed_base, "n_actions": len(ACTION_NAMES), "action_names": list(ACTION_NAMES),
+            "views": list(IMAGE_VIEWS), "source_obs_dim": 194, "agent_hz": cfg.agent_hz,
+            "code_revision": git_revision()}
+
+
+def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1, seed: int = 0,
+            resume: bool = False, env_cfg: EnvConfig | None = None, episodes_per_shard: int = EPISODES_PER_SHARD,
+            progress: bool = False, deterministic: bool = False, kind: str = "collect") -> dict[str, Any]:
+    """Collect `episodes` episodes with the source agent into the dataset folder `out`."""
+    if episodes < 1:
+        raise ValueError(f"--episodes must be at least 1, got {episodes}")
+    if workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {workers}")
+    source_zip = model_path(source)
+    model, meta = load_agent(source_zip)
+    cfg = env_cfg or env_config(meta["env_config"])
+    seed_base = SEED_BASE[kind if kind in SEED_BASE else "collect"] + seed * 100_000
+    description = describe(source_zip, meta, cfg, seed_base, kind)
+    root = Path(out)
+    done_shards: list[dict] = []
+    done_episodes: list[dict] = []
+    old: dict[str, Any] = {}
+    if (root / MANIFEST).exists() or any(root.glob("*.mcap")):
+        if not resume:
+            raise ValueError(f"{root}: a dataset is already there; use --resume to finish it or choose another --out")
+        old = read_json(root / MANIFEST) if (root / MANIFEST).exists() else {"shards": [], "episodes": []}
+        if old.get("env_config") not in (None, cfg.to_dict()) or old.get("seed_base") not in (None, seed_base):
+            raise ValueError(f"{root / MANIFEST}: was collected with another env config or seed; cannot resume")
+        done_shards, done_episodes = old["shards"], old["episodes"]
+    root.mkdir(parents=True, exist_ok=True)
+    for stale in root.glob("*.tmp"):  # a killed collection's half shard: redone below
+        stale.unlink()
+    done_files = {s["file"] for s in done_shards if (root / s["file"]).is_file()}
+    done_shards = [s for s in done_shards if s["file"] in done_files]
+    done_episodes = [e for e in done_episodes if e["shard"] in done_files]
+    for orphan in sorted({p.name for p in root.glob("*.mcap")} - done_files):
+        (root / orphan).unlink()  # complete on disk but never entered in the manifest: redo it
+    jobs = []
+    for k, first in enumerate(range(0, episodes, episodes_per_shard)):
+        name = f"shard-{k:05d}.mcap"
+        if name not in done_files:
+            jobs.append(ShardJob(name, tuple(range(first, min(first + episodes_per_shard, episodes))), seed_base))
+    t0 = time.perf_counter()
+    shards, eps = list(done_shards), list(done_episodes)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=episodes, initial=len(eps), unit="episode", desc="collect")
+    args = [(job, str(root), str(source_zip), cfg.to_dict(), description, deterministic) for job in jobs]
+    ctx = mp.get_context("forkserver")
+    with ctx.Pool(min(workers, max(1, len(jobs))), initializer=_worker_init) if workers > 1 and len(jobs) > 1 \
+            else _Serial() as pool:
+        for entry, new in pool.imap_unordered(_collect_shard, args):
+            shards.append(entry)
+            eps.extend(new)
+            write_manifest(root, description, shards, eps, complete=False)  # progress survives a kill
+            if bar is not None:
+                bar.update(len(new))
+                steps = sum(e["length"] for e in eps)
+                bar.set_postfix(steps=steps, success=f"{np.mean([e['success'] for e in eps]):.0%}")
+    if bar is not None:
+        bar.close()
+    seconds = time.perf_counter() - t0 + (old.get("collect_seconds") or 0.0 if resume and done_shards else 0.0)
+    manifest = write_manifest(root, {**description, "collect_seconds": round(seconds, 3), "workers": workers},
+                              shards, eps, complete=True)
+    return manifest
+
+
+class _Serial:
+    """The Pool interface, in this process (one worker, or tests)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+    @staticmethod
+    def imap_unordered(fn, args):
+        return map(fn, args)

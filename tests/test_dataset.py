@@ -1,0 +1,196 @@
+"""Phase 1 and the dataset format: real env, real MCAP files, real faults."""
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+from mcap.reader import make_reader
+from rerun.chunk import RrdReader
+
+from pipeline.cli import main
+from pipeline.collect import collect
+from pipeline.dataset import MANIFEST, Dataset, DatasetError
+from pipeline.env import DroneEnv
+from pipeline.policies import logits_and_value
+from pipeline.train import load_agent
+
+
+def test_views_rebuilt_from_the_dataset_equal_the_env_bit_for_bit(tiny_dataset):
+    ds = Dataset(tiny_dataset)
+    frames = ds.load()
+    assert frames.rgb.dtype == np.uint8 and frames.depth_mm.dtype == np.uint16
+    for ep in ds.episodes[:2]:
+        rows = np.flatnonzero(frames.episode == ep.index)
+        env = DroneEnv(task="navigation", config=ds.env_config, extra_views=("rgb", "depth", "rgbd"))
+        obs, info = env.reset(seed=ep.seed)
+        for row in rows:
+            assert np.array_equal(obs, frames.source_obs[row])
+            for view in ["rgb", "depth", "rgbd"]:
+                assert np.array_equal(info["views"][view], frames.view(view)[row]), (ep.index, row, view)
+            obs, _, terminated, truncated, info = env.step(int(frames.action[row]))
+        assert terminated or truncated
+        env.close()
+
+
+def test_labels_are_the_source_policy_outputs(tiny_dataset, tiny_source):
+    frames = Dataset(tiny_dataset).load()
+    model, _ = load_agent(tiny_source)
+    with torch.no_grad():
+        logits, value = logits_and_value(model.policy, torch.as_tensor(frames.source_obs))
+    np.testing.assert_allclose(frames.logits, logits.numpy(), atol=1e-5)
+    np.testing.assert_allclose(frames.value, value.numpy(), atol=1e-5)
+    assert frames.logits.shape[1] == 5
+
+
+def test_manifest_episodes_and_time_ranges(tiny_dataset):
+    ds = Dataset(tiny_dataset)
+    m = ds.manifest
+    assert m["complete"] and m["counts"]["episodes"] == 6 and m["counts"]["shards"] == 2
+    assert m["counts"]["steps"] == len(ds) == sum(e.length for e in ds.episodes)
+    assert m["source"]["sha256"] and m["format_version"] == 1
+    for shard in ["shard-00000.mcap", "shard-00001.mcap"]:
+        eps = [e for e in ds.episodes if e.shard == shard]
+        for a, b in zip(eps, eps[1:]):
+            assert a.end_ns < b.start_ns  # monotonic through a shard: an episode is a time range
+    steps = list(ds.steps(ds.episodes[1].index))
+    assert [s["step"].step for s in steps] == list(range(ds.episodes[1].length))
+    assert steps[-1]["step"].terminated or steps[-1]["step"].truncated
+    with pytest.raises(KeyError, match="no episode 99"):
+        ds.episode(99)
+
+
+def test_a_lone_shard_describes_itself_with_foxglove_schemas(tiny_dataset):
+    with open(tiny_dataset / "shard-00000.mcap", "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        schemas = {s.name for s in summary.schemas.values()}
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert {"foxglove.RawImage", "foxglove.FrameTransform", "foxglove.CameraCalibration", "dronekt.Step"} <= schemas
+    assert summary.compression if hasattr(summary, "compression") else True
+    assert json.loads(meta["dronekt"]["description"])["env_config"]["room_size"] == 4.0
+    assert len(json.loads(meta["dronekt"]["episodes"])) == 3
+
+
+def test_rerun_mcap_convert_yields_images(tiny_dataset, tmp_path):
+    rrd = tmp_path / "shard.rrd"
+    rerun = shutil.which("rerun", path=os.path.dirname(sys.executable))
+    subprocess.run([rerun, "mcap", "convert", str(tiny_dataset / "shard-00000.mcap"), "-o", str(rrd)],
+                   check=True, capture_output=True, env={**os.environ, "RERUN_ANALYTICS": "0"})
+    columns = {}
+    for chunk in RrdReader(rrd).stream():
+        columns.setdefault(chunk.entity_path, set()).update(f.name for f in chunk.to_record_batch().schema)
+    assert "Image:buffer" in columns["/camera/rgb"] and "Image:buffer" in columns["/camera/depth"]
+
+
+def test_export_npz(tiny_dataset, tmp_path, capsys):
+    out = tmp_path / "d.npz"
+    assert main(["dataset", "export", str(tiny_dataset), str(out)]) == 0
+    data = np.load(out)
+    n = len(Dataset(tiny_dataset))
+    for key in ["obs_rgb", "obs_depth", "obs_rgbd", "source_obs", "logits", "value", "action", "reward",
+                "terminated", "truncated", "episode"]:
+        assert data[key].shape[0] == n, key
+    assert data["obs_rgbd"].shape[1:] == (84, 84, 4) and data["obs_depth"].dtype == np.uint8
+    assert main(["dataset", "info", str(tiny_dataset)]) == 0
+    assert "episodes 6" in capsys.readouterr().out
+
+
+def _copy(src, tmp_path):
+    dst = tmp_path / "ds"
+    shutil.copytree(src, dst)
+    return dst
+
+
+def _fails(path, match):
+    for read in (lambda: Dataset(path).load(), lambda: Dataset(path).validate()):
+        with pytest.raises(DatasetError, match=match):
+            read()
+    assert main(["dataset", "validate", str(path)]) == 2
+
+
+def test_truncated_shard(tiny_dataset, tmp_path):
+    ds = _copy(tiny_dataset, tmp_path)
+    shard = ds / "shard-00001.mcap"
+    shard.write_bytes(shard.read_bytes()[:-500])
+    _fails(ds, "shard-00001.mcap.*truncated")
+
+
+def test_flipped_byte(tiny_dataset, tmp_path):
+    ds = _copy(tiny_dataset, tmp_path)
+    shard = ds / "shard-00000.mcap"
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    shard.write_bytes(bytes(data))
+    _fails(ds, "shard-00000.mcap.*damaged")
+
+
+def test_missing_shard(tiny_dataset, tmp_path):
+    ds = _copy(tiny_dataset, tmp_path)
+    (ds / "shard-00001.mcap").unlink()
+    with pytest.raises(DatasetError, match="shard-00001.mcap.*missing"):
+        Dataset(ds)
+
+
+def test_manifest_that_disagrees_with_the_shards(tiny_dataset, tmp_path):
+    ds = _copy(tiny_dataset, tmp_path)
+    m = json.loads((ds / MANIFEST).read_text())
+    m["episodes"][0]["length"] += 1
+    (ds / MANIFEST).write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match="shard-00000.mcap.*steps"):
+        Dataset(ds).validate()
+    with pytest.raises(DatasetError, match="manifest says"):
+        Dataset(ds).load()
+
+
+def test_unknown_format_version(tiny_dataset, tmp_path):
+    ds = _copy(tiny_dataset, tmp_path)
+    m = json.loads((ds / MANIFEST).read_text())
+    m["format_version"] = 99
+    (ds / MANIFEST).write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match="manifest.json.*format_version 99"):
+        Dataset(ds)
+
+
+def test_existing_dataset_is_not_overwritten(tiny_dataset, tiny_source):
+    before = (tiny_dataset / MANIFEST).read_bytes()
+    with pytest.raises(ValueError, match="--resume"):
+        collect(tiny_source, episodes=6, out=tiny_dataset, workers=1)
+    assert (tiny_dataset / MANIFEST).read_bytes() == before
+
+
+def test_killed_collection_resumes_without_redoing_episodes(tiny_source, tmp_path):
+    out = tmp_path / "killed"
+    cmd = [sys.executable, "-m", "pipeline.cli", "collect", "--source", str(tiny_source), "--episodes", "40",
+           "--workers", "1", "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and not (out / MANIFEST).exists():
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    partial = json.loads((out / MANIFEST).read_text())
+    assert not partial["complete"] and 1 <= len(partial["shards"]) < 4
+    listed = {s["file"] for s in partial["shards"]}
+    assert {p.name for p in out.glob("*.mcap")} == listed  # no half file under a final name
+    stamps = {name: (out / name).stat().st_mtime_ns for name in listed}
+    manifest = collect(tiny_source, episodes=40, out=out, workers=1, resume=True)
+    assert manifest["complete"] and manifest["counts"]["episodes"] == 40
+    assert all((out / name).stat().st_mtime_ns == t for name, t in stamps.items())
+    assert sorted(e.index for e in Dataset(out).episodes) == list(range(40))
+    Dataset(out).validate()
+
+
+def test_evaluate_log_writes_a_dataset(tiny_source, tmp_path, capsys):
+    out = tmp_path / "eval"
+    assert main(["evaluate", str(tiny_source), "--episodes", "2", "--log", str(out), "--json"]) == 0
+    ds = Dataset(out)
+    assert ds.manifest["kind"] == "eval" and len(ds.episodes) == 2
+    assert ds.episodes[0].seed == 2_000_000
+    assert next(ds.steps(0))["step"].actor == "policy"
