@@ -16,5 +16,8 @@ def test_generated_module_matches_the_proto(tmp_path):
     subprocess.run([sys.executable, "-m", "grpc_tools.protoc", f"-I{SCHEMAS}", f"--descriptor_set_out={out}",
                     "dronekt.proto"], check=True)
     fresh = descriptor_pb2.FileDescriptorSet.FromString(out.read_bytes()).file[0]
+    for message in fresh.message_type:  # protoc adds json names to descriptor sets, not to modules
+        for field in message.field:
+            field.ClearField("json_name")
     committed = descriptor_pb2.FileDescriptorProto.FromString(dronekt_pb2.DESCRIPTOR.serialized_pb)
     assert fresh == committed, "schemas/dronekt_pb2.py is stale: run `make schemas`"
