@@ -93,6 +93,20 @@ def _dataset(args: argparse.Namespace) -> None:
         print(f"wrote {args.out}")
 
 
+def _pretrain(args: argparse.Namespace) -> None:
+    from pipeline.config import env_config
+    from pipeline.pretrain import pretrain
+
+    out = args.out or f"runs/pretrain/{args.sensor}-{args.arch}-s{args.seed}"
+    s = pretrain(args.dataset, args.sensor, out, arch=args.arch, seed=args.seed, max_epochs=args.max_epochs,
+                 patience=args.patience, learning_rate=args.lr, batch_size=args.batch_size,
+                 eval_episodes=args.eval_episodes, env_cfg=env_config(args.config) if args.config else None,
+                 progress=not args.no_progress and sys.stderr.isatty())
+    rate = f", pre-trained success rate {s['success_rate']:.1%}" if "success_rate" in s else ""
+    print(f"{args.sensor}/{args.arch}: {s['epochs']} epochs in {s['wall_seconds']:.0f} s, val policy loss "
+          f"{s['val_policy_loss']:.4f}, value loss {s['val_value_loss']:.4f}{rate} -> {out}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dronekt", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -130,6 +144,21 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--config", help="env preset (default: the source run's env config)")
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(func=_collect)
+
+    pt = sub.add_parser("pretrain", help="Phase 2: supervised pre-training of the target agent")
+    pt.add_argument("--dataset", required=True)
+    pt.add_argument("--sensor", required=True, choices=["depth", "rgbd", "rgb"])
+    pt.add_argument("--arch", default="nature_cnn", choices=list(ARCHS))
+    pt.add_argument("--seed", type=int, default=0)
+    pt.add_argument("--out", help="run folder (default runs/pretrain/SENSOR-ARCH-sSEED)")
+    pt.add_argument("--max-epochs", type=int, default=1000)
+    pt.add_argument("--patience", type=int, default=30, help="early stopping on the validation loss")
+    pt.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate (the paper's alpha)")
+    pt.add_argument("--batch-size", type=int, default=256)
+    pt.add_argument("--eval-episodes", type=int, default=100, help="episodes for the success rate (Table 5)")
+    pt.add_argument("--config", help="the target task's env preset; must match the dataset's")
+    pt.add_argument("--no-progress", action="store_true")
+    pt.set_defaults(func=_pretrain)
 
     d = sub.add_parser("dataset", help="inspect, check or export a dataset")
     d.add_argument("action", choices=["info", "validate", "export"])

@@ -1,0 +1,237 @@
+"""Phase 2: supervised pre-training of the target agent on the Phase 1 dataset (section 2.2).
+
+The network trained here IS the SB3 PPO policy of the target task, built by the same code
+as for PPO: eq. (2) fits its raw logits to the source's, eq. (3) its value to the source's.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+from lightning.pytorch.loggers import CSVLogger
+from torch.nn import functional as F
+
+from pipeline.config import EnvConfig, ppo_config
+from pipeline.dataset import Dataset, DatasetError
+from pipeline.env import ACTION_NAMES, DroneEnv
+from pipeline.policies import logits_and_value
+from pipeline.runinfo import machine, start_run, write_json
+
+SENSORS = {"depth": "search-depth", "rgbd": "search-rgbd", "rgb": "search-rgb"}
+
+
+def check_sensor(sensor: str) -> str:
+    if sensor not in SENSORS:
+        raise ValueError(f"unknown sensor {sensor!r}; choose from {list(SENSORS)}")
+    return sensor
+
+
+class Batches:
+    """Shuffled mini-batches straight from in-memory tensors: no DataLoader workers, no per-sample calls."""
+
+    def __init__(self, tensors: tuple[torch.Tensor, ...], batch_size: int, shuffle: bool, seed: int) -> None:
+        self.tensors = tensors
+        self.batch_size = batch_size
+        self.shuffle = shuffle
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __len__(self) -> int:
+        return math.ceil(len(self.tensors[0]) / self.batch_size)
+
+    def __iter__(self):
+        n = len(self.tensors[0])
+        order = torch.randperm(n, generator=self.generator) if self.shuffle else torch.arange(n)
+        for i in range(0, n, self.batch_size):
+            idx = order[i:i + self.batch_size]
+            yield tuple(t[idx] for t in self.tensors)
+
+
+class TransferDataModule(L.LightningDataModule):
+    """(o^T, y, v) tuples of one target view, split into training and validation BY EPISODE."""
+
+    def __init__(self, dataset: str | Path, sensor: str, batch_size: int = 256, val_fraction: float = 0.1,
+                 seed: int = 0) -> None:
+        super().__init__()
+        self.path = Path(dataset)
+        self.sensor = check_sensor(sensor)
+        self.batch_size = batch_size
+        self.val_fraction = val_fraction
+        self.seed = seed
+        self.dataset = Dataset(self.path)
+        self._check()
+        self.train_episodes, self.val_episodes = self.split()
+        self.loaded = False
+
+    def _check(self) -> None:
+        """Every problem a dataset can have, before any training starts."""
+        ds, m = self.dataset, self.dataset.manifest
+        if not ds.episodes or len(ds) == 0:
+            raise DatasetError(f"{self.path}: the dataset is empty (no episodes)")
+        if len(ds.episodes) < 2:
+            raise DatasetError(f"{self.path}: one episode cannot be split into training and validation")
+        if self.sensor not in ds.views:
+            raise DatasetError(f"{self.path}: has views {list(ds.views)}, not {self.sensor!r}")
+        if m.get("n_actions") != len(ACTION_NAMES):
+            raise DatasetError(f"{self.path}: labels for {m.get('n_actions')} actions; the target task has "
+                               f"{len(ACTION_NAMES)}")
+        ds.validate()  # checksums, counts, every shard readable end to end
+
+    def split(self) -> tuple[list[int], list[int]]:
+        indices = np.array(sorted(e.index for e in self.dataset.episodes))
+        order = np.random.default_rng(self.seed).permutation(indices)
+        n_val = min(len(order) - 1, max(1, round(self.val_fraction * len(order))))
+        return sorted(order[n_val:].tolist()), sorted(order[:n_val].tolist())
+
+    def _tensors(self, episodes: list[int]) -> tuple[torch.Tensor, ...]:
+        frames = self.dataset.load(episodes)
+        if not (np.isfinite(frames.logits).all() and np.isfinite(frames.value).all()):
+            raise DatasetError(f"{self.path}: NaN or infinite labels (logits or value)")
+        if frames.logits.shape[1] != len(ACTION_NAMES):
+            raise DatasetError(f"{self.path}: logits of {frames.logits.shape[1]} actions, the task has "
+                               f"{len(ACTION_NAMES)}")
+        obs = torch.from_numpy(np.ascontiguousarray(frames.view(self.sensor).transpose(0, 3, 1, 2)))  # uint8 NCHW
+        return obs, torch.from_numpy(frames.logits), torch.from_numpy(frames.value)
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.loaded:
+            return
+        t0 = time.perf_counter()
+        self.train_tensors = self._tensors(self.train_episodes)
+        self.val_tensors = self._tensors(self.val_episodes)
+        self.load_seconds = time.perf_counter() - t0
+        self.frame_bytes = sum(t[0].numel() for t in (self.train_tensors, self.val_tensors))
+        self.loaded = True
+
+    def train_dataloader(self):
+        return Batches(self.train_tensors, self.batch_size, shuffle=True, seed=self.seed)
+
+    def val_dataloader(self):
+        return Batches(self.val_tensors, 1024, shuffle=False, seed=self.seed)
+
+
+def build_policy(task: str, cfg: EnvConfig, arch: str, seed: int, share_features: bool = False):
+    """The target task's PPO model (the policy is what Phase 2 trains); uses a real env for its spaces."""
+    from pipeline.train import build_model
+
+    env = DroneEnv(task=task, config=cfg)
+    try:
+        model = build_model(task, env, ppo_config(share_features=share_features), seed, arch, env_cfg=cfg)
+    finally:
+        env.close()
+    return model
+
+
+class PretrainModule(L.LightningModule):
+    """Eq. (2) + eq. (3): MSE of the raw logits and of the value against the source's."""
+
+    def __init__(self, policy, learning_rate: float = 5e-4) -> None:
+        super().__init__()
+        self.policy = policy
+        self.learning_rate = learning_rate
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return logits_and_value(self.policy, obs)
+
+    def _losses(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
+        obs, logits, value = batch
+        pred_logits, pred_value = self(obs)
+        policy_loss = F.mse_loss(pred_logits, logits, reduction="none").sum(-1).mean()  # ||.||_2^2, eq. (2)
+        value_loss = F.mse_loss(pred_value, value)  # eq. (3)
+        return policy_loss, value_loss
+
+    def training_step(self, batch, batch_idx):
+        policy_loss, value_loss = self._losses(batch)
+        n = len(batch[0])
+        self.log("train/policy_loss", policy_loss, on_epoch=True, on_step=False, batch_size=n)
+        self.log("train/value_loss", value_loss, on_epoch=True, on_step=False, batch_size=n)
+        return policy_loss + value_loss
+
+    def validation_step(self, batch, batch_idx):
+        policy_loss, value_loss = self._losses(batch)
+        n = len(batch[0])
+        self.log("val/policy_loss", policy_loss, batch_size=n)
+        self.log("val/value_loss", value_loss, batch_size=n)
+        self.log("val/loss", policy_loss + value_loss, prog_bar=True, batch_size=n)
+
+    def configure_optimizers(self):
+        return torch.optim.Adam(self.policy.parameters(), lr=self.learning_rate)
+
+
+@torch.no_grad()
+def val_losses(module: PretrainModule, dm: TransferDataModule) -> tuple[float, float]:
+    """Mean validation policy and value loss over all samples."""
+    module.eval()
+    totals, n = np.zeros(2), 0
+    for batch in dm.val_dataloader():
+        pl, vl = module._losses(batch)
+        totals += np.array([pl.item(), vl.item()]) * len(batch[0])
+        n += len(batch[0])
+    return float(totals[0] / n), float(totals[1] / n)
+
+
+def pretrain(dataset: str | Path, sensor: str, out: str | Path, arch: str = "nature_cnn", seed: int = 0,
+             max_epochs: int = 1000, patience: int = 30, learning_rate: float = 5e-4, batch_size: int = 256,
+             eval_episodes: int = 100, env_cfg: EnvConfig | None = None, progress: bool = False) -> dict[str, Any]:
+    """Phase 2 into a run folder: Lightning checkpoint, model.zip (SB3 PPO), metrics CSV, summary.json."""
+    task = SENSORS[check_sensor(sensor)]
+    t0 = time.perf_counter()
+    dm = TransferDataModule(dataset, sensor, batch_size=batch_size, seed=seed)
+    cfg = dm.dataset.env_config
+    if env_cfg is not None and env_cfg != cfg:
+        diff = {k: (v, cfg.to_dict()[k]) for k, v in env_cfg.to_dict().items() if cfg.to_dict()[k] != v}
+        raise DatasetError(f"{dm.path}: collected in another env config than the target task's: "
+                           f"{ {k: f'task {a} vs dataset {b}' for k, (a, b) in diff.items()} }")
+    out = start_run(out, {"phase": "pretrain", "dataset": str(dm.path), "sensor": sensor, "task": task, "arch": arch,
+                          "seed": seed, "max_epochs": max_epochs, "patience": patience,
+                          "learning_rate": learning_rate, "batch_size": batch_size, "env": cfg.to_dict(),
+                          "train_episodes": dm.train_episodes, "val_episodes": dm.val_episodes})
+    L.seed_everything(seed, verbose=False)
+    model = build_policy(task, cfg, arch, seed)
+    module = PretrainModule(model.policy, learning_rate)
+    dm.setup()
+    untrained = val_losses(module, dm)
+    module.train()  # val_losses (and SB3) leave the policy in eval mode
+    checkpoint = ModelCheckpoint(dirpath=out / "checkpoints", filename="best", monitor="val/loss", mode="min",
+                                 save_top_k=1)
+    trainer = L.Trainer(
+        max_epochs=max_epochs, accelerator="cpu", devices=1, logger=CSVLogger(out, name="", version="logs"),
+        callbacks=[EarlyStopping(monitor="val/loss", patience=patience, mode="min"), checkpoint],
+        enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0,
+        log_every_n_steps=1, deterministic=False)
+    trainer.fit(module, datamodule=dm)
+    # EarlyStopping stops; it does not restore: the best checkpoint is the one kept.
+    best = torch.load(checkpoint.best_model_path, map_location="cpu", weights_only=True)
+    module.load_state_dict(best["state_dict"])
+    policy_loss, value_loss = val_losses(module, dm)
+    model.policy.load_state_dict(module.policy.state_dict())
+    model.dronekt["pretrained_from"] = str(dm.path)
+    model.save(out / "model.zip")
+    train_seconds = time.perf_counter() - t0
+    summary: dict[str, Any] = {
+        "phase": "pretrain", "task": task, "sensor": sensor, "arch": arch, "seed": seed, "dataset": str(dm.path),
+        "epochs": trainer.current_epoch, "best_epoch": int(best["epoch"]) + 1, "wall_seconds": round(train_seconds, 3),
+        "load_seconds": round(dm.load_seconds, 3),
+        "samples": {"train": len(dm.train_tensors[0]), "val": len(dm.val_tensors[0])},
+        "val_policy_loss": policy_loss, "val_value_loss": value_loss,
+        "untrained_val_policy_loss": untrained[0], "untrained_val_value_loss": untrained[1],
+        "collect_seconds": dm.dataset.manifest.get("collect_seconds"),
+        "dataset_steps": len(dm.dataset), "dataset_success_rate": dm.dataset.manifest.get("success_rate"),
+        "machine": machine(),
+    }
+    if eval_episodes:
+        from pipeline.train import evaluate
+
+        t1 = time.perf_counter()
+        result = evaluate(model, model.dronekt, eval_episodes, env_cfg=cfg)
+        summary.update(success_rate=result["success_rate"], eval_mean_return=result["mean_return"],
+                       eval_episodes=eval_episodes, eval_seconds=round(time.perf_counter() - t1, 3))
+    write_json(out / "summary.json", summary)
+    return summary
+

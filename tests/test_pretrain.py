@@ -1,0 +1,130 @@
+"""Phase 2: Lightning pre-training of SB3 policies from one dataset, for every sensor and architecture."""
+
+import json
+import shutil
+
+import pytest
+import torch
+from stable_baselines3 import PPO
+
+from pipeline.config import env_config
+from pipeline.dataset import MANIFEST, DatasetError, ShardWriter, write_manifest
+from pipeline.env import DroneEnv
+from pipeline.policies import ARCHS, logits_and_value
+from pipeline.pretrain import PretrainModule, TransferDataModule, build_policy, pretrain
+from schemas.dronekt_pb2 import Step
+
+
+@pytest.fixture(scope="module")
+def rgbd_run(tiny_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("pretrain") / "rgbd"
+    return out, pretrain(tiny_dataset, "rgbd", out, max_epochs=3, eval_episodes=3)
+
+
+def test_model_zip_equals_the_lightning_checkpoint(rgbd_run, tiny_dataset):
+    out, summary = rgbd_run
+    dm = TransferDataModule(tiny_dataset, "rgbd")
+    dm.setup()
+    obs = dm.val_tensors[0][:16]
+    ppo = PPO.load(out / "model.zip", device="cpu")
+    module = PretrainModule(build_policy("search-rgbd", dm.dataset.env_config, "nature_cnn", 1).policy)
+    state = torch.load(out / "checkpoints" / "best.ckpt", map_location="cpu", weights_only=True)
+    module.load_state_dict(state["state_dict"])
+    with torch.no_grad():
+        a = logits_and_value(ppo.policy, obs)
+        b = module(obs)
+    for x, y in zip(a, b):
+        assert torch.equal(x, y)
+    assert summary["epochs"] == 3 and 0 <= summary["success_rate"] <= 1
+    for key in ["epochs", "wall_seconds", "val_policy_loss", "val_value_loss", "samples"]:
+        assert key in summary
+    assert (out / "logs" / "metrics.csv").is_file()
+
+
+@pytest.mark.parametrize("arch", ARCHS)
+@pytest.mark.parametrize("sensor", ["depth", "rgbd", "rgb"])
+def test_short_pretraining_lowers_the_validation_loss(tiny_dataset, tmp_path, sensor, arch):
+    s = pretrain(tiny_dataset, sensor, tmp_path / "r", arch=arch, max_epochs=8, eval_episodes=0, batch_size=32)
+    before = s["untrained_val_policy_loss"] + s["untrained_val_value_loss"]
+    assert s["val_policy_loss"] + s["val_value_loss"] < before
+    assert PPO.load(tmp_path / "r" / "model.zip").observation_space.shape[0] == {"depth": 1, "rgb": 3, "rgbd": 4}[sensor]
+
+
+def test_split_is_by_episode(tiny_dataset):
+    dm = TransferDataModule(tiny_dataset, "rgb", seed=3)
+    assert set(dm.train_episodes).isdisjoint(dm.val_episodes)
+    assert sorted(dm.train_episodes + dm.val_episodes) == sorted(e.index for e in dm.dataset.episodes)
+    dm.setup()
+    frames = dm.dataset.load(dm.val_episodes)
+    assert torch.equal(dm.val_tensors[0], torch.from_numpy(frames.view("rgb").transpose(0, 3, 1, 2).copy()))
+
+
+def _edit_manifest(src, tmp_path, **changes):
+    dst = tmp_path / "ds"
+    shutil.copytree(src, dst)
+    m = json.loads((dst / MANIFEST).read_text())
+    m.update(changes)
+    (dst / MANIFEST).write_text(json.dumps(m))
+    return dst
+
+
+def test_view_the_dataset_lacks(tiny_dataset, tmp_path):
+    ds = _edit_manifest(tiny_dataset, tmp_path, views=["rgb"])
+    with pytest.raises(DatasetError, match="not 'depth'"):
+        pretrain(ds, "depth", tmp_path / "r")
+    assert not (tmp_path / "r").exists()
+
+
+def test_action_count_and_env_config_that_do_not_fit(tiny_dataset, tmp_path):
+    ds = _edit_manifest(tiny_dataset, tmp_path, n_actions=7)
+    with pytest.raises(DatasetError, match="7 actions"):
+        pretrain(ds, "rgb", tmp_path / "r")
+    with pytest.raises(DatasetError, match="room_size"):
+        pretrain(tiny_dataset, "rgb", tmp_path / "r2", env_cfg=env_config("default"))
+
+
+def _synthetic(tmp_path, episodes, logit=0.0):
+    """A dataset written by the real writer with crafted labels."""
+    root = tmp_path / "synthetic"
+    root.mkdir(parents=True)
+    cfg = env_config("tiny")
+    desc = {"kind": "collect", "env_config": cfg.to_dict(), "n_actions": 5, "views": ["depth", "rgb", "rgbd"],
+            "source": {"path": "-", "sha256": "-", "task": "navigation"}}
+    shards, eps = [], []
+    if episodes:
+        env = DroneEnv(view="rgb", config=cfg, extra_views=("depth_mm",))
+        writer = ShardWriter(root / "shard-00000.mcap", desc, cfg)
+        for k in range(episodes):
+            obs, info = env.reset(seed=k)
+            start = writer.next_episode_ns()
+            for t in range(3):
+                writer.write_step(start + t * 100_000_000, Step(episode=k, step=t, logits=[logit] * 5, value=1.0),
+                                  obs, info["views"]["depth_mm"], *env.pose())
+            entry = {"index": k, "shard": writer.path.name, "seed": k, "length": 3, "return": 0.0, "success": False,
+                     "start_ns": start, "end_ns": writer.last_ns}
+            writer.end_episode(entry)
+            eps.append(entry)
+        shards.append(writer.close())
+        env.close()
+    write_manifest(root, desc, shards, eps, complete=True)
+    return root
+
+
+def test_empty_dataset_and_nan_labels(tmp_path):
+    with pytest.raises(DatasetError, match="empty"):
+        pretrain(_synthetic(tmp_path / "a", 0), "rgb", tmp_path / "r")
+    with pytest.raises(DatasetError, match="NaN"):
+        pretrain(_synthetic(tmp_path / "b", 3, logit=float("nan")), "rgb", tmp_path / "r")
+    s = pretrain(_synthetic(tmp_path / "c", 3), "rgb", tmp_path / "ok", max_epochs=1, eval_episodes=0)
+    assert s["samples"] == {"train": 6, "val": 3}
+
+
+def test_damaged_shard_is_refused_before_training(tiny_dataset, tmp_path):
+    ds = tmp_path / "ds"
+    shutil.copytree(tiny_dataset, ds)
+    data = bytearray((ds / "shard-00001.mcap").read_bytes())
+    data[100] ^= 1
+    (ds / "shard-00001.mcap").write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match="shard-00001.mcap"):
+        pretrain(ds, "rgb", tmp_path / "r")
+    assert not (tmp_path / "r").exists()
