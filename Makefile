@@ -48,3 +48,34 @@ baseline: install
 # The generated protobuf module is committed; this regenerates it (a test checks it is current).
 schemas: install
 	cd schemas && ../$(BIN)/python -m grpc_tools.protoc -I. --python_out=. dronekt.proto
+
+# The three phases; each trains what it needs first if it is not there (the source, a dataset, ...).
+$(SOURCE)/model.zip:
+	$(DRONEKT) train --task navigation --seed $(SEED) --config $(CONFIG) --out $(SOURCE)
+
+collect: install $(SOURCE)/model.zip
+	$(DRONEKT) collect --source $(SOURCE) --episodes $(EPISODES) --workers $(WORKERS) --out $(DATASET) --resume
+
+$(DATASET)/manifest.json:
+	$(MAKE) collect
+
+pretrain: install $(DATASET)/manifest.json
+	$(DRONEKT) pretrain --dataset $(DATASET) --sensor $(SENSOR) --arch $(ARCH) --seed $(SEED) --out $(PRETRAINED)
+
+$(PRETRAINED)/model.zip:
+	$(MAKE) pretrain
+
+finetune: install $(PRETRAINED)/model.zip
+	$(DRONEKT) finetune --pretrained $(PRETRAINED) --seed $(SEED) --out $(FINETUNED) --config $(CONFIG)
+
+# The whole chain on the tiny config in a temporary folder (part of the test suite).
+SMOKE_DIR ?= $(shell mktemp -d -t dronekt-smoke-XXXXXX)
+smoke: install
+	$(DRONEKT) train --task navigation --config tiny --max-steps 512 --out $(SMOKE_DIR)/source --no-progress
+	$(DRONEKT) collect --source $(SMOKE_DIR)/source --episodes 8 --workers $(WORKERS) --out $(SMOKE_DIR)/dataset --no-progress
+	$(DRONEKT) dataset validate $(SMOKE_DIR)/dataset
+	$(DRONEKT) pretrain --dataset $(SMOKE_DIR)/dataset --sensor $(SENSOR) --max-epochs 3 --eval-episodes 5 \
+		--out $(SMOKE_DIR)/pretrain --no-progress
+	$(DRONEKT) finetune --pretrained $(SMOKE_DIR)/pretrain --config tiny --max-steps 256 --out $(SMOKE_DIR)/finetune --no-progress
+	$(DRONEKT) evaluate $(SMOKE_DIR)/finetune --episodes 5
+	@echo "smoke: every phase ran; outputs in $(SMOKE_DIR)"

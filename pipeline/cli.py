@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 
 
 def _bench(args: argparse.Namespace) -> None:
@@ -107,6 +108,21 @@ def _pretrain(args: argparse.Namespace) -> None:
           f"{s['val_policy_loss']:.4f}, value loss {s['val_value_loss']:.4f}{rate} -> {out}")
 
 
+def _finetune(args: argparse.Namespace) -> None:
+    from pipeline.config import FINETUNE_OVERRIDES, ppo_config
+    from pipeline.finetune import finetune
+
+    preset = "tiny" if args.config == "tiny" else "default"
+    overrides = {**FINETUNE_OVERRIDES, "max_steps": args.max_steps, "n_envs": args.workers}
+    out = args.out or f"runs/finetune/{Path(args.pretrained).name}"
+    s = finetune(args.pretrained, args.seed, out, ppo_config(preset, **overrides), sensor=args.sensor,
+                 progress_bar=not args.no_progress and sys.stdout.isatty()).summary
+    print(f"{s['task']}: {'converged' if s['converged'] else 'NOT converged'}; "
+          f"phase 1 {s['collect_seconds']:.0f} s ({s['dataset_steps']} steps), phase 2 {s['pretrain_seconds']:.0f} s "
+          f"({s['pretrain_epochs']} epochs), phase 3 {s['finetune_seconds']:.0f} s ({s['finetune_timesteps']} steps); "
+          f"total {s['total_seconds']:.0f} s, {s['total_timesteps']} env steps -> {out}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dronekt", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -159,6 +175,17 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--config", help="the target task's env preset; must match the dataset's")
     pt.add_argument("--no-progress", action="store_true")
     pt.set_defaults(func=_pretrain)
+
+    f = sub.add_parser("finetune", help="Phase 3: PPO from the pre-trained policy and value networks")
+    f.add_argument("--pretrained", required=True, help="a `dronekt pretrain` run folder")
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--out", help="run folder (default runs/finetune/<pretrained run name>)")
+    f.add_argument("--max-steps", type=int, help="step budget; a run that hits it is not converged")
+    f.add_argument("--sensor", choices=["depth", "rgbd", "rgb"], help="refuse a run pre-trained for another sensor")
+    f.add_argument("--config", default="default", choices=["default", "tiny"], help="PPO preset")
+    f.add_argument("--workers", type=int, help="envs in subprocesses")
+    f.add_argument("--no-progress", action="store_true")
+    f.set_defaults(func=_finetune)
 
     d = sub.add_parser("dataset", help="inspect, check or export a dataset")
     d.add_argument("action", choices=["info", "validate", "export"])

@@ -144,8 +144,8 @@ def env_config(preset: str | EnvConfig | dict | None = None, **overrides: Any) -
 class PPOConfig:
     """PPO hyper-parameters shared by baselines and fine-tuning (so the two compare like for like)."""
 
-    n_envs: int = 2
-    n_steps: int = 2048  # per env: one iteration = n_envs * n_steps env steps
+    n_envs: int = 8  # in subprocesses: more envs batch the policy's forward pass, which dominates rollouts
+    n_steps: int = 512  # per env: one iteration = n_envs * n_steps = 4,096 env steps (RLlib's default batch)
     batch_size: int = 256
     n_epochs: int = 4
     learning_rate: float = 3e-4
@@ -155,6 +155,7 @@ class PPOConfig:
     ent_coef: float = 0.01
     vf_coef: float = 0.5
     max_grad_norm: float = 0.5
+    target_kl: float | None = None  # stop an update's epochs early past this KL (SB3's target_kl)
     success_threshold: float = 0.9
     patience: int = 5  # consecutive iterations at or above the threshold
     max_steps: int = 1_000_000
@@ -168,6 +169,11 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(n_envs=1, n_steps=128, batch_size=64, n_epochs=2, max_steps=256),
     "default": {},
 }
+
+
+# Phase 3 starts from a good policy: smaller, KL-bounded steps so the first updates, made while
+# the critic still adapts, do not wreck it, and little entropy bonus so it does not flatten it.
+FINETUNE_OVERRIDES: dict[str, Any] = dict(learning_rate=1e-4, ent_coef=0.001, target_kl=0.03)
 
 
 def ppo_config(preset: str = "default", **overrides: Any) -> PPOConfig:

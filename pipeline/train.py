@@ -25,6 +25,7 @@ from pipeline.views import observation_space
 PROGRESS_COLUMNS = [
     "iteration", "timesteps", "wall_seconds", "success_rate", "episodes", "ep_return_mean", "ep_len_mean",
     "policy_loss", "value_loss", "entropy_loss", "approx_kl", "clip_fraction", "explained_variance",
+    "rollout_seconds", "update_seconds",
 ]
 _LOSS_KEYS = {"policy_loss": "train/policy_gradient_loss", "value_loss": "train/value_loss",
               "entropy_loss": "train/entropy_loss", "approx_kl": "train/approx_kl",
@@ -73,6 +74,7 @@ class IterationCallback(BaseCallback):
     def _on_rollout_start(self) -> None:
         self._flush()
         self.successes, self.returns, self.lengths = [], [], []
+        self.rollout_t0 = time.perf_counter()
 
     def _on_step(self) -> bool:
         for done, info in zip(self.locals["dones"], self.locals["infos"]):
@@ -88,7 +90,9 @@ class IterationCallback(BaseCallback):
         rate = float(np.mean(self.successes)) if self.successes else float("nan")
         self.rule.update(rate)
         self.logger.record("rollout/success_rate", rate)
+        self.rollout_t1 = time.perf_counter()
         self.pending = {
+            "rollout_seconds": round(self.rollout_t1 - self.rollout_t0, 3),
             "iteration": self.iteration, "timesteps": self.num_timesteps, "success_rate": rate,
             "episodes": len(self.successes),
             "ep_return_mean": float(np.mean(self.returns)) if self.returns else float("nan"),
@@ -99,7 +103,8 @@ class IterationCallback(BaseCallback):
         """Write the pending row once its update has run (SB3 trains after on_rollout_end)."""
         if self.pending is None:
             return
-        row = dict(self.pending, wall_seconds=round(time.perf_counter() - self.t0, 3))
+        now = time.perf_counter()
+        row = dict(self.pending, wall_seconds=round(now - self.t0, 3), update_seconds=round(now - self.rollout_t1, 3))
         values = self.model.logger.name_to_value
         row.update({k: float(values[v]) if v in values else float("nan") for k, v in _LOSS_KEYS.items()})
         with open(self.path, "a", newline="") as f:
@@ -130,7 +135,7 @@ def build_model(task: str, env, ppo: PPOConfig, seed: int, arch: str | None = No
     model = PPO(policy, env, n_steps=ppo.n_steps, batch_size=ppo.batch_size, n_epochs=ppo.n_epochs,
                 learning_rate=ppo.learning_rate, gamma=ppo.gamma, gae_lambda=ppo.gae_lambda,
                 clip_range=ppo.clip_range, ent_coef=ppo.ent_coef, vf_coef=ppo.vf_coef,
-                max_grad_norm=ppo.max_grad_norm, policy_kwargs=kwargs, seed=seed, device="cpu",
+                max_grad_norm=ppo.max_grad_norm, target_kl=ppo.target_kl, policy_kwargs=kwargs, seed=seed, device="cpu",
                 tensorboard_log=tensorboard_log, verbose=0)
     # Saved inside model.zip, so that a lone checkpoint still says what it is.
     model.dronekt = {"task": task, "view": TASKS[task], "arch": arch or ("mlp" if task == "navigation" else
@@ -148,7 +153,7 @@ class RunResult:
 
 def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOConfig, arch: str | None = None,
           init_from: PPO | None = None, progress_bar: bool = False, extra_config: dict | None = None,
-          extra_summary: dict | None = None) -> RunResult:
+          callbacks: list[BaseCallback] | None = None) -> RunResult:
     """PPO until the stopping rule is met or ppo.max_steps env steps; writes a complete run folder."""
     check_task(task)
     out = start_run(out, {"task": task, "seed": seed, "arch": arch, "env": env_cfg.to_dict(),
@@ -162,7 +167,7 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
             model.policy.load_state_dict(init_from.policy.state_dict())
         rule = StoppingRule(ppo.success_threshold, ppo.patience)
         callback = IterationCallback(out, rule)
-        model.learn(total_timesteps=ppo.max_steps, callback=callback, progress_bar=progress_bar,
+        model.learn(total_timesteps=ppo.max_steps, callback=[*(callbacks or []), callback], progress_bar=progress_bar,
                     tb_log_name="ppo")
     finally:
         env.close()
@@ -174,7 +179,7 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
         "wall_seconds": end["wall_seconds"], "timesteps": int(end["timesteps"]), "iterations": end["iteration"],
         "total_wall_seconds": round(time.perf_counter() - t_start, 3),
         "final_success_rate": callback.rows[-1]["success_rate"] if callback.rows else None,
-        "machine": machine(), **(extra_summary or {}),
+        "machine": machine(),
     }
     write_json(out / "summary.json", summary)
     return RunResult(out, summary)

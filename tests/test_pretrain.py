@@ -47,7 +47,8 @@ def test_short_pretraining_lowers_the_validation_loss(tiny_dataset, tmp_path, se
     s = pretrain(tiny_dataset, sensor, tmp_path / "r", arch=arch, max_epochs=8, eval_episodes=0, batch_size=32)
     before = s["untrained_val_policy_loss"] + s["untrained_val_value_loss"]
     assert s["val_policy_loss"] + s["val_value_loss"] < before
-    assert PPO.load(tmp_path / "r" / "model.zip").observation_space.shape[0] == {"depth": 1, "rgb": 3, "rgbd": 4}[sensor]
+    channels = {"depth": 1, "rgb": 3, "rgbd": 4}[sensor]
+    assert PPO.load(tmp_path / "r" / "model.zip").observation_space.shape[0] == channels
 
 
 def test_split_is_by_episode(tiny_dataset):

@@ -1,0 +1,57 @@
+"""Phase 3: PPO fine-tuning from the pre-trained policy and value networks (section 2.3).
+
+Same stopping rule, run folder and files as a baseline, so the two compare like for like;
+the summary adds the earlier phases' times so that Table 2's total is in one place.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from pipeline.config import FINETUNE_OVERRIDES, PPOConfig, env_config, ppo_config
+from pipeline.pretrain import SENSORS
+from pipeline.runinfo import read_json, write_json
+from pipeline.train import RunResult, load_agent, train
+
+
+def pretrained_run(path: str | Path, sensor: str | None = None) -> tuple[Any, dict[str, Any], dict[str, Any]]:
+    """(model, meta, pre-training summary) of a Phase 2 run folder; refuses any other kind of run."""
+    path = Path(path)
+    summary_path = path / "summary.json"
+    if not summary_path.is_file():
+        raise FileNotFoundError(f"{summary_path}: no such file (give a `dronekt pretrain` run folder)")
+    summary = read_json(summary_path)
+    if summary.get("phase") != "pretrain":
+        raise ValueError(f"{path}: not a pre-training run (its summary says task {summary.get('task')!r}, "
+                         "phase {summary.get('phase')!r}); fine-tuning starts from `dronekt pretrain` output")
+    if sensor is not None and summary["sensor"] != sensor:
+        raise ValueError(f"{path}: pre-trained for sensor {summary['sensor']!r} (task {summary['task']}), "
+                         f"not {sensor!r}")
+    model, meta = load_agent(path, task=summary["task"])
+    return model, meta, summary
+
+
+def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig | None = None,
+             sensor: str | None = None, progress_bar: bool = False, callbacks=None) -> RunResult:
+    model, meta, pre = pretrained_run(pretrained, sensor)
+    if sensor is not None and SENSORS[sensor] != meta["task"]:
+        raise ValueError(f"{pretrained}: a checkpoint of task {meta['task']}, not {SENSORS[sensor]}")
+    cfg = env_config(meta["env_config"])
+    ppo = ppo or ppo_config("default", **FINETUNE_OVERRIDES)
+    result = train(meta["task"], seed, out, cfg, ppo, arch=meta["arch"], init_from=model, progress_bar=progress_bar,
+                   extra_config={"phase": "finetune", "pretrained": str(pretrained)}, callbacks=callbacks)
+    s = result.summary
+    collect_s = pre.get("collect_seconds") or 0.0
+    s.update({
+        "phase": "finetune", "method": "proposed", "pretrained": str(pretrained), "sensor": pre["sensor"],
+        "collect_seconds": collect_s, "pretrain_seconds": pre["wall_seconds"], "finetune_seconds": s["wall_seconds"],
+        "total_seconds": round(collect_s + pre["wall_seconds"] + s["wall_seconds"], 3),
+        "dataset_steps": pre["dataset_steps"], "finetune_timesteps": s["timesteps"],
+        "total_timesteps": pre["dataset_steps"] + s["timesteps"],
+        "pretrain_epochs": pre["epochs"], "pretrain_policy_loss": pre["val_policy_loss"],
+        "pretrain_value_loss": pre["val_value_loss"], "pretrain_success_rate": pre.get("success_rate"),
+        "dataset_success_rate": pre.get("dataset_success_rate"),
+    })
+    write_json(result.run_dir / "summary.json", s)
+    return result

@@ -1,0 +1,90 @@
+"""Phase 3 and the whole chain: real PPO from real pre-trained weights; `make smoke`."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+
+from pipeline.config import ppo_config
+from pipeline.finetune import finetune
+from pipeline.policies import logits_and_value
+from pipeline.pretrain import pretrain
+from pipeline.train import load_agent
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def pretrained(tiny_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("pt") / "rgb"
+    pretrain(tiny_dataset, "rgb", out, max_epochs=2, eval_episodes=0)
+    return out
+
+
+class FirstOutputs(BaseCallback):
+    """Records the PPO policy's outputs on fixed frames before any update."""
+
+    def __init__(self, obs):
+        super().__init__()
+        self.obs = obs
+
+    def _on_training_start(self) -> None:
+        with torch.no_grad():
+            self.outputs = logits_and_value(self.model.policy, self.obs)
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def test_finetuning_starts_from_the_pretrained_weights(pretrained, tmp_path):
+    model, _ = load_agent(pretrained)
+    obs = torch.randint(0, 256, (8, 3, 84, 84), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        expected = logits_and_value(model.policy, obs)
+    probe = FirstOutputs(obs)
+    result = finetune(pretrained, 0, tmp_path / "ft", ppo_config("tiny", max_steps=128), callbacks=[probe])
+    for a, b in zip(probe.outputs, expected):
+        assert torch.equal(a, b)
+    s = result.summary
+    assert s["method"] == "proposed" and s["task"] == "search-rgb"
+    assert s["total_seconds"] == pytest.approx(s["collect_seconds"] + s["pretrain_seconds"] + s["finetune_seconds"],
+                                               abs=0.01)
+    assert s["total_timesteps"] == s["dataset_steps"] + s["finetune_timesteps"]
+    after, _ = load_agent(result.run_dir)
+    with torch.no_grad():
+        assert not np.allclose(logits_and_value(after.policy, obs)[0], expected[0])  # PPO did update it
+
+
+def test_another_sensor_or_a_non_pretraining_run_is_refused(pretrained, tiny_source, tmp_path):
+    with pytest.raises(ValueError, match="sensor 'rgb'.*not 'depth'"):
+        finetune(pretrained, 0, tmp_path / "a", ppo_config("tiny"), sensor="depth")
+    with pytest.raises(ValueError, match="not a pre-training run"):
+        finetune(tiny_source, 0, tmp_path / "b", ppo_config("tiny"))
+    with pytest.raises(FileNotFoundError, match="summary.json"):
+        finetune(tmp_path / "nothing", 0, tmp_path / "c", ppo_config("tiny"))
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_make_smoke_runs_the_chain(tmp_path):
+    venv = Path(sys.executable).parent.parent
+    proc = subprocess.run(["make", "-s", "smoke", f"VENV={venv}", f"SMOKE_DIR={tmp_path}", "WORKERS=2"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=600,
+                          env={**os.environ, "RERUN_ANALYTICS": "0"})
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    for phase, files in {
+        "source": ["model.zip", "summary.json", "progress.csv", "config.json", "command.txt"],
+        "dataset": ["manifest.json", "shard-00000.mcap"],
+        "pretrain": ["model.zip", "summary.json", "checkpoints/best.ckpt", "logs/metrics.csv", "config.json"],
+        "finetune": ["model.zip", "summary.json", "progress.csv", "config.json", "command.txt"],
+    }.items():
+        for name in files:
+            assert (tmp_path / phase / name).is_file(), f"{phase}/{name}"
+    summary = json.loads((tmp_path / "finetune" / "summary.json").read_text())
+    assert summary["phase"] == "finetune" and summary["pretrain_epochs"] >= 1
+    assert "success rate" in proc.stdout
