@@ -79,3 +79,12 @@ smoke: install
 	$(DRONEKT) finetune --pretrained $(SMOKE_DIR)/pretrain --config tiny --max-steps 256 --out $(SMOKE_DIR)/finetune --no-progress
 	$(DRONEKT) evaluate $(SMOKE_DIR)/finetune --episodes 5
 	@echo "smoke: every phase ran; outputs in $(SMOKE_DIR)"
+
+viz: install
+	mkdir -p recordings
+	$(DRONEKT) viz episode $(DATASET) --episode 0 1 2 --out recordings/dataset-episodes.rrd
+	$(DRONEKT) viz rollout $(SOURCE) --episodes 3 --out recordings/source-rollouts.rrd
+	@if [ -f $(FINETUNED)/model.zip ]; then \
+		$(DRONEKT) viz rollout $(FINETUNED) --episodes 3 --out recordings/finetuned-$(SENSOR)-rollouts.rrd; fi
+	@if [ -f $(FINETUNED)/progress.csv ]; then \
+		$(DRONEKT) viz curves $(FINETUNED) --title "Phase 3, $(SENSOR)" --out recordings/finetune-curves.png; fi

@@ -65,7 +65,115 @@ def print_table(results: dict, as_json: bool) -> None:
     if as_json:
         print(json.dumps(results))
         return
-    keys = list(next(iter(results.values())).keys())
-    print(f"{'':10s}" + "".join(f"{k:>20s}" for k in keys))
     for name, row in results.items():
-        print(f"{name:10s}" + "".join(f"{row[k]:>20}" for k in keys))
+        if isinstance(row, dict):
+            print(f"{name:20s}" + "  ".join(f"{k} {v}" for k, v in row.items()))
+        else:
+            print(f"{name:20s}{row}")
+
+
+def bench_collect(source: str, episodes: int = 20, workers=(1, 2)) -> dict:
+    """Collection steps/s against the same env stepping with the same workers and no logging."""
+    import tempfile
+    from multiprocessing import get_context
+
+    from pipeline.collect import collect
+
+    results = {}
+    with tempfile.TemporaryDirectory(prefix="dronekt-bench-") as tmp:
+        for w in workers:
+            t0 = time.perf_counter()
+            m = collect(source, episodes, f"{tmp}/w{w}", workers=w, episodes_per_shard=max(1, episodes // (2 * w)))
+            seconds = time.perf_counter() - t0
+            steps = m["counts"]["steps"]
+            # The same episodes' steps without logging: the env rendering every view, the source acting.
+            with get_context("forkserver").Pool(w) as pool:
+                t0 = time.perf_counter()
+                pool.starmap(_step_only, [(source, steps // w, k) for k in range(w)])
+                bare = time.perf_counter() - t0
+            results[f"workers_{w}"] = {"steps": steps, "collect_steps_per_s": round(steps / seconds, 1),
+                                       "unlogged_steps_per_s": round((steps // w) * w / bare, 1),
+                                       "mb_per_1000_steps": round(m["bytes"] / 1e6 / steps * 1000, 3)}
+    one, two = results.get("workers_1"), results.get("workers_2")
+    if one and two:
+        results["scaling_2_over_1"] = round(two["collect_steps_per_s"] / one["collect_steps_per_s"], 2)
+    return results
+
+
+def _step_only(source: str, steps: int, seed: int) -> None:
+    import torch
+
+    from pipeline.collect import logging_env, policy_outputs, sample_action
+    from pipeline.config import env_config
+    from pipeline.train import load_agent
+
+    torch.set_num_threads(1)
+    model, meta = load_agent(source)
+    env = logging_env(meta["task"], env_config(meta["env_config"]))
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    for _ in range(steps):
+        logits, _ = policy_outputs(model, obs)
+        obs, _, terminated, truncated, _ = env.step(sample_action(logits, rng))
+        if terminated or truncated:
+            obs, _ = env.reset()
+    env.close()
+
+
+def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20) -> dict:
+    """Seconds (and MB/s) to load a dataset into memory, and training samples/s per architecture."""
+    import torch
+
+    from pipeline.policies import ARCHS
+    from pipeline.pretrain import PretrainModule, TransferDataModule, build_policy
+
+    torch.set_num_threads(max(1, __import__("os").cpu_count() or 1))
+    dm = TransferDataModule(dataset, "rgbd", batch_size=batch_size)
+    t0 = time.perf_counter()
+    dm.setup()
+    load = time.perf_counter() - t0
+    frames = dm.frame_bytes
+    results = {"load": {"seconds": round(load, 3), "frame_mb": round(frames / 1e6, 1),
+                        "mb_per_s": round(frames / 1e6 / load, 1), "samples": len(dm.train_tensors[0])}}
+    for sensor in ("depth", "rgbd", "rgb"):
+        for arch in ARCHS:
+            module = PretrainModule(build_policy(f"search-{sensor}", dm.dataset.env_config, arch, 0).policy)
+            opt = module.configure_optimizers()
+            c = {"depth": slice(3, 4), "rgb": slice(0, 3), "rgbd": slice(0, 4)}[sensor]
+            obs, logits, value = (t[:batch_size] for t in dm.train_tensors)
+            obs = obs[:, c].contiguous()
+            timings = []
+            for k in range(batches + 2):
+                t0 = time.perf_counter()
+                policy_loss, value_loss = module._losses((obs, logits, value))
+                opt.zero_grad()
+                (policy_loss + value_loss).backward()
+                opt.step()
+                if k >= 2:  # warm-up
+                    timings.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            for batch in dm.train_dataloader():
+                pass
+            data_s = (time.perf_counter() - t0) / len(dm.train_dataloader())
+            step_s = float(np.median(timings))
+            results[f"{sensor}/{arch}"] = {"train_samples_per_s": round(len(obs) / step_s, 1),
+                                           "batch_ms": round(1e3 * step_s, 2), "data_ms_per_batch": round(1e3 * data_s, 3)}
+    return results
+
+
+def bench_viz(dataset: str, episode: int = 0) -> dict:
+    """Recording speed for a dataset episode against its collection speed, and .rrd size per 100 steps."""
+    import tempfile
+
+    from pipeline.dataset import Dataset
+    from viz.rerun_viz import record_episodes
+
+    ds = Dataset(dataset)
+    with tempfile.TemporaryDirectory(prefix="dronekt-bench-") as tmp:
+        t0 = time.perf_counter()
+        r = record_episodes(ds, [episode], f"{tmp}/ep.rrd")
+        seconds = time.perf_counter() - t0
+    collect_rate = len(ds) / ds.manifest["collect_seconds"] / max(1, ds.manifest.get("workers", 1))
+    return {"episode": {"steps": r["steps"], "record_steps_per_s": round(r["steps"] / seconds, 1),
+                        "collect_steps_per_s_per_worker": round(collect_rate, 1),
+                        "rrd_mb_per_100_steps": round(r["bytes"] / 1e6 / r["steps"] * 100, 3)}}

@@ -12,7 +12,14 @@ def _bench(args: argparse.Namespace) -> None:
     from pipeline import bench
 
     if args.what == "env":
-        bench.print_table(bench.bench_env(args.config, args.steps), args.json)
+        results = bench.bench_env(args.config, args.steps)
+    elif args.what == "collect":
+        results = bench.bench_collect(args.source or "runs/source/navigation-default-s0", args.episodes)
+    elif args.what == "pretrain":
+        results = bench.bench_pretrain(args.dataset or "datasets/navigation-default")
+    else:
+        results = bench.bench_viz(args.dataset or "datasets/navigation-default")
+    bench.print_table(results, args.json)
 
 
 def _train(args: argparse.Namespace) -> None:
@@ -123,6 +130,25 @@ def _finetune(args: argparse.Namespace) -> None:
           f"total {s['total_seconds']:.0f} s, {s['total_timesteps']} env steps -> {out}")
 
 
+def _viz(args: argparse.Namespace) -> None:
+    if args.what == "curves":
+        from viz.curves import plot_curves
+
+        plot_curves(args.inputs, args.out, title=args.title)
+        print(f"wrote {args.out} ({len(args.inputs)} runs)")
+        return
+    from viz.rerun_viz import record_episodes, record_rollouts
+
+    if len(args.inputs) != 1:
+        raise ValueError(f"viz {args.what} takes one dataset or checkpoint, got {len(args.inputs)}")
+    if args.what == "episode":
+        result = record_episodes(args.inputs[0], args.episode, args.out)
+    else:
+        result = record_rollouts(args.inputs[0], args.episodes, args.out, deterministic=args.deterministic)
+    print(f"wrote {result['file']}: episodes {result['episodes']}, {result['steps']} steps, "
+          f"{result['bytes'] / 1e6:.1f} MB; open it with `rerun {result['file']}`")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dronekt", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -193,8 +219,21 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("out", nargs="?", help="export: the .npz to write")
     d.set_defaults(func=_dataset)
 
+    v = sub.add_parser("viz", help="Rerun recordings (.rrd) and training curves (.png), headless")
+    v.add_argument("what", choices=["episode", "rollout", "curves"])
+    v.add_argument("inputs", nargs="+", help="episode: a dataset; rollout: a run or model.zip; curves: run folders")
+    v.add_argument("--episode", type=int, nargs="+", default=[0], help="episode: dataset episode indices")
+    v.add_argument("--episodes", type=int, default=3, help="rollout: episodes to fly (one recording, in sequence)")
+    v.add_argument("--deterministic", action="store_true")
+    v.add_argument("--title", default="", help="curves: figure title")
+    v.add_argument("--out", required=True, help="the .rrd or .png to write")
+    v.set_defaults(func=_viz)
+
     b = sub.add_parser("bench", help="print speed figures")
-    b.add_argument("what", choices=["env"])
+    b.add_argument("what", choices=["env", "collect", "pretrain", "viz"])
+    b.add_argument("--source", help="collect: the source run (default: make source's)")
+    b.add_argument("--dataset", help="pretrain, viz: the dataset (default: make collect's)")
+    b.add_argument("--episodes", type=int, default=20, help="collect: episodes per measurement")
     b.add_argument("--config", default="default", help="env config preset")
     b.add_argument("--steps", type=int, default=2000)
     b.add_argument("--json", action="store_true", help="print one JSON object")

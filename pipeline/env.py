@@ -33,6 +33,7 @@ ACTIONS = (
 ACTION_NAMES = tuple(a[0] for a in ACTIONS)
 RAW_SENSORS = ("rgb8", "depth_mm")  # what Phase 1 stores; every image view derives from these
 MAX_TILT = math.radians(60.0)
+CAMERA_OFFSET = QuadrotorParams().radius + 0.02  # m ahead of the drone's centre, outside its collision sphere
 MAX_ALTITUDE_ERROR = 0.4
 
 
@@ -108,7 +109,7 @@ class DroneEnv(gym.Env):
         self.world = World(self.client, self.cfg)
         self.params = QuadrotorParams()
         self.drone = Quadrotor(self.client, self.params, self.cfg.control_hz)
-        self.camera = Camera(self.client, self.cfg, offset=self.params.radius + 0.02)
+        self.camera = Camera(self.client, self.cfg, offset=CAMERA_OFFSET)
         self.controls_per_step = self.cfg.control_hz // self.cfg.agent_hz
         self.obstacle_bodies = set()
         self.steps = 0

@@ -1,7 +1,11 @@
+import os
+
 import numpy as np
 import pytest
 
 from pipeline.world import Layout
+
+os.environ.setdefault("RERUN_ANALYTICS", "0")  # tests never phone home
 
 
 def make_layout(start=(0.0, 0.0), yaw=0.0, target=(1.5, 1.5), pillars=(), distractors=()) -> Layout:
