@@ -88,3 +88,10 @@ viz: install
 		$(DRONEKT) viz rollout $(FINETUNED) --episodes 3 --out recordings/finetuned-$(SENSOR)-rollouts.rrd; fi
 	@if [ -f $(FINETUNED)/progress.csv ]; then \
 		$(DRONEKT) viz curves $(FINETUNED) --title "Phase 3, $(SENSOR)" --out recordings/finetune-curves.png; fi
+
+SEEDS ?= 3
+benchmark: install
+	$(DRONEKT) benchmark run --seeds $(SEEDS) --config $(CONFIG)
+
+report: install
+	$(DRONEKT) benchmark report

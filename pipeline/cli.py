@@ -149,6 +149,20 @@ def _viz(args: argparse.Namespace) -> None:
           f"{result['bytes'] / 1e6:.1f} MB; open it with `rerun {result['file']}`")
 
 
+def _benchmark(args: argparse.Namespace) -> None:
+    if args.action == "run":
+        from pipeline.benchmark import run_grid
+
+        run_grid(args.seeds, tuple(args.tasks), runs=args.runs, results=args.results, config=args.config,
+                 max_steps=args.max_steps, episodes=args.episodes, workers=args.workers,
+                 log=lambda line: print(line, flush=True))
+    else:
+        from viz.report import build_report
+
+        path = build_report(args.results, args.out)
+        print(f"wrote {path}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dronekt", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -228,6 +242,21 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--title", default="", help="curves: figure title")
     v.add_argument("--out", required=True, help="the .rrd or .png to write")
     v.set_defaults(func=_viz)
+
+    from pipeline.benchmark import BASELINE_TASKS
+
+    bm = sub.add_parser("benchmark", help="the paper's experiment grid (resumable) and its report")
+    bm.add_argument("action", choices=["run", "report"])
+    bm.add_argument("--seeds", type=int, default=3)
+    bm.add_argument("--tasks", nargs="+", default=list(BASELINE_TASKS), choices=list(BASELINE_TASKS))
+    bm.add_argument("--config", default="default", help="env and PPO preset")
+    bm.add_argument("--max-steps", type=int, help="step budget per PPO run (default: the preset's)")
+    bm.add_argument("--episodes", type=int, default=100, help="Phase 1 episodes per dataset")
+    bm.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="Phase 1 workers")
+    bm.add_argument("--runs", default="runs/benchmark", help="where run folders go (not committed)")
+    bm.add_argument("--results", default="reports/results", help="one JSON per finished run (committed)")
+    bm.add_argument("--out", default="reports/REPORT.md", help="report: the Markdown file to write")
+    bm.set_defaults(func=_benchmark)
 
     b = sub.add_parser("bench", help="print speed figures")
     b.add_argument("what", choices=["env", "collect", "pretrain", "viz"])

@@ -1,0 +1,123 @@
+"""The paper's experiment grid, resumable: one result file per finished run under reports/results/.
+
+Cells: PPO from scratch (baseline) for navigation and the three target-search sensors
+(Table 1), and the proposed method for the three sensors (Tables 2-6): the navigation
+baseline of seed 0 is the source; each seed collects one dataset that serves all three
+sensors; each (sensor, seed) pre-trains and fine-tunes. A finished run leaves its result
+file and is skipped on a re-run; a run interrupted half-way is deleted and redone.
+"""
+
+from __future__ import annotations
+
+import csv
+import shutil
+from pathlib import Path
+from typing import Any
+
+from pipeline.config import FINETUNE_OVERRIDES, env_config, ppo_config
+from pipeline.runinfo import git_revision, read_json, write_json
+
+BASELINE_TASKS = ("navigation", "search-depth", "search-rgbd", "search-rgb")
+SENSORS = ("depth", "rgbd", "rgb")
+RESULTS = Path("reports/results")
+
+
+def result_path(results: Path, method: str, task: str, seed: int) -> Path:
+    return results / f"{method}-{task}-s{seed}.json"
+
+
+def _curve(run_dir: Path) -> list[list[float]]:
+    rows = list(csv.DictReader(open(run_dir / "progress.csv")))
+    return [[int(r["iteration"]), int(r["timesteps"]), float(r["success_rate"])] for r in rows]
+
+
+def _fresh(path: Path) -> Path:
+    """A run folder without a summary is a half-finished run: start it again from nothing."""
+    if path.exists() and not (path / "summary.json").exists():
+        shutil.rmtree(path)
+    return path
+
+
+def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, max_steps: int | None) -> dict:
+    from pipeline.train import train
+
+    out = _fresh(runs / "baseline" / task / f"s{seed}")
+    if (out / "summary.json").exists():
+        s = read_json(out / "summary.json")
+    else:
+        s = train(task, seed, out, env_config(config), ppo_config(config, max_steps=max_steps)).summary
+    result = {"task": task, "method": "baseline", "seed": seed, "converged": s["converged"],
+              "timesteps": s["timesteps"], "wall_seconds": s["wall_seconds"], "iterations": s["iterations"],
+              "config": config, "curve": _curve(out), "machine": s["machine"], "git_revision": git_revision()}
+    write_json(result_path(results, "baseline", task, seed), result)
+    return result
+
+
+def run_proposed(sensor: str, seed: int, runs: Path, results: Path, config: str, max_steps: int | None,
+                 episodes: int, workers: int) -> dict:
+    from pipeline.collect import collect
+    from pipeline.finetune import finetune
+    from pipeline.pretrain import pretrain
+
+    source = runs / "baseline" / "navigation" / "s0"
+    if not (source / "summary.json").exists():
+        run_baseline("navigation", 0, runs, results, config, max_steps)
+    dataset = runs / "datasets" / f"s{seed}"
+    manifest = read_json(dataset / "manifest.json") if (dataset / "manifest.json").exists() else {}
+    if not manifest.get("complete"):
+        collect(source, episodes, dataset, workers=workers, seed=seed, resume=dataset.exists())
+    pre = _fresh(runs / "pretrain" / sensor / f"s{seed}")
+    if not (pre / "summary.json").exists():
+        pretrain(dataset, sensor, pre, seed=seed)
+    fine = _fresh(runs / "finetune" / sensor / f"s{seed}")
+    if (fine / "summary.json").exists():
+        s = read_json(fine / "summary.json")
+    else:
+        ppo = ppo_config(config, **FINETUNE_OVERRIDES, max_steps=max_steps)
+        s = finetune(pre, seed, fine, ppo).summary
+    keys = ["converged", "collect_seconds", "pretrain_seconds", "finetune_seconds", "pretrain_epochs",
+            "pretrain_policy_loss", "pretrain_value_loss", "pretrain_success_rate", "dataset_steps",
+            "dataset_success_rate", "finetune_timesteps", "iterations"]
+    result = {"task": f"search-{sensor}", "method": "proposed", "seed": seed, **{k: s[k] for k in keys},
+              "timesteps": s["total_timesteps"], "wall_seconds": s["total_seconds"], "config": config,
+              "curve": _curve(fine), "machine": s["machine"], "git_revision": git_revision()}
+    write_json(result_path(results, "proposed", f"search-{sensor}", seed), result)
+    return result
+
+
+def plan(seeds: int, tasks: tuple[str, ...]) -> list[tuple[str, str, int]]:
+    """(method, task, seed), ordered so that every seed completes its comparisons before the next."""
+    jobs = []
+    for seed in range(seeds):
+        if "navigation" in tasks:
+            jobs.append(("baseline", "navigation", seed))
+        for sensor in SENSORS:
+            if f"search-{sensor}" in tasks:
+                jobs += [("proposed", f"search-{sensor}", seed), ("baseline", f"search-{sensor}", seed)]
+    return jobs
+
+
+def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str | Path = "runs/benchmark",
+             results: str | Path = RESULTS, config: str = "default", max_steps: int | None = None,
+             episodes: int = 100, workers: int = 2, log=print) -> list[dict[str, Any]]:
+    runs, results = Path(runs), Path(results)
+    results.mkdir(parents=True, exist_ok=True)
+    unknown = sorted(set(tasks) - set(BASELINE_TASKS))
+    if unknown:
+        raise ValueError(f"unknown benchmark task(s) {unknown}; choose from {list(BASELINE_TASKS)}")
+    done = []
+    for method, task, seed in plan(seeds, tasks):
+        path = result_path(results, method, task, seed)
+        if path.exists():
+            log(f"skip {method} {task} seed {seed}: {path} exists")
+            continue
+        log(f"run  {method} {task} seed {seed}")
+        if method == "baseline":
+            r = run_baseline(task, seed, runs, results, config, max_steps)
+        else:
+            r = run_proposed(task.removeprefix("search-"), seed, runs, results, config, max_steps, episodes, workers)
+        log(f"done {method} {task} seed {seed}: converged={r['converged']} steps={r['timesteps']} "
+            f"seconds={r['wall_seconds']:.0f}")
+        done.append(r)
+    return done
+
