@@ -152,12 +152,13 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20) -> di
                 if k >= 2:  # warm-up
                     timings.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            for batch in dm.train_dataloader():
+            for _ in dm.train_dataloader():
                 pass
             data_s = (time.perf_counter() - t0) / len(dm.train_dataloader())
             step_s = float(np.median(timings))
             results[f"{sensor}/{arch}"] = {"train_samples_per_s": round(len(obs) / step_s, 1),
-                                           "batch_ms": round(1e3 * step_s, 2), "data_ms_per_batch": round(1e3 * data_s, 3)}
+                                           "batch_ms": round(1e3 * step_s, 2),
+                                           "data_ms_per_batch": round(1e3 * data_s, 3)}
     return results
 
 

@@ -69,8 +69,10 @@ def blueprint() -> rrb.Blueprint:
 def _log_world(rec: rr.RecordingStream, ds: Dataset, layout: Layout) -> None:
     cfg = ds.env_config
     half, h, t = cfg.room_size / 2, cfg.wall_height, WALL_THICKNESS
-    walls = [([half + t / 2, 0, h / 2], [t / 2, half + t, h / 2]), ([-half - t / 2, 0, h / 2], [t / 2, half + t, h / 2]),
-             ([0, half + t / 2, h / 2], [half + t, t / 2, h / 2]), ([0, -half - t / 2, h / 2], [half + t, t / 2, h / 2])]
+    walls = [([half + t / 2, 0, h / 2], [t / 2, half + t, h / 2]),
+             ([-half - t / 2, 0, h / 2], [t / 2, half + t, h / 2]),
+             ([0, half + t / 2, h / 2], [half + t, t / 2, h / 2]),
+             ([0, -half - t / 2, h / 2], [half + t, t / 2, h / 2])]
     rec.log("world/walls", rr.Boxes3D(centers=[c for c, _ in walls], half_sizes=[s for _, s in walls],
                                       colors=_rgb(WALL_RGBA), fill_mode="solid"))
     s, bh = cfg.target_size / 2, cfg.box_height / 2

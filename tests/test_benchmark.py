@@ -1,0 +1,80 @@
+"""The benchmark grid runner (resumable) and the report built from result files."""
+
+import json
+
+import pytest
+
+from pipeline.benchmark import plan, run_grid
+from viz.report import build_report, load_results
+
+
+def _result(method, task, seed, converged=True, seconds=100.0, steps=1000, **extra):
+    r = {"task": task, "method": method, "seed": seed, "converged": converged, "timesteps": steps,
+         "wall_seconds": seconds, "machine": {"cpu": "test cpu", "cores": 2}, "git_revision": "abc",
+         "curve": [[1, 4096, 0.5], [2, 8192, 0.95]]}
+    if method == "proposed":
+        r.update(collect_seconds=10.0, pretrain_seconds=20.0, finetune_seconds=seconds - 30, pretrain_epochs=40,
+                 pretrain_policy_loss=0.1, pretrain_value_loss=0.2, pretrain_success_rate=0.8, dataset_steps=500,
+                 dataset_success_rate=0.9, finetune_timesteps=steps - 500)
+    r.update(extra)
+    return r
+
+
+def _write(folder, results):
+    folder.mkdir(parents=True, exist_ok=True)
+    for r in results:
+        (folder / f"{r['method']}-{r['task']}-s{r['seed']}.json").write_text(json.dumps(r))
+
+
+def test_report_means_spreads_reductions_and_missing_cells(tmp_path):
+    results = tmp_path / "results"
+    _write(results, [
+        _result("baseline", "search-rgb", 0, seconds=1000, steps=100_000),
+        _result("baseline", "search-rgb", 1, seconds=3000, steps=300_000),
+        _result("baseline", "search-rgb", 2, converged=False, seconds=9999, steps=600_000),
+        _result("proposed", "search-rgb", 0, seconds=100, steps=10_000),
+        _result("proposed", "search-rgb", 1, seconds=300, steps=30_000),
+        _result("baseline", "search-depth", 0, seconds=500, steps=50_000),
+    ])
+    text = build_report(results, tmp_path / "REPORT.md").read_text()
+    rgb = next(line for line in text.splitlines() if line.startswith("| rgb |") and "reduction" not in line
+               and "%" in line and "missing" not in line.split("|")[2])
+    assert "2,000 ± 1,414" in rgb  # baseline seconds: mean and sd of the two converged runs
+    assert "(1 of 3 not converged)" in rgb
+    assert "200 ± 141" in rgb  # proposed total seconds
+    assert "90.00 % (converged runs only)" in rgb  # 1 - 200 / 2000, and the same in steps
+    depth = next(line for line in text.splitlines() if line.startswith("| depth |") and "reduction" not in line)
+    assert "missing" in depth
+    assert "| TS RGB | 0, 1, 2* |" in text
+    assert (tmp_path / "fig2_baseline.png").is_file() and (tmp_path / "fig3_finetune.png").is_file()
+    assert "test cpu (2 cores)" in text
+
+
+def test_report_rejects_a_broken_result_file(tmp_path):
+    (tmp_path / "r").mkdir()
+    (tmp_path / "r" / "baseline-x-s0.json").write_text(json.dumps({"task": "x"}))
+    with pytest.raises(ValueError, match="baseline-x-s0.json.*method"):
+        load_results(tmp_path / "r")
+
+
+def test_plan_orders_each_seed_completely():
+    jobs = plan(2, ("navigation", "search-rgb"))
+    assert jobs == [("baseline", "navigation", 0), ("proposed", "search-rgb", 0), ("baseline", "search-rgb", 0),
+                    ("baseline", "navigation", 1), ("proposed", "search-rgb", 1), ("baseline", "search-rgb", 1)]
+
+
+def test_runner_skips_finished_runs_and_redoes_half_finished_ones(tmp_path):
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    half = runs / "baseline" / "navigation" / "s0"
+    half.mkdir(parents=True)
+    (half / "progress.csv").write_text("left by a killed run\n")
+    done = run_grid(1, ("navigation",), runs=runs, results=results, config="tiny", log=lambda _: None)
+    assert len(done) == 1 and done[0]["task"] == "navigation"
+    assert "left by a killed run" not in (half / "progress.csv").read_text()
+    path = results / "baseline-navigation-s0.json"
+    stamp = path.stat().st_mtime_ns
+    lines = []
+    assert run_grid(1, ("navigation",), runs=runs, results=results, config="tiny", log=lines.append) == []
+    assert path.stat().st_mtime_ns == stamp and lines[0].startswith("skip")
+    with pytest.raises(ValueError, match="search-thermal"):
+        run_grid(1, ("search-thermal",), runs=runs, results=results)
