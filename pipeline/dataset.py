@@ -258,7 +258,8 @@ class Dataset:
         try:
             with open(path, "rb") as f:
                 reader = make_reader(f, validate_crcs=True)
-                yield from reader.iter_messages(start_time=start_ns,
+                # File order is write order (log time within a shard); sorting by time would only cost.
+                yield from reader.iter_messages(start_time=start_ns, log_time_order=False,
                                                 end_time=None if end_ns is None else end_ns + 1)
         except DatasetError:
             raise

@@ -6,6 +6,8 @@ dataset equals the env's bit for bit, by construction.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from gymnasium import spaces
 
@@ -34,10 +36,18 @@ def observation_space(view: str, cfg: EnvConfig) -> spaces.Box:
     return spaces.Box(0, 255, (n, n, CHANNELS[view]), dtype=np.uint8)
 
 
+@functools.lru_cache(maxsize=4)
+def _depth_table(far_mm: int) -> np.ndarray:
+    mm = np.arange(far_mm + 1, dtype=np.uint32)
+    return ((mm * 255 + far_mm // 2) // far_mm).astype(np.uint8)
+
+
 def depth_u8(depth_mm: np.ndarray, far_mm: int) -> np.ndarray:
-    """Millimetres -> 0..255 linear over [0, far], rounded; (..., h, w) -> (..., h, w, 1)."""
-    mm = np.minimum(depth_mm.astype(np.uint32), far_mm)
-    return ((mm * 255 + far_mm // 2) // far_mm).astype(np.uint8)[..., None]
+    """Millimetres -> 0..255 linear over [0, far], rounded; (..., h, w) -> (..., h, w, 1).
+
+    A lookup table: the same integers as the formula, several times faster on whole datasets.
+    """
+    return _depth_table(far_mm)[np.minimum(depth_mm, far_mm)][..., None]
 
 
 def image_view(view: str, rgb: np.ndarray, depth_mm: np.ndarray, far_mm: int) -> np.ndarray:
