@@ -1,5 +1,6 @@
 """The simulator: real pybullet, no mocks."""
 
+import json
 import math
 
 import gymnasium as gym
@@ -188,3 +189,13 @@ def test_200_envs_leave_no_client_connected():
         clients.append(env.client)
         env.close()
     assert not any(p.isConnected(c) for c in set(clients))
+
+
+def test_bench_env_json(capsys):
+    from pipeline.cli import main
+
+    assert main(["bench", "env", "--config", "tiny", "--steps", "200", "--json"]) == 0
+    results = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert set(results) == {"nav", "depth", "rgb", "rgbd"}
+    for row in results.values():
+        assert row["steps_per_s"] > 0 and row["steps_per_s_2proc"] > 0 and row["render_ms"] > 0
