@@ -86,14 +86,14 @@ def run_proposed(sensor: str, seed: int, runs: Path, results: Path, config: str,
 
 
 def plan(seeds: int, tasks: tuple[str, ...]) -> list[tuple[str, str, int]]:
-    """(method, task, seed), ordered so that every seed completes its comparisons before the next."""
+    """(method, task, seed), in the order of `tasks`, every seed completing its comparisons before the next."""
     jobs = []
     for seed in range(seeds):
-        if "navigation" in tasks:
-            jobs.append(("baseline", "navigation", seed))
-        for sensor in SENSORS:
-            if f"search-{sensor}" in tasks:
-                jobs += [("proposed", f"search-{sensor}", seed), ("baseline", f"search-{sensor}", seed)]
+        for task in tasks:
+            if task == "navigation":
+                jobs.append(("baseline", task, seed))
+            else:
+                jobs += [("proposed", task, seed), ("baseline", task, seed)]
     return jobs
 
 

@@ -17,7 +17,7 @@ class EnvConfig:
     n_pillars: int = 4
     pillar_radius: float = 0.25
     n_distractors: int = 2  # boxes of the target's shape and size in other colours
-    n_partitions: int = 2  # interior wall segments that occlude the target
+    n_partitions: int = 0  # interior wall segments that occlude the target (2 made navigation need > 500k steps)
     partition_length: float = 2.5
     target_size: float = 0.6  # footprint side of the target (and distractor) boxes
     box_height: float = 1.0
