@@ -23,7 +23,7 @@ from pipeline.env import ACTION_NAMES, DroneEnv
 from pipeline.policies import logits_and_value
 from pipeline.runinfo import SEED_BASE, git_revision, read_json, sha256
 from pipeline.train import load_agent, model_path
-from pipeline.views import IMAGE_VIEWS
+from pipeline.views import IMAGE_VIEWS, NAV_DIM
 from schemas.dronekt_pb2 import Step
 
 EPISODES_PER_SHARD = 10
@@ -122,7 +122,7 @@ def describe(source_zip: Path, meta: dict, cfg: EnvConfig, seed_base: int, kind:
     return {"kind": kind, "env_config": cfg.to_dict(), "source": {"path": str(source_zip), "sha256": sha256(source_zip),
             "task": meta["task"], "arch": meta.get("arch")},
             "seed_base": seed_base, "n_actions": len(ACTION_NAMES), "action_names": list(ACTION_NAMES),
-            "views": list(IMAGE_VIEWS), "source_obs_dim": 194, "agent_hz": cfg.agent_hz,
+            "views": list(IMAGE_VIEWS), "source_obs_dim": NAV_DIM, "agent_hz": cfg.agent_hz,
             "code_revision": git_revision()}
 
 
