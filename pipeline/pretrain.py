@@ -89,24 +89,23 @@ class TransferDataModule(L.LightningDataModule):
         n_val = min(len(order) - 1, max(1, round(self.val_fraction * len(order))))
         return sorted(order[n_val:].tolist()), sorted(order[:n_val].tolist())
 
-    def _tensors(self, episodes: list[int]) -> tuple[torch.Tensor, ...]:
-        frames = self.dataset.load(episodes)
+    def setup(self, stage: str | None = None) -> None:
+        if self.loaded:
+            return
+        t0 = time.perf_counter()
+        frames = self.dataset.load()  # one pass over the shards for both splits
         if not (np.isfinite(frames.logits).all() and np.isfinite(frames.value).all()):
             raise DatasetError(f"{self.path}: NaN or infinite labels (logits or value)")
         if frames.logits.shape[1] != len(ACTION_NAMES):
             raise DatasetError(f"{self.path}: logits of {frames.logits.shape[1]} actions, the task has "
                                f"{len(ACTION_NAMES)}")
         obs = torch.from_numpy(np.ascontiguousarray(frames.view(self.sensor).transpose(0, 3, 1, 2)))  # uint8 NCHW
-        return obs, torch.from_numpy(frames.logits), torch.from_numpy(frames.value)
-
-    def setup(self, stage: str | None = None) -> None:
-        if self.loaded:
-            return
-        t0 = time.perf_counter()
-        self.train_tensors = self._tensors(self.train_episodes)
-        self.val_tensors = self._tensors(self.val_episodes)
+        labels = torch.from_numpy(frames.logits), torch.from_numpy(frames.value)
+        val = torch.from_numpy(np.isin(frames.episode, self.val_episodes))
+        self.train_tensors = tuple(t[~val] for t in (obs, *labels))
+        self.val_tensors = tuple(t[val] for t in (obs, *labels))
         self.load_seconds = time.perf_counter() - t0
-        self.frame_bytes = sum(t[0].numel() for t in (self.train_tensors, self.val_tensors))
+        self.frame_bytes = obs.numel()
         self.loaded = True
 
     def train_dataloader(self):
