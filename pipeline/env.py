@@ -243,6 +243,3 @@ class DroneEnv(gym.Env):
                 p.disconnect(self.client)
             self.client = None
 
-
-def make_env(task: str, config: EnvConfig | str | dict | None = None, **kwargs) -> DroneEnv:
-    return DroneEnv(task=task, config=config, **kwargs)
