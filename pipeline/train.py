@@ -209,6 +209,7 @@ def load_agent(path: str | Path, task: str | None = None) -> tuple[PPO, dict[str
             raise ValueError(f"{zip_path}: not a dronekt checkpoint (no task recorded, no config.json beside it)")
         cfg = read_json(run_cfg)
         meta = {"task": cfg["task"], "view": TASKS[cfg["task"]], "arch": cfg.get("arch"), "env_config": cfg["env"]}
+        model.dronekt = meta  # callers (Phase 1, fine-tuning) read the description from the model
     if task is not None:
         check_task(task)
         expected = observation_space(TASKS[task], env_config(meta["env_config"])).shape
