@@ -134,14 +134,14 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20) -> di
     load = time.perf_counter() - t0
     frames = dm.frame_bytes
     results = {"load": {"seconds": round(load, 3), "frame_mb": round(frames / 1e6, 1),
-                        "mb_per_s": round(frames / 1e6 / load, 1), "samples": len(dm.train_tensors[0])}}
+                        "mb_per_s": round(frames / 1e6 / load, 1), "samples": len(dm.train_rows)}}
+    stacked, logits, value = dm.batch(dm.train_rows[:batch_size])  # (B, k*4, H, W): rgbd frames, oldest first
     for sensor in ("depth", "rgbd", "rgb"):
         for arch in ARCHS:
             module = PretrainModule(build_policy(f"search-{sensor}", dm.dataset.env_config, arch, 0).policy)
             opt = module.configure_optimizers()
             c = {"depth": slice(3, 4), "rgb": slice(0, 3), "rgbd": slice(0, 4)}[sensor]
-            obs, logits, value = (t[:batch_size] for t in dm.train_tensors)
-            obs = obs[:, c].contiguous()
+            obs = stacked.unflatten(1, (dm.frame_stack, 4))[:, :, c].flatten(1, 2).contiguous()
             timings = []
             for k in range(batches + 2):
                 t0 = time.perf_counter()

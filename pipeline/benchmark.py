@@ -99,7 +99,7 @@ def plan(seeds: int, tasks: tuple[str, ...]) -> list[tuple[str, str, int]]:
 
 def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str | Path = "runs/benchmark",
              results: str | Path = RESULTS, config: str = "default", max_steps: int | None = None,
-             episodes: int = 100, workers: int = 2, log=print) -> list[dict[str, Any]]:
+             episodes: int = 300, workers: int = 2, log=print) -> list[dict[str, Any]]:
     runs, results = Path(runs), Path(results)
     results.mkdir(parents=True, exist_ok=True)
     unknown = sorted(set(tasks) - set(BASELINE_TASKS))

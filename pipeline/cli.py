@@ -66,7 +66,7 @@ def _collect(args: argparse.Namespace) -> None:
 
     cfg = env_config(args.config) if args.config else None
     m = collect(args.source, args.episodes, args.out, workers=args.workers, seed=args.seed, resume=args.resume,
-                env_cfg=cfg, progress=not args.no_progress and sys.stderr.isatty())
+                env_cfg=cfg, progress=not args.no_progress and sys.stderr.isatty(), actor=args.actor)
     print(f"{args.out}: {m['counts']['episodes']} episodes, {m['counts']['steps']} steps, success rate "
           f"{m['success_rate']:.1%}, {m['bytes'] / 1e6:.1f} MB, {m['collect_seconds']:.1f} s")
 
@@ -192,12 +192,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("collect", help="Phase 1: the source agent flies, every step is logged to MCAP")
     c.add_argument("--source", required=True, help="the source run folder or model.zip")
-    c.add_argument("--episodes", type=int, default=100)
+    c.add_argument("--episodes", type=int, default=300)
     c.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     c.add_argument("--out", required=True, help="dataset folder")
     c.add_argument("--seed", type=int, default=0, help="selects the block of collection world seeds")
     c.add_argument("--resume", action="store_true", help="finish an interrupted collection")
     c.add_argument("--config", help="env preset (default: the source run's env config)")
+    c.add_argument("--actor", help="a target-task run that flies instead, the source only labelling (a DAgger round)")
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(func=_collect)
 
@@ -251,7 +252,7 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--tasks", nargs="+", default=list(BASELINE_TASKS), choices=list(BASELINE_TASKS))
     bm.add_argument("--config", default="default", help="env and PPO preset")
     bm.add_argument("--max-steps", type=int, help="step budget per PPO run (default: the preset's)")
-    bm.add_argument("--episodes", type=int, default=100, help="Phase 1 episodes per dataset")
+    bm.add_argument("--episodes", type=int, default=300, help="Phase 1 episodes per dataset")
     bm.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="Phase 1 workers")
     bm.add_argument("--runs", default="runs/benchmark", help="where run folders go (not committed)")
     bm.add_argument("--results", default="reports/results", help="one JSON per finished run (committed)")

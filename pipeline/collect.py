@@ -100,14 +100,15 @@ def logging_env(task: str, cfg: EnvConfig) -> DroneEnv:
 
 
 def _collect_shard(args: tuple) -> tuple[dict, list[dict]]:
-    job, root, source_zip, cfg_dict, description, deterministic = args
+    job, root, source_zip, actor_zip, cfg_dict, description, deterministic = args
     model, _ = load_agent(source_zip)
+    actor = load_agent(actor_zip)[0] if actor_zip else model
     cfg = env_config(cfg_dict)
-    env = logging_env(model.dronekt["task"], cfg)
+    env = logging_env(actor.dronekt["task"], cfg)
     writer = ShardWriter(Path(root) / job.shard, description, cfg)
     try:
-        actor = "source" if description["kind"] == "collect" else "policy"
-        episodes = [fly_episode(env, writer, i, job.seed_base + i, model, actor_name=actor,
+        name = {"collect": "source", "relabel": "target"}.get(description["kind"], "policy")
+        episodes = [fly_episode(env, writer, i, job.seed_base + i, actor, labeller=model, actor_name=name,
                                 deterministic=deterministic) for i in job.episodes]
         entry = writer.close()
     except BaseException:
@@ -118,9 +119,12 @@ def _collect_shard(args: tuple) -> tuple[dict, list[dict]]:
     return entry, episodes
 
 
-def describe(source_zip: Path, meta: dict, cfg: EnvConfig, seed_base: int, kind: str) -> dict[str, Any]:
+def describe(source_zip: Path, meta: dict, cfg: EnvConfig, seed_base: int, kind: str,
+             actor: tuple[Path, dict] | None = None) -> dict[str, Any]:
+    extra = {} if actor is None else {"actor": {"path": str(actor[0]), "sha256": sha256(actor[0]),
+                                                 "task": actor[1]["task"], "arch": actor[1].get("arch")}}
     return {"kind": kind, "env_config": cfg.to_dict(), "source": {"path": str(source_zip), "sha256": sha256(source_zip),
-            "task": meta["task"], "arch": meta.get("arch")},
+            "task": meta["task"], "arch": meta.get("arch")}, **extra,
             "seed_base": seed_base, "n_actions": len(ACTION_NAMES), "action_names": list(ACTION_NAMES),
             "views": list(IMAGE_VIEWS), "source_obs_dim": NAV_DIM, "agent_hz": cfg.agent_hz,
             "code_revision": git_revision()}
@@ -128,8 +132,14 @@ def describe(source_zip: Path, meta: dict, cfg: EnvConfig, seed_base: int, kind:
 
 def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1, seed: int = 0,
             resume: bool = False, env_cfg: EnvConfig | None = None, episodes_per_shard: int = EPISODES_PER_SHARD,
-            progress: bool = False, deterministic: bool = False, kind: str = "collect") -> dict[str, Any]:
-    """Collect `episodes` episodes with the source agent into the dataset folder `out`."""
+            progress: bool = False, deterministic: bool = False, kind: str = "collect",
+            actor: str | Path | None = None) -> dict[str, Any]:
+    """Collect `episodes` episodes with the source agent into the dataset folder `out`.
+
+    With `actor` (a target-task run), that agent flies and the source only labels what it sees
+    (kind "relabel": a DAgger round, Ross et al. 2011): the dataset then holds the states the
+    pre-trained target agent really reaches, with the source's logits and value for each.
+    """
     if episodes < 1:
         raise ValueError(f"--episodes must be at least 1, got {episodes}")
     if workers < 1:
@@ -137,8 +147,16 @@ def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1
     source_zip = model_path(source)
     model, meta = load_agent(source_zip)
     cfg = env_cfg or env_config(meta["env_config"])
+    actor_zip = None
+    if actor is not None:
+        actor_zip = model_path(actor)
+        actor_model, actor_meta = load_agent(actor_zip)
+        if env_config(actor_meta["env_config"]) != cfg:
+            raise ValueError(f"{actor_zip}: the actor was trained in another env config than the source's")
+        kind = "relabel"
     seed_base = SEED_BASE[kind if kind in SEED_BASE else "collect"] + seed * 100_000
-    description = describe(source_zip, meta, cfg, seed_base, kind)
+    description = describe(source_zip, meta, cfg, seed_base, kind,
+                           None if actor is None else (actor_zip, actor_meta))
     root = Path(out)
     done_shards: list[dict] = []
     done_episodes: list[dict] = []
@@ -169,7 +187,8 @@ def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=episodes, initial=len(eps), unit="episode", desc="collect")
-    args = [(job, str(root), str(source_zip), cfg.to_dict(), description, deterministic) for job in jobs]
+    args = [(job, str(root), str(source_zip), actor_zip and str(actor_zip), cfg.to_dict(), description,
+             deterministic) for job in jobs]
     ctx = mp.get_context("forkserver")
     with ctx.Pool(min(workers, max(1, len(jobs))), initializer=_worker_init) if workers > 1 and len(jobs) > 1 \
             else _Serial() as pool:

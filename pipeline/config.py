@@ -34,6 +34,10 @@ class EnvConfig:
     fov_deg: float = 60.0  # vertical; horizontal is wider by the 4:3 aspect
     depth_range: float = 10.0  # far plane: depth maps linearly onto 0..255 over [0, depth_range]
     image_size: int = 84
+    # Target-search observations are the last `frame_stack` images, oldest first, along the
+    # channels. With one frame the source's turn towards an unseen target cannot be predicted
+    # (zero-shot success 64 %, 300 episodes); with 3 the agent sees which way it turns (84 %).
+    frame_stack: int = 3
     # Reward (the same for every task, computed from the simulator state).
     success_bonus: float = 10.0
     collision_penalty: float = 10.0
@@ -45,7 +49,7 @@ class EnvConfig:
         positive = [
             "room_size", "wall_height", "pillar_radius", "partition_length", "target_size",
             "box_height", "altitude", "forward_speed", "agent_hz", "control_hz", "physics_hz",
-            "fov_deg", "depth_range", "image_size", "max_steps", "success_distance",
+            "fov_deg", "depth_range", "image_size", "frame_stack", "max_steps", "success_distance",
         ]
         for name in positive:
             value = getattr(self, name)
@@ -73,6 +77,8 @@ class EnvConfig:
             )
         if self.depth_range * 1000 > 65535:
             raise ValueError(f"EnvConfig.depth_range must be at most 65.535 m (uint16 mm), got {self.depth_range}")
+        if not isinstance(self.frame_stack, int):
+            raise ValueError(f"EnvConfig.frame_stack must be a positive integer, got {self.frame_stack!r}")
         if self.image_size < 36:
             raise ValueError(f"EnvConfig.image_size must be at least 36 (NatureCNN), got {self.image_size}")
         # Every object claims a disc of its footprint plus half the clearance between neighbours

@@ -80,6 +80,11 @@ class ShardWriter:
                    position: np.ndarray, quaternion: np.ndarray) -> None:
         if ns <= self.last_ns:
             raise ValueError(f"{self.tmp}: log time {ns} ns is not after {self.last_ns} ns")
+        n = self.cfg.image_size
+        if rgb.shape != (n, n, 3) or rgb.dtype != np.uint8 or depth_mm.shape != (n, n) or depth_mm.dtype != np.uint16:
+            raise ValueError(f"{self.tmp}: a step needs one rgb8 frame ({n}, {n}, 3) uint8 and one depth frame "
+                             f"({n}, {n}) uint16 in mm, got {rgb.shape} {rgb.dtype} and {depth_mm.shape} "
+                             f"{depth_mm.dtype}")
         if not self.counts.get(TOPIC_CALIBRATION):
             self._write(TOPIC_CALIBRATION, self._calibration(ns), ns)
         _stamp(step, ns)

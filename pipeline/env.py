@@ -56,7 +56,9 @@ class DroneEnv(gym.Env):
     [0, 1] of `depth_range`, the distance to the target over the room's diagonal and the
     bearing to it over pi (target navigation). `depth` (84, 84, 1), `rgb` (84, 84, 3) and
     `rgbd` (84, 84, 4) are uint8 camera images (target search); depth is metric depth mapped
-    linearly to 0..255 over [0, `depth_range`].
+    linearly to 0..255 over [0, `depth_range`]. Image views stack the last `frame_stack` (3)
+    frames, oldest first, along the channels: (84, 84, 3 x channels); at a reset the first
+    frame fills the stack. `info["views"]` holds single frames.
 
     ## Rewards
     The same for every task, from the simulator state: `success_bonus` (+10) on reaching the
@@ -163,10 +165,14 @@ class DroneEnv(gym.Env):
                     out[name] = image_view(name, rgb, depth_mm, self.cfg.far_mm)
         return out
 
-    def _observation(self) -> tuple[np.ndarray, dict[str, Any]]:
+    def _observation(self, reset: bool = False) -> tuple[np.ndarray, dict[str, Any]]:
         views = self.observe((self.view, *self.extra_views))
         info = {"views": {k: views[k] for k in self.extra_views}} if self.extra_views else {}
-        return views[self.view], info
+        obs = views[self.view]
+        if self.view != "nav" and self.cfg.frame_stack > 1:
+            self.frames = [obs] * self.cfg.frame_stack if reset else [*self.frames[1:], obs]
+            obs = np.concatenate(self.frames, axis=-1)
+        return obs, info
 
     # ---- gymnasium API -----------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -181,7 +187,7 @@ class DroneEnv(gym.Env):
         self.steps = 0
         self.control_steps = 0
         self.prev_distance = self.world.target_distance(layout.start)
-        obs, info = self._observation()
+        obs, info = self._observation(reset=True)
         return obs, info
 
     def step(self, action):

@@ -23,6 +23,7 @@ from pipeline.dataset import Dataset, DatasetError
 from pipeline.env import ACTION_NAMES, DroneEnv
 from pipeline.policies import logits_and_value
 from pipeline.runinfo import machine, start_run, write_json
+from pipeline.views import stack_index
 
 SENSORS = {"depth": "search-depth", "rgbd": "search-rgbd", "rgb": "search-rgb"}
 
@@ -34,30 +35,36 @@ def check_sensor(sensor: str) -> str:
 
 
 class Batches:
-    """Shuffled mini-batches straight from in-memory tensors: no DataLoader workers, no per-sample calls."""
+    """Shuffled mini-batches straight from in-memory tensors: no DataLoader workers, no per-sample calls.
 
-    def __init__(self, tensors: tuple[torch.Tensor, ...], batch_size: int, shuffle: bool, seed: int) -> None:
-        self.tensors = tensors
+    Frames are kept once; each batch gathers its samples' frame stacks (the env's observations)."""
+
+    def __init__(self, data: TransferDataModule, rows: torch.Tensor, batch_size: int, shuffle: bool,
+                 seed: int) -> None:
+        self.data = data
+        self.rows = rows
         self.batch_size = batch_size
         self.shuffle = shuffle
         self.generator = torch.Generator().manual_seed(seed)
 
     def __len__(self) -> int:
-        return math.ceil(len(self.tensors[0]) / self.batch_size)
+        return math.ceil(len(self.rows) / self.batch_size)
 
     def __iter__(self):
-        n = len(self.tensors[0])
-        order = torch.randperm(n, generator=self.generator) if self.shuffle else torch.arange(n)
-        for i in range(0, n, self.batch_size):
-            idx = order[i:i + self.batch_size]
-            yield tuple(t[idx] for t in self.tensors)
+        rows = self.rows[torch.randperm(len(self.rows), generator=self.generator)] if self.shuffle else self.rows
+        for i in range(0, len(rows), self.batch_size):
+            yield self.data.batch(rows[i:i + self.batch_size])
 
 
 class TransferDataModule(L.LightningDataModule):
-    """(o^T, y, v) tuples of one target view, split into training and validation BY EPISODE."""
+    """(o^T, y, v) tuples of one target view, split into training and validation BY EPISODE.
+
+    o^T is what the target env shows: the last `frame_stack` frames of the episode, rebuilt
+    from the dataset's single frames by the env's own rule (pipeline.views.stack_index).
+    """
 
     def __init__(self, dataset: str | Path, sensor: str, batch_size: int = 256, val_fraction: float = 0.1,
-                 seed: int = 0) -> None:
+                 seed: int = 0, frame_stack: int | None = None) -> None:
         super().__init__()
         self.path = Path(dataset)
         self.sensor = check_sensor(sensor)
@@ -65,6 +72,7 @@ class TransferDataModule(L.LightningDataModule):
         self.val_fraction = val_fraction
         self.seed = seed
         self.dataset = Dataset(self.path)
+        self.frame_stack = frame_stack or self.dataset.env_config.frame_stack
         self._check()
         self.train_episodes, self.val_episodes = self.split()
         self.loaded = False
@@ -99,20 +107,26 @@ class TransferDataModule(L.LightningDataModule):
         if frames.logits.shape[1] != len(ACTION_NAMES):
             raise DatasetError(f"{self.path}: logits of {frames.logits.shape[1]} actions, the task has "
                                f"{len(ACTION_NAMES)}")
-        obs = torch.from_numpy(np.ascontiguousarray(frames.view(self.sensor).transpose(0, 3, 1, 2)))  # uint8 NCHW
-        labels = torch.from_numpy(frames.logits), torch.from_numpy(frames.value)
-        val = torch.from_numpy(np.isin(frames.episode, self.val_episodes))
-        self.train_tensors = tuple(t[~val] for t in (obs, *labels))
-        self.val_tensors = tuple(t[val] for t in (obs, *labels))
+        self.frames = torch.from_numpy(np.ascontiguousarray(frames.view(self.sensor).transpose(0, 3, 1, 2)))  # NCHW
+        self.stack = torch.from_numpy(stack_index(frames.episode, self.frame_stack))
+        self.logits, self.value = torch.from_numpy(frames.logits), torch.from_numpy(frames.value)
+        val = np.isin(frames.episode, self.val_episodes)
+        self.train_rows = torch.from_numpy(np.flatnonzero(~val))
+        self.val_rows = torch.from_numpy(np.flatnonzero(val))
         self.load_seconds = time.perf_counter() - t0
-        self.frame_bytes = obs.numel()
+        self.frame_bytes = self.frames.numel()
         self.loaded = True
 
+    def batch(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(observations as the env shows them, channels first; logits; value) of these samples."""
+        obs = self.frames[self.stack[rows]].flatten(1, 2)  # (B, k, C, H, W) -> (B, k*C, H, W), oldest first
+        return obs, self.logits[rows], self.value[rows]
+
     def train_dataloader(self):
-        return Batches(self.train_tensors, self.batch_size, shuffle=True, seed=self.seed)
+        return Batches(self, self.train_rows, self.batch_size, shuffle=True, seed=self.seed)
 
     def val_dataloader(self):
-        return Batches(self.val_tensors, 1024, shuffle=False, seed=self.seed)
+        return Batches(self, self.val_rows, 1024, shuffle=False, seed=self.seed)
 
 
 def build_policy(task: str, cfg: EnvConfig, arch: str, seed: int, share_features: bool = False):
@@ -217,7 +231,7 @@ def pretrain(dataset: str | Path, sensor: str, out: str | Path, arch: str = "nat
         "phase": "pretrain", "task": task, "sensor": sensor, "arch": arch, "seed": seed, "dataset": str(dm.path),
         "epochs": trainer.current_epoch, "best_epoch": int(best["epoch"]) + 1, "wall_seconds": round(train_seconds, 3),
         "load_seconds": round(dm.load_seconds, 3),
-        "samples": {"train": len(dm.train_tensors[0]), "val": len(dm.val_tensors[0])},
+        "samples": {"train": len(dm.train_rows), "val": len(dm.val_rows)}, "frame_stack": dm.frame_stack,
         "val_policy_loss": policy_loss, "val_value_loss": value_loss,
         "untrained_val_policy_loss": untrained[0], "untrained_val_value_loss": untrained[1],
         "collect_seconds": dm.dataset.manifest.get("collect_seconds"),

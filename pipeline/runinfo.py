@@ -11,7 +11,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-SEED_BASE = {"train": 0, "collect": 1_000_000, "eval": 2_000_000}  # disjoint ranges of world seeds
+# Disjoint ranges of world seeds.
+SEED_BASE = {"train": 0, "collect": 1_000_000, "eval": 2_000_000, "relabel": 3_000_000}
 
 
 def git_revision() -> str:

@@ -33,7 +33,18 @@ def observation_space(view: str, cfg: EnvConfig) -> spaces.Box:
         low[-1] = -1.0  # bearing
         return spaces.Box(low, np.ones(NAV_DIM, dtype=np.float32), dtype=np.float32)
     n = cfg.image_size
-    return spaces.Box(0, 255, (n, n, CHANNELS[view]), dtype=np.uint8)
+    return spaces.Box(0, 255, (n, n, CHANNELS[view] * cfg.frame_stack), dtype=np.uint8)
+
+
+def stack_index(episode: np.ndarray, k: int) -> np.ndarray:
+    """(N, k) rows of the k frames, oldest first, that the env shows at each of N steps in
+    (episode, step) order; an episode's first frame stands in for the frames before it, as
+    the env repeats it at a reset."""
+    n = len(episode)
+    rows = np.arange(n)
+    start = np.r_[True, episode[1:] != episode[:-1]] if n else np.zeros(0, bool)
+    first = np.maximum.accumulate(np.where(start, rows, 0))
+    return np.stack([np.maximum(rows - lag, first) for lag in range(k - 1, -1, -1)], axis=1)
 
 
 @functools.lru_cache(maxsize=4)

@@ -194,3 +194,16 @@ def test_evaluate_log_writes_a_dataset(tiny_source, tmp_path, capsys):
     assert ds.manifest["kind"] == "eval" and len(ds.episodes) == 2
     assert ds.episodes[0].seed == 2_000_000
     assert next(ds.steps(0))["step"].actor == "policy"
+
+
+def test_writer_refuses_frames_of_the_wrong_shape(tiny_dataset, tmp_path):
+    from pipeline.dataset import ShardWriter
+    from schemas.dronekt_pb2 import Step
+
+    cfg = Dataset(tiny_dataset).env_config
+    writer = ShardWriter(tmp_path / "shard-00000.mcap", {"kind": "collect"}, cfg)
+    stacked = np.zeros((84, 84, 9), np.uint8)  # an env observation of 3 frames is not one rgb8 frame
+    with pytest.raises(ValueError, match=r"one rgb8 frame \(84, 84, 3\).*\(84, 84, 9\)"):
+        writer.write_step(0, Step(), stacked, np.zeros((84, 84), np.uint16), np.zeros(3), np.r_[0, 0, 0, 1.0])
+    writer.abort()
+    assert not any(tmp_path.iterdir())

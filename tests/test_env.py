@@ -69,11 +69,26 @@ def test_rgbd_is_rgb_stacked_with_depth():
     for _ in range(3):
         obs, *_, info = env.step(0)
     v = info["views"]
-    assert obs.shape == (84, 84, 4) and obs.dtype == np.uint8
-    assert np.array_equal(obs, np.concatenate([v["rgb"], v["depth"]], axis=-1))
+    assert obs.shape == (84, 84, 4 * env.cfg.frame_stack) and obs.dtype == np.uint8
+    assert np.array_equal(obs[..., -4:], np.concatenate([v["rgb"], v["depth"]], axis=-1))
     assert np.array_equal(v["rgb"], v["rgb8"])
     assert np.array_equal(v["depth"], depth_u8(v["depth_mm"], env.cfg.far_mm))
     env.close()
+
+
+@pytest.mark.parametrize("k", [1, 3])
+def test_image_observations_stack_the_last_frames(k):
+    env = DroneEnv(view="rgbd", config=env_config("tiny", frame_stack=k), extra_views=("rgbd",))
+    obs, info = env.reset(seed=2)
+    frames = [info["views"]["rgbd"]] * k  # a reset repeats its first frame
+    assert np.array_equal(obs, np.concatenate(frames, axis=-1))
+    for action in (3, 3, 0, 4):
+        obs, *_, info = env.step(action)
+        frames = [*frames[1:], info["views"]["rgbd"]]
+        assert obs.shape == (84, 84, 4 * k) and np.array_equal(obs, np.concatenate(frames, axis=-1))
+    assert k == 1 or not np.array_equal(obs[..., :4], obs[..., -4:])  # the drone turned: frames differ
+    env.close()
+    assert DroneEnv(view="nav", config=env_config("tiny", frame_stack=k)).observation_space.shape == (194,)
 
 
 def _velocity(env):
@@ -126,7 +141,7 @@ def test_depth_reads_the_distance_to_a_wall(layout):
 def test_red_target_in_front_shows_red(layout):
     env = DroneEnv(view="rgb", config=EMPTY)
     obs, _ = env.reset(options={"layout": layout(start=(-1, 0), yaw=0, target=(0.5, 0))})
-    r, g, b = obs[35:50, 35:50].reshape(-1, 3).astype(int).mean(axis=0)
+    r, g, b = obs[35:50, 35:50, -3:].reshape(-1, 3).astype(int).mean(axis=0)
     assert r > 120 and g < 50 and b < 50
     env.close()
 

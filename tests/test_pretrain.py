@@ -3,6 +3,7 @@
 import json
 import shutil
 
+import numpy as np
 import pytest
 import torch
 from stable_baselines3 import PPO
@@ -25,7 +26,7 @@ def test_model_zip_equals_the_lightning_checkpoint(rgbd_run, tiny_dataset):
     out, summary = rgbd_run
     dm = TransferDataModule(tiny_dataset, "rgbd")
     dm.setup()
-    obs = dm.val_tensors[0][:16]
+    obs = dm.batch(dm.val_rows[:16])[0]
     ppo = PPO.load(out / "model.zip", device="cpu")
     module = PretrainModule(build_policy("search-rgbd", dm.dataset.env_config, "nature_cnn", 1).policy)
     state = torch.load(out / "checkpoints" / "best.ckpt", map_location="cpu", weights_only=True)
@@ -47,7 +48,7 @@ def test_short_pretraining_lowers_the_validation_loss(tiny_dataset, tmp_path, se
     s = pretrain(tiny_dataset, sensor, tmp_path / "r", arch=arch, max_epochs=8, eval_episodes=0, batch_size=32)
     before = s["untrained_val_policy_loss"] + s["untrained_val_value_loss"]
     assert s["val_policy_loss"] + s["val_value_loss"] < before
-    channels = {"depth": 1, "rgb": 3, "rgbd": 4}[sensor]
+    channels = {"depth": 1, "rgb": 3, "rgbd": 4}[sensor] * s["frame_stack"]
     assert PPO.load(tmp_path / "r" / "model.zip").observation_space.shape[0] == channels
 
 
@@ -57,7 +58,25 @@ def test_split_is_by_episode(tiny_dataset):
     assert sorted(dm.train_episodes + dm.val_episodes) == sorted(e.index for e in dm.dataset.episodes)
     dm.setup()
     frames = dm.dataset.load(dm.val_episodes)
-    assert torch.equal(dm.val_tensors[0], torch.from_numpy(frames.view("rgb").transpose(0, 3, 1, 2).copy()))
+    newest = dm.batch(dm.val_rows)[0][:, -3:]  # the last frame of each stack is the step's own
+    assert torch.equal(newest, torch.from_numpy(frames.view("rgb").transpose(0, 3, 1, 2).copy()))
+
+
+def test_training_observations_are_the_envs(tiny_dataset):
+    """Replaying a logged episode in the target env shows exactly the frame stacks Phase 2 trains on."""
+    dm = TransferDataModule(tiny_dataset, "rgbd")
+    dm.setup()
+    episode = dm.dataset.episodes[1]
+    frames = dm.dataset.load([episode.index])
+    env = DroneEnv(task="search-rgbd", config=dm.dataset.env_config)
+    obs, _ = env.reset(seed=episode.seed)
+    start = sum(e.length for e in dm.dataset.episodes if e.index < episode.index)  # rows are in episode order
+    stacks = dm.batch(torch.arange(start, start + episode.length))[0]
+    assert dm.frame_stack == 3 and stacks.shape[1] == 12
+    for t, action in enumerate(frames.action):
+        assert torch.equal(stacks[t], torch.from_numpy(obs.transpose(2, 0, 1).copy())), f"step {t}"
+        obs, *_ = env.step(int(action))
+    env.close()
 
 
 def _edit_manifest(src, tmp_path, **changes):
@@ -93,14 +112,14 @@ def _synthetic(tmp_path, episodes, logit=0.0):
             "source": {"path": "-", "sha256": "-", "task": "navigation"}}
     shards, eps = [], []
     if episodes:
-        env = DroneEnv(view="rgb", config=cfg, extra_views=("depth_mm",))
+        env = DroneEnv(view="rgb", config=cfg, extra_views=("rgb8", "depth_mm"))
         writer = ShardWriter(root / "shard-00000.mcap", desc, cfg)
         for k in range(episodes):
             obs, info = env.reset(seed=k)
             start = writer.next_episode_ns()
             for t in range(3):
                 writer.write_step(start + t * 100_000_000, Step(episode=k, step=t, logits=[logit] * 5, value=1.0),
-                                  obs, info["views"]["depth_mm"], *env.pose())
+                                  info["views"]["rgb8"], info["views"]["depth_mm"], *env.pose())
             entry = {"index": k, "shard": writer.path.name, "seed": k, "length": 3, "return": 0.0, "success": False,
                      "start_ns": start, "end_ns": writer.last_ns}
             writer.end_episode(entry)
@@ -129,3 +148,28 @@ def test_damaged_shard_is_refused_before_training(tiny_dataset, tmp_path):
     with pytest.raises(DatasetError, match="shard-00001.mcap"):
         pretrain(ds, "rgb", tmp_path / "r")
     assert not (tmp_path / "r").exists()
+
+
+def test_relabel_round_flies_the_target_agent_and_keeps_source_labels(rgbd_run, tiny_source, tmp_path):
+    """A DAgger round: the pre-trained target agent flies, the source labels each state it reaches."""
+    from pipeline.collect import collect, policy_outputs
+    from pipeline.dataset import Dataset
+    from pipeline.train import load_agent
+
+    out = tmp_path / "relabel"
+    m = collect(tiny_source, episodes=2, out=out, workers=1, actor=rgbd_run[0])
+    assert m["kind"] == "relabel" and m["actor"]["task"] == "search-rgbd" and m["actor"]["sha256"]
+    ds = Dataset(out)
+    assert ds.episodes[0].seed == 3_000_000
+    source, _ = load_agent(tiny_source)
+    actor, _ = load_agent(rgbd_run[0])
+    env = DroneEnv(task="search-rgbd", config=ds.env_config)
+    obs, _ = env.reset(seed=ds.episodes[0].seed)
+    for record in ds.steps(ds.episodes[0].index):
+        step = record["step"]
+        assert step.actor == "target"
+        np.testing.assert_allclose(step.actor_logits, policy_outputs(actor, obs)[0], atol=1e-5)
+        np.testing.assert_allclose(step.logits, policy_outputs(source, np.array(step.source_obs, np.float32))[0],
+                                   atol=1e-5)
+        obs, *_ = env.step(step.action)
+    env.close()

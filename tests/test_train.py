@@ -74,7 +74,7 @@ def test_bad_checkpoints_and_tasks(tiny_run, tmp_path, capsys):
     assert "missing" in capsys.readouterr().err
     assert main(["evaluate", str(tiny_run.run_dir), "--task", "search-rgb"]) == 2
     err = capsys.readouterr().err
-    assert "model.zip" in err and "navigation" in err and "(84, 84, 3)" in err
+    assert "model.zip" in err and "navigation" in err and "(84, 84, 9)" in err  # 3 stacked rgb frames
     junk = tmp_path / "junk.zip"
     junk.write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="junk.zip"):
