@@ -137,6 +137,7 @@ def build_model(task: str, env, ppo: PPOConfig, seed: int, arch: str | None = No
                 clip_range=ppo.clip_range, ent_coef=ppo.ent_coef, vf_coef=ppo.vf_coef,
                 max_grad_norm=ppo.max_grad_norm, target_kl=ppo.target_kl, policy_kwargs=kwargs, seed=seed, device="cpu",
                 tensorboard_log=tensorboard_log, verbose=0)
+    model.policy.to(memory_format=torch.channels_last)  # conv weights: oneDNN's fast layout (see policies.py)
     # Saved inside model.zip, so that a lone checkpoint still says what it is.
     model.dronekt = {"task": task, "view": TASKS[task], "arch": arch or ("mlp" if task == "navigation" else
                                                                          "nature_cnn"),

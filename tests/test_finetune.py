@@ -44,7 +44,8 @@ class FirstOutputs(BaseCallback):
 
 def test_finetuning_starts_from_the_pretrained_weights(pretrained, tmp_path):
     model, _ = load_agent(pretrained)
-    obs = torch.randint(0, 256, (8, *model.observation_space.shape), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    obs = torch.randint(0, 256, (8, *model.observation_space.shape), dtype=torch.uint8,
+                        generator=torch.Generator().manual_seed(0))
     with torch.no_grad():
         expected = logits_and_value(model.policy, obs)
     probe = FirstOutputs(obs)
