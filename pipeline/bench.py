@@ -141,24 +141,26 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20) -> di
             module = PretrainModule(build_policy(f"search-{sensor}", dm.dataset.env_config, arch, 0).policy)
             opt = module.configure_optimizers()
             c = {"depth": slice(3, 4), "rgb": slice(0, 3), "rgbd": slice(0, 4)}[sensor]
-            obs = stacked.unflatten(1, (dm.frame_stack, 4))[:, :, c].flatten(1, 2).contiguous()
-            timings = []
-            for k in range(batches + 2):
-                t0 = time.perf_counter()
-                policy_loss, value_loss = module._losses((obs, logits, value))
-                opt.zero_grad()
-                (policy_loss + value_loss).backward()
-                opt.step()
-                if k >= 2:  # warm-up
-                    timings.append(time.perf_counter() - t0)
+            obs = stacked.unflatten(1, (dm.frame_stack, 4))[:, :, c].flatten(1, 2)
+            obs = obs.contiguous(memory_format=torch.channels_last)  # as TransferDataModule.batch gives it
+            row = {}
+            for precision, bf16 in (("32-true", False), ("bf16-mixed", True)):
+                timings = []
+                for k in range(batches + 2):
+                    t0 = time.perf_counter()
+                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):  # what Lightning's precision does
+                        policy_loss, value_loss = module._losses((obs, logits, value))
+                    opt.zero_grad()
+                    (policy_loss + value_loss).backward()
+                    opt.step()
+                    if k >= 2:  # warm-up
+                        timings.append(time.perf_counter() - t0)
+                row[f"train_samples_per_s_{precision}"] = round(len(obs) / float(np.median(timings)), 1)
             t0 = time.perf_counter()
             for _ in dm.train_dataloader():
                 pass
-            data_s = (time.perf_counter() - t0) / len(dm.train_dataloader())
-            step_s = float(np.median(timings))
-            results[f"{sensor}/{arch}"] = {"train_samples_per_s": round(len(obs) / step_s, 1),
-                                           "batch_ms": round(1e3 * step_s, 2),
-                                           "data_ms_per_batch": round(1e3 * data_s, 3)}
+            row["data_ms_per_batch"] = round(1e3 * (time.perf_counter() - t0) / len(dm.train_dataloader()), 3)
+            results[f"{sensor}/{arch}"] = row
     return results
 
 

@@ -6,6 +6,7 @@ as for PPO: eq. (2) fits its raw logits to the source's, eq. (3) its value to th
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from pathlib import Path
@@ -72,6 +73,8 @@ class TransferDataModule(L.LightningDataModule):
         self.val_fraction = val_fraction
         self.seed = seed
         self.dataset = Dataset(self.path)
+        if frame_stack is not None and (not isinstance(frame_stack, int) or frame_stack < 1):
+            raise ValueError(f"frame_stack must be a positive integer, got {frame_stack!r}")
         self.frame_stack = frame_stack or self.dataset.env_config.frame_stack
         self._check()
         self.train_episodes, self.val_episodes = self.split()
@@ -192,17 +195,19 @@ def val_losses(module: PretrainModule, dm: TransferDataModule) -> tuple[float, f
 def pretrain(dataset: str | Path, sensor: str, out: str | Path, arch: str = "nature_cnn", seed: int = 0,
              max_epochs: int = 1000, patience: int = 30, learning_rate: float = 5e-4, batch_size: int = 256,
              eval_episodes: int = 100, env_cfg: EnvConfig | None = None, progress: bool = False,
-             precision: str = "bf16-mixed") -> dict[str, Any]:
+             precision: str = "bf16-mixed", frame_stack: int | None = None) -> dict[str, Any]:
     """Phase 2 into a run folder: Lightning checkpoint, model.zip (SB3 PPO), metrics CSV, summary.json.
 
     `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.2x faster on
     this project's CPU (1,468 against 675 samples/s, RGB); "32-true" is plain float32.
+    `frame_stack` (default: the dataset's env config) sets the target task's observation: a
+    dataset holds single frames, so one serves any stack depth.
     """
     task = SENSORS[check_sensor(sensor)]
     t0 = time.perf_counter()
-    dm = TransferDataModule(dataset, sensor, batch_size=batch_size, seed=seed)
-    cfg = dm.dataset.env_config
-    if env_cfg is not None and env_cfg != cfg:
+    dm = TransferDataModule(dataset, sensor, batch_size=batch_size, seed=seed, frame_stack=frame_stack)
+    cfg = dataclasses.replace(dm.dataset.env_config, frame_stack=dm.frame_stack)
+    if env_cfg is not None and dataclasses.replace(env_cfg, frame_stack=cfg.frame_stack) != cfg:
         diff = {k: (v, cfg.to_dict()[k]) for k, v in env_cfg.to_dict().items() if cfg.to_dict()[k] != v}
         raise DatasetError(f"{dm.path}: collected in another env config than the target task's: "
                            f"{ {k: f'task {a} vs dataset {b}' for k, (a, b) in diff.items()} }")

@@ -52,6 +52,15 @@ def test_short_pretraining_lowers_the_validation_loss(tiny_dataset, tmp_path, se
     assert PPO.load(tmp_path / "r" / "model.zip").observation_space.shape[0] == channels
 
 
+def test_one_dataset_serves_another_stack_depth(tiny_dataset, tmp_path):
+    s = pretrain(tiny_dataset, "rgb", tmp_path / "k1", frame_stack=1, max_epochs=1, eval_episodes=2)
+    model = PPO.load(tmp_path / "k1" / "model.zip")
+    assert s["frame_stack"] == 1 and model.observation_space.shape == (3, 84, 84)
+    assert model.dronekt["env_config"]["frame_stack"] == 1  # evaluation and fine-tuning build this env
+    with pytest.raises(ValueError, match="frame_stack must be a positive integer, got 0"):
+        TransferDataModule(tiny_dataset, "rgb", frame_stack=0)
+
+
 def test_split_is_by_episode(tiny_dataset):
     dm = TransferDataModule(tiny_dataset, "rgb", seed=3)
     assert set(dm.train_episodes).isdisjoint(dm.val_episodes)
