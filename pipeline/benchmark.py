@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.config import FINETUNE_OVERRIDES, env_config, ppo_config
-from pipeline.runinfo import git_revision, read_json, write_json
+from pipeline.runinfo import read_json, write_json
 
 BASELINE_TASKS = ("navigation", "search-depth", "search-rgbd", "search-rgb")
 SENSORS = ("depth", "rgbd", "rgb")
@@ -29,6 +29,11 @@ def result_path(results: Path, method: str, task: str, seed: int) -> Path:
 def _curve(run_dir: Path) -> list[list[float]]:
     rows = list(csv.DictReader(open(run_dir / "progress.csv")))
     return [[int(r["iteration"]), int(r["timesteps"]), float(r["success_rate"])] for r in rows]
+
+
+def _revision(run_dir: Path) -> str:
+    """The code a run ran: recorded when it started (the checkout may have moved on since)."""
+    return (run_dir / "git_revision.txt").read_text().strip()
 
 
 def _fresh(path: Path) -> Path:
@@ -48,7 +53,7 @@ def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, m
         s = train(task, seed, out, env_config(config), ppo_config(config, max_steps=max_steps)).summary
     result = {"task": task, "method": "baseline", "seed": seed, "converged": s["converged"],
               "timesteps": s["timesteps"], "wall_seconds": s["wall_seconds"], "iterations": s["iterations"],
-              "config": config, "curve": _curve(out), "machine": s["machine"], "git_revision": git_revision()}
+              "config": config, "curve": _curve(out), "machine": s["machine"], "git_revision": _revision(out)}
     write_json(result_path(results, "baseline", task, seed), result)
     return result
 
@@ -80,7 +85,8 @@ def run_proposed(sensor: str, seed: int, runs: Path, results: Path, config: str,
             "dataset_success_rate", "finetune_timesteps", "iterations"]
     result = {"task": f"search-{sensor}", "method": "proposed", "seed": seed, **{k: s[k] for k in keys},
               "timesteps": s["total_timesteps"], "wall_seconds": s["total_seconds"], "config": config,
-              "curve": _curve(fine), "machine": s["machine"], "git_revision": git_revision()}
+              "curve": _curve(fine), "machine": s["machine"],
+              "git_revision": _revision(fine), "pretrain_git_revision": _revision(pre)}
     write_json(result_path(results, "proposed", f"search-{sensor}", seed), result)
     return result
 
