@@ -7,8 +7,10 @@ as for PPO: eq. (2) fits its raw logits to the source's, eq. (3) its value to th
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -222,6 +224,10 @@ def pretrain(dataset: str | Path, sensor: str, out: str | Path, arch: str = "nat
     dm.setup()
     untrained = val_losses(module, dm)
     module.train()  # val_losses (and SB3) leave the policy in eval mode
+    # Lightning's INFO lines (accelerator summary, a litlogger advert) and a torch deprecation it
+    # triggers say nothing about this run.
+    logging.getLogger("lightning.pytorch.utilities.rank_zero").setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")
     checkpoint = ModelCheckpoint(dirpath=out / "checkpoints", filename="best", monitor="val/loss", mode="min",
                                  save_top_k=1)
     trainer = L.Trainer(
