@@ -32,7 +32,7 @@ def _curve(run_dir: Path) -> list[list[float]]:
 
 
 def _revision(run_dir: Path) -> str:
-    """The code a run ran: recorded when it started (the checkout may have moved on since)."""
+    """The code a run ran, as its folder recorded it (a resumed grid mixes revisions)."""
     return (run_dir / "git_revision.txt").read_text().strip()
 
 

@@ -15,7 +15,7 @@ from typing import Any
 SEED_BASE = {"train": 0, "collect": 1_000_000, "eval": 2_000_000, "relabel": 3_000_000}
 
 
-def git_revision() -> str:
+def _checkout_revision() -> str:
     root = Path(__file__).resolve().parent.parent
     try:
         rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
@@ -25,6 +25,14 @@ def git_revision() -> str:
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return (rev + ("-dirty" if dirty else "")) if rev else "unknown"
+
+
+_REVISION = _checkout_revision()  # read when the code is imported: a long run keeps running this code
+
+
+def git_revision() -> str:
+    """The revision of the code this process runs (the checkout may move on during a long run)."""
+    return _REVISION
 
 
 def machine() -> dict[str, Any]:
