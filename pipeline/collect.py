@@ -8,6 +8,7 @@ The same writer logs evaluation flights (`dronekt evaluate --log`).
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing as mp
 import time
 from dataclasses import dataclass
@@ -17,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pipeline.config import EnvConfig, env_config
+from pipeline.config import EnvConfig, config_diff, env_config
 from pipeline.dataset import MANIFEST, ShardWriter, write_manifest
 from pipeline.env import ACTION_NAMES, DroneEnv
 from pipeline.policies import logits_and_value
@@ -150,9 +151,13 @@ def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1
     actor_zip = None
     if actor is not None:
         actor_zip = model_path(actor)
-        actor_model, actor_meta = load_agent(actor_zip)
-        if env_config(actor_meta["env_config"]) != cfg:
-            raise ValueError(f"{actor_zip}: the actor was trained in another env config than the source's")
+        _, actor_meta = load_agent(actor_zip)
+        actor_cfg = env_config(actor_meta["env_config"])
+        diff = config_diff(dataclasses.replace(actor_cfg, frame_stack=cfg.frame_stack), cfg)
+        if diff:
+            raise ValueError(f"{actor_zip}: the actor was trained in another world than the source's: "
+                             f"{ {k: f'actor {a} vs source {b}' for k, (a, b) in diff.items()} }")
+        cfg = actor_cfg  # the world is the same; the env must show the actor the frame stacks it expects
         kind = "relabel"
     seed_base = SEED_BASE[kind if kind in SEED_BASE else "collect"] + seed * 100_000
     description = describe(source_zip, meta, cfg, seed_base, kind,

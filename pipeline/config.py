@@ -121,6 +121,12 @@ class EnvConfig:
         return cls(**data)
 
 
+def config_diff(a: EnvConfig, b: EnvConfig) -> dict[str, tuple[Any, Any]]:
+    """The fields where two configs differ: {name: (a's value, b's value)}."""
+    da, db = a.to_dict(), b.to_dict()
+    return {k: (v, db[k]) for k, v in da.items() if db[k] != v}
+
+
 PRESETS: dict[str, EnvConfig] = {
     # A small, quick world for tests and `make smoke`: episodes end in a few dozen steps.
     "tiny": EnvConfig(room_size=4.0, n_pillars=1, n_distractors=0, n_partitions=0,

@@ -21,7 +21,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torch.nn import functional as F
 
-from pipeline.config import EnvConfig, ppo_config
+from pipeline.config import EnvConfig, config_diff, ppo_config
 from pipeline.dataset import Dataset, DatasetError
 from pipeline.env import ACTION_NAMES, DroneEnv
 from pipeline.policies import logits_and_value
@@ -209,8 +209,8 @@ def pretrain(dataset: str | Path, sensor: str, out: str | Path, arch: str = "nat
     t0 = time.perf_counter()
     dm = TransferDataModule(dataset, sensor, batch_size=batch_size, seed=seed, frame_stack=frame_stack)
     cfg = dataclasses.replace(dm.dataset.env_config, frame_stack=dm.frame_stack)
-    if env_cfg is not None and dataclasses.replace(env_cfg, frame_stack=cfg.frame_stack) != cfg:
-        diff = {k: (v, cfg.to_dict()[k]) for k, v in env_cfg.to_dict().items() if cfg.to_dict()[k] != v}
+    diff = config_diff(dataclasses.replace(env_cfg, frame_stack=cfg.frame_stack), cfg) if env_cfg else {}
+    if diff:
         raise DatasetError(f"{dm.path}: collected in another env config than the target task's: "
                            f"{ {k: f'task {a} vs dataset {b}' for k, (a, b) in diff.items()} }")
     out = start_run(out, {"phase": "pretrain", "dataset": str(dm.path), "sensor": sensor, "task": task, "arch": arch,

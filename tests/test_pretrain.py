@@ -52,11 +52,15 @@ def test_short_pretraining_lowers_the_validation_loss(tiny_dataset, tmp_path, se
     assert PPO.load(tmp_path / "r" / "model.zip").observation_space.shape[0] == channels
 
 
-def test_one_dataset_serves_another_stack_depth(tiny_dataset, tmp_path):
+def test_one_dataset_serves_another_stack_depth(tiny_dataset, tiny_source, tmp_path):
     s = pretrain(tiny_dataset, "rgb", tmp_path / "k1", frame_stack=1, max_epochs=1, eval_episodes=2)
     model = PPO.load(tmp_path / "k1" / "model.zip")
     assert s["frame_stack"] == 1 and model.observation_space.shape == (3, 84, 84)
     assert model.dronekt["env_config"]["frame_stack"] == 1  # evaluation and fine-tuning build this env
+    from pipeline.collect import collect
+
+    m = collect(tiny_source, episodes=1, out=tmp_path / "relabel", actor=tmp_path / "k1")  # flies single frames
+    assert m["env_config"]["frame_stack"] == 1 and m["counts"]["episodes"] == 1
     with pytest.raises(ValueError, match="frame_stack must be a positive integer, got 0"):
         TransferDataModule(tiny_dataset, "rgb", frame_stack=0)
 
@@ -182,3 +186,12 @@ def test_relabel_round_flies_the_target_agent_and_keeps_source_labels(rgbd_run, 
                                    atol=1e-5)
         obs, *_ = env.step(step.action)
     env.close()
+
+    from pipeline.config import env_config, ppo_config
+    from pipeline.train import train
+
+    other = train("navigation", 0, tmp_path / "other", env_config("tiny", room_size=5.0),
+                  ppo_config("tiny", max_steps=128)).run_dir
+    with pytest.raises(ValueError, match=r"another world.*room_size.*actor 4.0 vs source 5.0"):
+        collect(other, episodes=1, out=tmp_path / "x", actor=rgbd_run[0])
+    assert not (tmp_path / "x").exists()
