@@ -138,7 +138,7 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20) -> di
     stacked, logits, value = dm.batch(dm.train_rows[:batch_size])  # (B, k*4, H, W): rgbd frames, oldest first
     for sensor in ("depth", "rgbd", "rgb"):
         for arch in ARCHS:
-            module = PretrainModule(build_policy(f"search-{sensor}", dm.dataset.env_config, arch, 0).policy)
+            module = PretrainModule(build_policy(f"search-{sensor}", dm.env_config, arch, 0).policy)
             opt = module.configure_optimizers()
             c = {"depth": slice(3, 4), "rgb": slice(0, 3), "rgbd": slice(0, 4)}[sensor]
             obs = stacked.unflatten(1, (dm.frame_stack, 4))[:, :, c].flatten(1, 2)

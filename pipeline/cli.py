@@ -214,7 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate (the paper's alpha)")
     pt.add_argument("--batch-size", type=int, default=256)
     pt.add_argument("--precision", default="bf16-mixed", choices=["bf16-mixed", "32-true"],
-                    help="bfloat16 autocast (2.2x faster on a CPU with AMX or AVX512-BF16) or float32")
+                    help="bfloat16 autocast (2.4x faster on a CPU with AMX or AVX512-BF16) or float32")
     pt.add_argument("--frame-stack", type=int, help="frames per observation (default: the dataset's env config)")
     pt.add_argument("--eval-episodes", type=int, default=100, help="episodes for the success rate (Table 5)")
     pt.add_argument("--config", help="the target task's env preset; must match the dataset's")

@@ -8,7 +8,6 @@ The same writer logs evaluation flights (`dronekt evaluate --log`).
 
 from __future__ import annotations
 
-import dataclasses
 import multiprocessing as mp
 import time
 from dataclasses import dataclass
@@ -18,7 +17,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pipeline.config import EnvConfig, config_diff, env_config
+from pipeline.config import EnvConfig, env_config, world_diff
 from pipeline.dataset import MANIFEST, ShardWriter, write_manifest
 from pipeline.env import ACTION_NAMES, DroneEnv
 from pipeline.policies import logits_and_value
@@ -153,7 +152,7 @@ def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1
         actor_zip = model_path(actor)
         _, actor_meta = load_agent(actor_zip)
         actor_cfg = env_config(actor_meta["env_config"])
-        diff = config_diff(dataclasses.replace(actor_cfg, frame_stack=cfg.frame_stack), cfg)
+        diff = world_diff(actor_cfg, cfg)
         if diff:
             raise ValueError(f"{actor_zip}: the actor was trained in another world than the source's: "
                              f"{ {k: f'actor {a} vs source {b}' for k, (a, b) in diff.items()} }")

@@ -49,7 +49,7 @@ class EnvConfig:
         positive = [
             "room_size", "wall_height", "pillar_radius", "partition_length", "target_size",
             "box_height", "altitude", "forward_speed", "agent_hz", "control_hz", "physics_hz",
-            "fov_deg", "depth_range", "image_size", "frame_stack", "max_steps", "success_distance",
+            "fov_deg", "depth_range", "image_size", "max_steps", "success_distance",
         ]
         for name in positive:
             value = getattr(self, name)
@@ -77,7 +77,7 @@ class EnvConfig:
             )
         if self.depth_range * 1000 > 65535:
             raise ValueError(f"EnvConfig.depth_range must be at most 65.535 m (uint16 mm), got {self.depth_range}")
-        if not isinstance(self.frame_stack, int):
+        if not isinstance(self.frame_stack, int) or self.frame_stack < 1:
             raise ValueError(f"EnvConfig.frame_stack must be a positive integer, got {self.frame_stack!r}")
         if self.image_size < 36:
             raise ValueError(f"EnvConfig.image_size must be at least 36 (NatureCNN), got {self.image_size}")
@@ -121,10 +121,11 @@ class EnvConfig:
         return cls(**data)
 
 
-def config_diff(a: EnvConfig, b: EnvConfig) -> dict[str, tuple[Any, Any]]:
-    """The fields where two configs differ: {name: (a's value, b's value)}."""
+def world_diff(a: EnvConfig, b: EnvConfig) -> dict[str, tuple[Any, Any]]:
+    """The fields where two configs' worlds differ: {name: (a's value, b's value)}. `frame_stack`
+    is the agent's observation, not the world: one dataset or world serves any stack depth."""
     da, db = a.to_dict(), b.to_dict()
-    return {k: (v, db[k]) for k, v in da.items() if db[k] != v}
+    return {k: (v, db[k]) for k, v in da.items() if db[k] != v and k != "frame_stack"}
 
 
 PRESETS: dict[str, EnvConfig] = {

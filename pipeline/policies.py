@@ -22,9 +22,6 @@ class NatureCNNChannelsLast(NatureCNN):
     SB3 has it, 885 with channels-last input, 1,077 with channels-last weights too (which
     build_model sets after SB3's orthogonal initialisation, as that cannot write them)."""
 
-    def __init__(self, observation_space: gym.spaces.Box, features_dim: int = 512, **kwargs: Any) -> None:
-        super().__init__(observation_space, features_dim, **kwargs)
-
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
         return super().forward(observations.contiguous(memory_format=torch.channels_last))
 

@@ -21,7 +21,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torch.nn import functional as F
 
-from pipeline.config import EnvConfig, config_diff, ppo_config
+from pipeline.config import EnvConfig, ppo_config, world_diff
 from pipeline.dataset import Dataset, DatasetError
 from pipeline.env import ACTION_NAMES, DroneEnv
 from pipeline.policies import logits_and_value
@@ -75,9 +75,10 @@ class TransferDataModule(L.LightningDataModule):
         self.val_fraction = val_fraction
         self.seed = seed
         self.dataset = Dataset(self.path)
-        if frame_stack is not None and (not isinstance(frame_stack, int) or frame_stack < 1):
-            raise ValueError(f"frame_stack must be a positive integer, got {frame_stack!r}")
-        self.frame_stack = frame_stack or self.dataset.env_config.frame_stack
+        # The target task's config: the dataset's world with this stack depth (EnvConfig checks it).
+        self.env_config = self.dataset.env_config if frame_stack is None else \
+            dataclasses.replace(self.dataset.env_config, frame_stack=frame_stack)
+        self.frame_stack = self.env_config.frame_stack
         self._check()
         self.train_episodes, self.val_episodes = self.split()
         self.loaded = False
@@ -200,16 +201,16 @@ def pretrain(dataset: str | Path, sensor: str, out: str | Path, arch: str = "nat
              precision: str = "bf16-mixed", frame_stack: int | None = None) -> dict[str, Any]:
     """Phase 2 into a run folder: Lightning checkpoint, model.zip (SB3 PPO), metrics CSV, summary.json.
 
-    `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.2x faster on
-    this project's CPU (1,468 against 675 samples/s, RGB); "32-true" is plain float32.
+    `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on
+    this project's CPU (1,630 against 675 samples/s, 3 RGB frames); "32-true" is plain float32.
     `frame_stack` (default: the dataset's env config) sets the target task's observation: a
     dataset holds single frames, so one serves any stack depth.
     """
     task = SENSORS[check_sensor(sensor)]
     t0 = time.perf_counter()
     dm = TransferDataModule(dataset, sensor, batch_size=batch_size, seed=seed, frame_stack=frame_stack)
-    cfg = dataclasses.replace(dm.dataset.env_config, frame_stack=dm.frame_stack)
-    diff = config_diff(dataclasses.replace(env_cfg, frame_stack=cfg.frame_stack), cfg) if env_cfg else {}
+    cfg = dm.env_config
+    diff = world_diff(env_cfg, cfg) if env_cfg else {}
     if diff:
         raise DatasetError(f"{dm.path}: collected in another env config than the target task's: "
                            f"{ {k: f'task {a} vs dataset {b}' for k, (a, b) in diff.items()} }")
