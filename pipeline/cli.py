@@ -204,7 +204,8 @@ def build_parser() -> argparse.ArgumentParser:
     c.set_defaults(func=_collect)
 
     pt = sub.add_parser("pretrain", help="Phase 2: supervised pre-training of the target agent")
-    pt.add_argument("--dataset", required=True)
+    pt.add_argument("--dataset", required=True, nargs="+",
+                    help="dataset folder(s) of one world: a collection and its relabel (DAgger) rounds train together")
     pt.add_argument("--sensor", required=True, choices=["depth", "rgbd", "rgb"])
     pt.add_argument("--arch", default="nature_cnn", choices=list(ARCHS))
     pt.add_argument("--seed", type=int, default=0)

@@ -16,11 +16,15 @@ class EnvConfig:
     wall_height: float = 2.5
     n_pillars: int = 4
     pillar_radius: float = 0.25
-    n_distractors: int = 2  # boxes of the target's shape and size in other colours
+    n_distractors: int = 2  # boxes of the target's footprint in other colours, taller (distractor_height)
     n_partitions: int = 0  # interior wall segments that occlude the target (2 made navigation need > 500k steps)
     partition_length: float = 2.5
     target_size: float = 0.6  # footprint side of the target (and distractor) boxes
-    box_height: float = 1.0
+    box_height: float = 1.0  # the target box's height
+    # Distractors of the target's very shape made depth search unsolvable: depth cannot see colour,
+    # so a depth agent could only guess among the boxes (zero-shot 27 %, fine-tuning stuck at 16-38 %
+    # per iteration). Twice as tall, they differ in shape: depth must learn it, colour sees it at once.
+    distractor_height: float = 2.0
     min_start_distance: float = 2.5  # from the drone's start to the target's centre
     max_steps: int = 200  # agent steps before truncation
     # Flight.
@@ -48,7 +52,7 @@ class EnvConfig:
     def __post_init__(self) -> None:
         positive = [
             "room_size", "wall_height", "pillar_radius", "partition_length", "target_size",
-            "box_height", "altitude", "forward_speed", "agent_hz", "control_hz", "physics_hz",
+            "box_height", "distractor_height", "altitude", "forward_speed", "agent_hz", "control_hz", "physics_hz",
             "fov_deg", "depth_range", "image_size", "max_steps", "success_distance",
         ]
         for name in positive:
@@ -71,9 +75,9 @@ class EnvConfig:
                 "EnvConfig.control_hz must divide physics_hz and agent_hz must divide control_hz, "
                 f"got physics_hz={self.physics_hz} control_hz={self.control_hz} agent_hz={self.agent_hz}"
             )
-        if self.altitude >= self.wall_height or self.altitude >= self.box_height:
+        if self.altitude >= min(self.wall_height, self.box_height, self.distractor_height):
             raise ValueError(
-                f"EnvConfig.altitude ({self.altitude}) must be below wall_height and box_height"
+                f"EnvConfig.altitude ({self.altitude}) must be below wall_height, box_height and distractor_height"
             )
         if self.depth_range * 1000 > 65535:
             raise ValueError(f"EnvConfig.depth_range must be at most 65.535 m (uint16 mm), got {self.depth_range}")
@@ -118,6 +122,8 @@ class EnvConfig:
         unknown = sorted(set(data) - known)
         if unknown:
             raise ValueError(f"EnvConfig: unknown field(s) {unknown}")
+        if "distractor_height" not in data:  # written before distractors grew (up to revision 9fe78e8)
+            data = {**data, "distractor_height": data.get("box_height", cls.box_height)}
         return cls(**data)
 
 

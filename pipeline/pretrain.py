@@ -11,6 +11,7 @@ import logging
 import math
 import time
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -64,59 +65,82 @@ class TransferDataModule(L.LightningDataModule):
 
     o^T is what the target env shows: the last `frame_stack` frames of the episode, rebuilt
     from the dataset's single frames by the env's own rule (pipeline.views.stack_index).
+    `datasets` may be several folders of one world (a collection and its relabel rounds, DAgger):
+    their samples are pooled and the split is drawn over all their episodes together.
     """
 
-    def __init__(self, dataset: str | Path, sensor: str, batch_size: int = 256, val_fraction: float = 0.1,
-                 seed: int = 0, frame_stack: int | None = None) -> None:
+    def __init__(self, datasets: str | Path | Sequence[str | Path], sensor: str, batch_size: int = 256,
+                 val_fraction: float = 0.1, seed: int = 0, frame_stack: int | None = None) -> None:
         super().__init__()
-        self.path = Path(dataset)
+        self.paths = [Path(datasets)] if isinstance(datasets, (str, Path)) else [Path(d) for d in datasets]
+        if not self.paths:
+            raise ValueError("no dataset given")
         self.sensor = check_sensor(sensor)
         self.batch_size = batch_size
         self.val_fraction = val_fraction
         self.seed = seed
-        self.dataset = Dataset(self.path)
-        # The target task's config: the dataset's world with this stack depth (EnvConfig checks it).
-        self.env_config = self.dataset.env_config if frame_stack is None else \
-            dataclasses.replace(self.dataset.env_config, frame_stack=frame_stack)
+        self.datasets = [Dataset(p) for p in self.paths]
+        first = self.datasets[0].env_config
+        # The target task's config: the datasets' world with this stack depth (EnvConfig checks it).
+        self.env_config = first if frame_stack is None else dataclasses.replace(first, frame_stack=frame_stack)
         self.frame_stack = self.env_config.frame_stack
-        self._check()
+        for ds in self.datasets:
+            self._check(ds)
         self.train_episodes, self.val_episodes = self.split()
         self.loaded = False
 
-    def _check(self) -> None:
+    def _check(self, ds: Dataset) -> None:
         """Every problem a dataset can have, before any training starts."""
-        ds, m = self.dataset, self.dataset.manifest
+        m = ds.manifest
         if not ds.episodes or len(ds) == 0:
-            raise DatasetError(f"{self.path}: the dataset is empty (no episodes)")
-        if len(ds.episodes) < 2:
-            raise DatasetError(f"{self.path}: one episode cannot be split into training and validation")
+            raise DatasetError(f"{ds.root}: the dataset is empty (no episodes)")
         if self.sensor not in ds.views:
-            raise DatasetError(f"{self.path}: has views {list(ds.views)}, not {self.sensor!r}")
+            raise DatasetError(f"{ds.root}: has views {list(ds.views)}, not {self.sensor!r}")
         if m.get("n_actions") != len(ACTION_NAMES):
-            raise DatasetError(f"{self.path}: labels for {m.get('n_actions')} actions; the target task has "
+            raise DatasetError(f"{ds.root}: labels for {m.get('n_actions')} actions; the target task has "
                                f"{len(ACTION_NAMES)}")
+        diff = world_diff(self.env_config, ds.env_config)
+        if diff:
+            raise DatasetError(f"{ds.root}: collected in another world than {self.paths[0]}: "
+                               f"{ {k: f'{a} vs {b}' for k, (a, b) in diff.items()} }")
         ds.validate()  # checksums, counts, every shard readable end to end
 
-    def split(self) -> tuple[list[int], list[int]]:
-        indices = np.array(sorted(e.index for e in self.dataset.episodes))
-        order = np.random.default_rng(self.seed).permutation(indices)
+    def split(self) -> tuple[list[list[int]], list[list[int]]]:
+        """Training and validation episode indices, one list per dataset."""
+        keys = [(d, e) for d, ds in enumerate(self.datasets) for e in sorted(e.index for e in ds.episodes)]
+        if len(keys) < 2:
+            raise DatasetError(f"{self.paths[0]}: one episode cannot be split into training and validation")
+        order = np.random.default_rng(self.seed).permutation(len(keys))
         n_val = min(len(order) - 1, max(1, round(self.val_fraction * len(order))))
-        return sorted(order[n_val:].tolist()), sorted(order[:n_val].tolist())
+        train: list[list[int]] = [[] for _ in self.datasets]
+        val: list[list[int]] = [[] for _ in self.datasets]
+        for rank, k in enumerate(order):
+            d, e = keys[k]
+            (val if rank < n_val else train)[d].append(e)
+        return [sorted(t) for t in train], [sorted(v) for v in val]
 
     def setup(self, stage: str | None = None) -> None:
         if self.loaded:
             return
         t0 = time.perf_counter()
-        frames = self.dataset.load()  # one pass over the shards for both splits
-        if not (np.isfinite(frames.logits).all() and np.isfinite(frames.value).all()):
-            raise DatasetError(f"{self.path}: NaN or infinite labels (logits or value)")
-        if frames.logits.shape[1] != len(ACTION_NAMES):
-            raise DatasetError(f"{self.path}: logits of {frames.logits.shape[1]} actions, the task has "
-                               f"{len(ACTION_NAMES)}")
-        self.frames = torch.from_numpy(np.ascontiguousarray(frames.view(self.sensor).transpose(0, 3, 1, 2)))  # NCHW
-        self.stack = torch.from_numpy(stack_index(frames.episode, self.frame_stack))
-        self.logits, self.value = torch.from_numpy(frames.logits), torch.from_numpy(frames.value)
-        val = np.isin(frames.episode, self.val_episodes)
+        frames, stacks, logits, values, is_val, offset = [], [], [], [], [], 0
+        for ds, val_episodes in zip(self.datasets, self.val_episodes):
+            f = ds.load()  # one pass over the shards for both splits
+            if not (np.isfinite(f.logits).all() and np.isfinite(f.value).all()):
+                raise DatasetError(f"{ds.root}: NaN or infinite labels (logits or value)")
+            if f.logits.shape[1] != len(ACTION_NAMES):
+                raise DatasetError(f"{ds.root}: logits of {f.logits.shape[1]} actions, the task has "
+                                   f"{len(ACTION_NAMES)}")
+            frames.append(f.view(self.sensor).transpose(0, 3, 1, 2))  # NCHW
+            stacks.append(stack_index(f.episode, self.frame_stack) + offset)
+            logits.append(f.logits)
+            values.append(f.value)
+            is_val.append(np.isin(f.episode, val_episodes))
+            offset += len(f.episode)
+        self.frames = torch.from_numpy(np.ascontiguousarray(np.concatenate(frames)))
+        self.stack = torch.from_numpy(np.concatenate(stacks))
+        self.logits, self.value = torch.from_numpy(np.concatenate(logits)), torch.from_numpy(np.concatenate(values))
+        val = np.concatenate(is_val)
         self.train_rows = torch.from_numpy(np.flatnonzero(~val))
         self.val_rows = torch.from_numpy(np.flatnonzero(val))
         self.load_seconds = time.perf_counter() - t0
@@ -183,6 +207,16 @@ class PretrainModule(L.LightningModule):
         return torch.optim.Adam(self.policy.parameters(), lr=self.learning_rate)
 
 
+def dataset_totals(datasets: list[Dataset]) -> dict[str, Any]:
+    """Phase 1's cost and quality over the datasets trained on: steps and seconds add up
+    (a relabel round's actor, pre-trained beforehand, is not counted here)."""
+    steps = [len(ds) for ds in datasets]
+    seconds = [ds.manifest.get("collect_seconds") for ds in datasets]
+    episodes = [e for ds in datasets for e in ds.episodes]
+    return {"collect_seconds": None if None in seconds else round(sum(seconds), 3), "dataset_steps": sum(steps),
+            "dataset_success_rate": sum(e.success for e in episodes) / len(episodes)}
+
+
 @torch.no_grad()
 def val_losses(module: PretrainModule, dm: TransferDataModule) -> tuple[float, float]:
     """Mean validation policy and value loss over all samples."""
@@ -195,16 +229,17 @@ def val_losses(module: PretrainModule, dm: TransferDataModule) -> tuple[float, f
     return float(totals[0] / n), float(totals[1] / n)
 
 
-def pretrain(dataset: str | Path, sensor: str, out: str | Path, arch: str = "nature_cnn", seed: int = 0,
-             max_epochs: int = 1000, patience: int = 30, learning_rate: float = 5e-4, batch_size: int = 256,
-             eval_episodes: int = 100, env_cfg: EnvConfig | None = None, progress: bool = False,
+def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str | Path, arch: str = "nature_cnn",
+             seed: int = 0, max_epochs: int = 1000, patience: int = 30, learning_rate: float = 5e-4,
+             batch_size: int = 256, eval_episodes: int = 100, env_cfg: EnvConfig | None = None, progress: bool = False,
              precision: str = "bf16-mixed", frame_stack: int | None = None) -> dict[str, Any]:
     """Phase 2 into a run folder: Lightning checkpoint, model.zip (SB3 PPO), metrics CSV, summary.json.
 
     `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on
     this project's CPU (1,630 against 675 samples/s, 3 RGB frames); "32-true" is plain float32.
     `frame_stack` (default: the dataset's env config) sets the target task's observation: a
-    dataset holds single frames, so one serves any stack depth.
+    dataset holds single frames, so one serves any stack depth. Several datasets of one world
+    (a collection and its relabel rounds) train together; the summary sums their steps and seconds.
     """
     task = SENSORS[check_sensor(sensor)]
     t0 = time.perf_counter()
@@ -212,9 +247,11 @@ def pretrain(dataset: str | Path, sensor: str, out: str | Path, arch: str = "nat
     cfg = dm.env_config
     diff = world_diff(env_cfg, cfg) if env_cfg else {}
     if diff:
-        raise DatasetError(f"{dm.path}: collected in another env config than the target task's: "
+        raise DatasetError(f"{dm.paths[0]}: collected in another env config than the target task's: "
                            f"{ {k: f'task {a} vs dataset {b}' for k, (a, b) in diff.items()} }")
-    out = start_run(out, {"phase": "pretrain", "dataset": str(dm.path), "sensor": sensor, "task": task, "arch": arch,
+    names = [str(p) for p in dm.paths]
+    data = names[0] if len(names) == 1 else names
+    out = start_run(out, {"phase": "pretrain", "dataset": data, "sensor": sensor, "task": task, "arch": arch,
                           "seed": seed, "max_epochs": max_epochs, "patience": patience,
                           "learning_rate": learning_rate, "batch_size": batch_size, "precision": precision,
                           "env": cfg.to_dict(),
@@ -243,18 +280,17 @@ def pretrain(dataset: str | Path, sensor: str, out: str | Path, arch: str = "nat
     module.load_state_dict(best["state_dict"])
     policy_loss, value_loss = val_losses(module, dm)
     model.policy.load_state_dict(module.policy.state_dict())
-    model.dronekt["pretrained_from"] = str(dm.path)
+    model.dronekt["pretrained_from"] = data
     model.save(out / "model.zip")
     train_seconds = time.perf_counter() - t0
     summary: dict[str, Any] = {
-        "phase": "pretrain", "task": task, "sensor": sensor, "arch": arch, "seed": seed, "dataset": str(dm.path),
+        "phase": "pretrain", "task": task, "sensor": sensor, "arch": arch, "seed": seed, "dataset": data,
         "epochs": trainer.current_epoch, "best_epoch": int(best["epoch"]) + 1, "wall_seconds": round(train_seconds, 3),
         "load_seconds": round(dm.load_seconds, 3),
         "samples": {"train": len(dm.train_rows), "val": len(dm.val_rows)}, "frame_stack": dm.frame_stack,
         "val_policy_loss": policy_loss, "val_value_loss": value_loss,
         "untrained_val_policy_loss": untrained[0], "untrained_val_value_loss": untrained[1],
-        "collect_seconds": dm.dataset.manifest.get("collect_seconds"),
-        "dataset_steps": len(dm.dataset), "dataset_success_rate": dm.dataset.manifest.get("success_rate"),
+        **dataset_totals(dm.datasets),
         "machine": machine(),
     }
     if eval_episodes:

@@ -69,7 +69,7 @@ class World:
         ]
         s = cfg.target_size / 2
         self.target = _box(client, [s, s, cfg.box_height / 2], TARGET_RGBA)
-        self.distractors = [_box(client, [s, s, cfg.box_height / 2], DISTRACTOR_RGBA[i % len(DISTRACTOR_RGBA)])
+        self.distractors = [_box(client, [s, s, cfg.distractor_height / 2], DISTRACTOR_RGBA[i % len(DISTRACTOR_RGBA)])
                             for i in range(cfg.n_distractors)]
         self.partitions = [_box(client, [cfg.partition_length / 2, PARTITION_THICKNESS / 2, h / 2], PARTITION_RGBA)
                            for _ in range(cfg.n_partitions)]
@@ -154,7 +154,7 @@ class World:
 
         upright = [0, 0, 0, 1]
         place([self.target], [([*layout.target, box_z], upright)])
-        place(self.distractors, [([*xy, box_z], upright) for xy in layout.distractors])
+        place(self.distractors, [([*xy, cfg.distractor_height / 2], upright) for xy in layout.distractors])
         place(self.pillars, [([*xy, wall_z], upright) for xy in layout.pillars])
         place(self.partitions, [([x, y, wall_z], p.getQuaternionFromEuler([0, 0, yaw]))
                                 for x, y, yaw in layout.partitions])

@@ -146,6 +146,22 @@ def test_red_target_in_front_shows_red(layout):
     env.close()
 
 
+def test_distractors_differ_from_the_target_in_shape_only(layout):
+    """Depth sees no colour: the distractors must differ in shape, or depth search is a guess."""
+    cfg = env_config(EMPTY, n_distractors=1)
+    for height in [cfg.distractor_height, cfg.box_height]:
+        env = DroneEnv(view="depth", config=env_config(cfg, distractor_height=height), extra_views=("depth_mm",))
+        _, info = env.reset(options={"layout": layout(start=(-1, 0), yaw=0, target=(1.5, 0.7),
+                                                      distractors=[(1.5, -0.7)])})
+        d = info["views"]["depth_mm"] / 1000  # the target left of centre, the distractor right
+        assert d[50:60, 24:30].mean() == pytest.approx(d[50:60, 54:60].mean(), abs=0.05)  # same faces below 1 m
+        assert d[5:15, 24:30].mean() > 4.5  # above the target: the far wall
+        assert (d[5:15, 54:60].mean() < 3.0) == (height > cfg.box_height)  # above 1 m: the taller box
+        env.close()
+    old = {k: v for k, v in cfg.to_dict().items() if k != "distractor_height"}  # a config of revision 9fe78e8
+    assert env_config(old).distractor_height == cfg.box_height
+
+
 def test_collision_success_and_truncation(layout):
     env = DroneEnv(view="nav", config=env_config(EMPTY, n_pillars=1))
     env.reset(options={"layout": layout(start=(-2, 0), yaw=0, target=(2.5, 2.5), pillars=[(-0.8, 0)])})

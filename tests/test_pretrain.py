@@ -28,7 +28,7 @@ def test_model_zip_equals_the_lightning_checkpoint(rgbd_run, tiny_dataset):
     dm.setup()
     obs = dm.batch(dm.val_rows[:16])[0]
     ppo = PPO.load(out / "model.zip", device="cpu")
-    module = PretrainModule(build_policy("search-rgbd", dm.dataset.env_config, "nature_cnn", 1).policy)
+    module = PretrainModule(build_policy("search-rgbd", dm.env_config, "nature_cnn", 1).policy)
     state = torch.load(out / "checkpoints" / "best.ckpt", map_location="cpu", weights_only=True)
     module.load_state_dict(state["state_dict"])
     with torch.no_grad():
@@ -67,10 +67,11 @@ def test_one_dataset_serves_another_stack_depth(tiny_dataset, tiny_source, tmp_p
 
 def test_split_is_by_episode(tiny_dataset):
     dm = TransferDataModule(tiny_dataset, "rgb", seed=3)
-    assert set(dm.train_episodes).isdisjoint(dm.val_episodes)
-    assert sorted(dm.train_episodes + dm.val_episodes) == sorted(e.index for e in dm.dataset.episodes)
+    (train,), (val,) = dm.train_episodes, dm.val_episodes
+    assert set(train).isdisjoint(val)
+    assert sorted(train + val) == sorted(e.index for e in dm.datasets[0].episodes)
     dm.setup()
-    frames = dm.dataset.load(dm.val_episodes)
+    frames = dm.datasets[0].load(val)
     newest = dm.batch(dm.val_rows)[0][:, -3:]  # the last frame of each stack is the step's own
     assert torch.equal(newest, torch.from_numpy(frames.view("rgb").transpose(0, 3, 1, 2).copy()))
 
@@ -79,11 +80,12 @@ def test_training_observations_are_the_envs(tiny_dataset):
     """Replaying a logged episode in the target env shows exactly the frame stacks Phase 2 trains on."""
     dm = TransferDataModule(tiny_dataset, "rgbd")
     dm.setup()
-    episode = dm.dataset.episodes[1]
-    frames = dm.dataset.load([episode.index])
-    env = DroneEnv(task="search-rgbd", config=dm.dataset.env_config)
+    ds = dm.datasets[0]
+    episode = ds.episodes[1]
+    frames = ds.load([episode.index])
+    env = DroneEnv(task="search-rgbd", config=ds.env_config)
     obs, _ = env.reset(seed=episode.seed)
-    start = sum(e.length for e in dm.dataset.episodes if e.index < episode.index)  # rows are in episode order
+    start = sum(e.length for e in ds.episodes if e.index < episode.index)  # rows are in episode order
     stacks = dm.batch(torch.arange(start, start + episode.length))[0]
     assert dm.frame_stack == 3 and stacks.shape[1] == 12
     for t, action in enumerate(frames.action):
@@ -195,3 +197,32 @@ def test_relabel_round_flies_the_target_agent_and_keeps_source_labels(rgbd_run, 
     with pytest.raises(ValueError, match=r"another world.*room_size.*actor 4.0 vs source 5.0"):
         collect(other, episodes=1, out=tmp_path / "x", actor=rgbd_run[0])
     assert not (tmp_path / "x").exists()
+
+
+def test_a_collection_and_its_relabel_round_train_together(rgbd_run, tiny_dataset, tiny_source, tmp_path):
+    """DAgger's aggregation: two datasets pooled, each sample's frame stack from its own episode."""
+    from pipeline.collect import collect
+    from pipeline.dataset import Dataset
+
+    relabel = tmp_path / "relabel"
+    collect(tiny_source, episodes=3, out=relabel, actor=rgbd_run[0])
+    both = TransferDataModule([tiny_dataset, relabel], "rgbd", seed=1)
+    both.setup()
+    first, second = Dataset(tiny_dataset), Dataset(relabel)
+    assert len(both.train_rows) + len(both.val_rows) == len(first) + len(second)
+    assert sum(map(len, both.val_episodes)) == round(0.1 * (len(first.episodes) + len(second.episodes)))
+    alone = TransferDataModule(relabel, "rgbd")
+    alone.setup()
+    rows = torch.arange(len(second))
+    assert torch.equal(both.batch(rows + len(first))[0], alone.batch(rows)[0])  # stacks never cross datasets
+    assert torch.equal(both.batch(rows + len(first))[1], alone.batch(rows)[1])
+    s = pretrain([tiny_dataset, relabel], "rgbd", tmp_path / "r", max_epochs=1, eval_episodes=0)
+    assert s["dataset"] == [str(tiny_dataset), str(relabel)] and s["dataset_steps"] == len(first) + len(second)
+    assert s["collect_seconds"] == pytest.approx(first.manifest["collect_seconds"] + second.manifest["collect_seconds"])
+
+    other = _synthetic(tmp_path / "other", 2)  # the tiny world with another room
+    m = json.loads((other / MANIFEST).read_text())
+    m["env_config"]["room_size"] = 5.0
+    (other / MANIFEST).write_text(json.dumps(m))
+    with pytest.raises(DatasetError, match=r"another world than .*room_size"):
+        TransferDataModule([tiny_dataset, other], "rgbd")

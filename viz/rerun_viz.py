@@ -78,8 +78,9 @@ def _log_world(rec: rr.RecordingStream, ds: Dataset, layout: Layout) -> None:
     s, bh = cfg.target_size / 2, cfg.box_height / 2
     rec.log("world/target", rr.Boxes3D(centers=[[*layout.target, bh]], half_sizes=[[s, s, bh]],
                                        colors=_rgb(TARGET_RGBA), fill_mode="solid", labels=["target"]))
+    dh = cfg.distractor_height / 2
     rec.log("world/distractors", rr.Boxes3D(
-        centers=[[*xy, bh] for xy in layout.distractors], half_sizes=[[s, s, bh]] * len(layout.distractors),
+        centers=[[*xy, dh] for xy in layout.distractors], half_sizes=[[s, s, dh]] * len(layout.distractors),
         colors=[_rgb(DISTRACTOR_RGBA[i % len(DISTRACTOR_RGBA)]) for i in range(len(layout.distractors))],
         fill_mode="solid"))
     rec.log("world/pillars", rr.Cylinders3D(
