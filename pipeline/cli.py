@@ -50,14 +50,16 @@ def _evaluate(args: argparse.Namespace) -> None:
         eps = manifest["episodes"]
         result = {"success_rate": manifest["success_rate"], "mean_return": sum(e["return"] for e in eps) / len(eps),
                   "mean_length": manifest["counts"]["steps"] / len(eps), "episodes": len(eps),
-                  "deterministic": args.deterministic, "log": args.log}
+                  "deterministic": args.deterministic, "log": args.log,
+                  "outcomes": {k: [e["outcome"] for e in eps].count(k) for k in sorted({e["outcome"] for e in eps})}}
     else:
         result = evaluate(model, meta, args.episodes, args.deterministic)
     if args.json:
         print(json.dumps(result))
     else:
         print(f"{meta['task']}: success rate {result['success_rate']:.1%} over {args.episodes} episodes, "
-              f"mean return {result['mean_return']:.2f}, mean length {result['mean_length']:.1f}")
+              f"mean return {result['mean_return']:.2f}, mean length {result['mean_length']:.1f}"
+              + (f"; outcomes {result['outcomes']}" if "outcomes" in result else ""))
 
 
 def _collect(args: argparse.Namespace) -> None:

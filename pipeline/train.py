@@ -23,7 +23,8 @@ from pipeline.runinfo import SEED_BASE, machine, read_json, start_run, write_jso
 from pipeline.views import observation_space
 
 PROGRESS_COLUMNS = [
-    "iteration", "timesteps", "wall_seconds", "success_rate", "episodes", "ep_return_mean", "ep_len_mean",
+    "iteration", "timesteps", "wall_seconds", "success_rate", "episodes", "collision_rate", "ep_return_mean",
+    "ep_len_mean",
     "policy_loss", "value_loss", "entropy_loss", "approx_kl", "clip_fraction", "explained_variance",
     "rollout_seconds", "update_seconds",
 ]
@@ -73,13 +74,14 @@ class IterationCallback(BaseCallback):
 
     def _on_rollout_start(self) -> None:
         self._flush()
-        self.successes, self.returns, self.lengths = [], [], []
+        self.successes, self.collisions, self.returns, self.lengths = [], [], [], []
         self.rollout_t0 = time.perf_counter()
 
     def _on_step(self) -> bool:
         for done, info in zip(self.locals["dones"], self.locals["infos"]):
             if done:
                 self.successes.append(bool(info.get("is_success", False)))
+                self.collisions.append(info.get("outcome") == "collision")
                 if "episode" in info:
                     self.returns.append(info["episode"]["r"])
                     self.lengths.append(info["episode"]["l"])
@@ -95,6 +97,7 @@ class IterationCallback(BaseCallback):
             "rollout_seconds": round(self.rollout_t1 - self.rollout_t0, 3),
             "iteration": self.iteration, "timesteps": self.num_timesteps, "success_rate": rate,
             "episodes": len(self.successes),
+            "collision_rate": float(np.mean(self.collisions)) if self.collisions else float("nan"),
             "ep_return_mean": float(np.mean(self.returns)) if self.returns else float("nan"),
             "ep_len_mean": float(np.mean(self.lengths)) if self.lengths else float("nan"),
         }
@@ -228,7 +231,7 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
     """Fly `episodes` episodes on fresh worlds (the evaluation seed range)."""
     cfg = env_cfg or env_config(meta["env_config"])
     env = DroneEnv(task=meta["task"], config=cfg)
-    successes, returns, lengths = [], [], []
+    successes, returns, lengths, outcomes = [], [], [], []
     try:
         for k in range(episodes):
             obs, _ = env.reset(seed=seed_base + k)
@@ -240,9 +243,11 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
                 steps += 1
                 done = terminated or truncated
             successes.append(bool(info.get("is_success")))
+            outcomes.append(info.get("outcome", "truncated"))
             returns.append(total)
             lengths.append(steps)
     finally:
         env.close()
     return {"success_rate": float(np.mean(successes)), "mean_return": float(np.mean(returns)),
-            "mean_length": float(np.mean(lengths)), "episodes": episodes, "deterministic": deterministic}
+            "mean_length": float(np.mean(lengths)), "episodes": episodes, "deterministic": deterministic,
+            "outcomes": {k: outcomes.count(k) for k in sorted(set(outcomes))}}

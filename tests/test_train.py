@@ -42,6 +42,7 @@ def test_tiny_run_writes_every_file(tiny_run):
     assert list(rows[0].keys()) == PROGRESS_COLUMNS
     assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4, 5]
     assert all(float(r["value_loss"]) > 0 for r in rows)  # each row holds its own update's losses
+    assert all(0 <= float(r["collision_rate"]) <= 1 - float(r["success_rate"]) for r in rows)
     summary = json.loads((out / "summary.json").read_text())
     for key in ["task", "seed", "converged", "wall_seconds", "timesteps", "iterations", "machine"]:
         assert key in summary
@@ -61,6 +62,9 @@ def test_run_loads_with_plain_ppo_and_evaluates(tiny_run):
     agent, meta = load_agent(tiny_run.run_dir, task="navigation")
     result = evaluate(agent, meta, episodes=3)
     assert result["episodes"] == 3 and 0.0 <= result["success_rate"] <= 1.0
+    assert sum(result["outcomes"].values()) == 3 and set(result["outcomes"]) <= {"success", "collision", "flip",
+                                                                                 "altitude", "truncated"}
+    assert result["outcomes"].get("success", 0) == round(3 * result["success_rate"])
 
 
 def test_evaluate_cli_json(tiny_run, capsys):
