@@ -38,6 +38,7 @@ def _train(args: argparse.Namespace) -> None:
 
 def _evaluate(args: argparse.Namespace) -> None:
     import json
+    from collections import Counter
 
     from pipeline.train import evaluate, load_agent
 
@@ -51,7 +52,7 @@ def _evaluate(args: argparse.Namespace) -> None:
         result = {"success_rate": manifest["success_rate"], "mean_return": sum(e["return"] for e in eps) / len(eps),
                   "mean_length": manifest["counts"]["steps"] / len(eps), "episodes": len(eps),
                   "deterministic": args.deterministic, "log": args.log,
-                  "outcomes": {k: [e["outcome"] for e in eps].count(k) for k in sorted({e["outcome"] for e in eps})}}
+                  "outcomes": dict(sorted(Counter(e["outcome"] for e in eps).items()))}
     else:
         result = evaluate(model, meta, args.episodes, args.deterministic)
     if args.json:

@@ -137,7 +137,7 @@ class TransferDataModule(L.LightningDataModule):
             values.append(f.value)
             is_val.append(np.isin(f.episode, val_episodes))
             offset += len(f.episode)
-        self.frames = torch.from_numpy(np.ascontiguousarray(np.concatenate(frames)))
+        self.frames = torch.from_numpy(np.concatenate(frames))  # a fresh C-contiguous copy
         self.stack = torch.from_numpy(np.concatenate(stacks))
         self.logits, self.value = torch.from_numpy(np.concatenate(logits)), torch.from_numpy(np.concatenate(values))
         val = np.concatenate(is_val)

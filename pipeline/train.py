@@ -6,6 +6,7 @@ import csv
 import math
 import os
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -250,4 +251,4 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
         env.close()
     return {"success_rate": float(np.mean(successes)), "mean_return": float(np.mean(returns)),
             "mean_length": float(np.mean(lengths)), "episodes": episodes, "deterministic": deterministic,
-            "outcomes": {k: outcomes.count(k) for k in sorted(set(outcomes))}}
+            "outcomes": dict(sorted(Counter(outcomes).items()))}
