@@ -31,6 +31,11 @@ def _curve(run_dir: Path) -> list[list[float]]:
     return [[int(r["iteration"]), int(r["timesteps"]), float(r["success_rate"])] for r in rows]
 
 
+def _world(run_dir: Path) -> dict:
+    """The resolved world a run flew in (config.json's env), so that a result file says it itself."""
+    return read_json(run_dir / "config.json")["env"]
+
+
 def _revision(run_dir: Path) -> str:
     """The code a run ran, as its folder recorded it (a resumed grid mixes revisions)."""
     return (run_dir / "git_revision.txt").read_text().strip()
@@ -53,7 +58,8 @@ def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, m
         s = train(task, seed, out, env_config(config), ppo_config(config, max_steps=max_steps)).summary
     result = {"task": task, "method": "baseline", "seed": seed, "converged": s["converged"],
               "timesteps": s["timesteps"], "wall_seconds": s["wall_seconds"], "iterations": s["iterations"],
-              "config": config, "curve": _curve(out), "machine": s["machine"], "git_revision": _revision(out)}
+              "config": config, "env": _world(out), "curve": _curve(out), "machine": s["machine"],
+              "git_revision": _revision(out)}
     write_json(result_path(results, "baseline", task, seed), result)
     return result
 
@@ -85,7 +91,7 @@ def run_proposed(sensor: str, seed: int, runs: Path, results: Path, config: str,
             "dataset_success_rate", "finetune_timesteps", "iterations"]
     result = {"task": f"search-{sensor}", "method": "proposed", "seed": seed, **{k: s[k] for k in keys},
               "timesteps": s["total_timesteps"], "wall_seconds": s["total_seconds"], "config": config,
-              "curve": _curve(fine), "machine": s["machine"],
+              "env": _world(fine), "curve": _curve(fine), "machine": s["machine"],
               "git_revision": _revision(fine), "pretrain_git_revision": _revision(pre)}
     write_json(result_path(results, "proposed", f"search-{sensor}", seed), result)
     return result

@@ -5,6 +5,7 @@ import json
 import pytest
 
 from pipeline.benchmark import plan, run_grid
+from pipeline.config import env_config
 from viz.report import build_report, load_results
 
 
@@ -57,6 +58,17 @@ def test_report_rejects_a_broken_result_file(tmp_path):
         load_results(tmp_path / "r")
 
 
+def test_report_refuses_results_of_different_worlds(tmp_path):
+    results = tmp_path / "results"
+    _write(results, [_result("baseline", "search-rgb", 0, env={"room_size": 8.0}),
+                     _result("proposed", "search-rgb", 0, env={"room_size": 6.0})])
+    with pytest.raises(ValueError, match="2 different worlds.*baseline-search-rgb-s0.json"):
+        build_report(results, tmp_path / "REPORT.md")
+    _write(results, [_result("proposed", "search-rgb", 0, env={"room_size": 8.0})])
+    assert "World (the resolved EnvConfig of the runs): room_size=8.0." in build_report(
+        results, tmp_path / "REPORT.md").read_text()
+
+
 def test_plan_orders_each_seed_completely():
     jobs = plan(2, ("navigation", "search-rgb"))
     assert jobs == [("baseline", "navigation", 0), ("proposed", "search-rgb", 0), ("baseline", "search-rgb", 0),
@@ -72,6 +84,7 @@ def test_runner_skips_finished_runs_and_redoes_half_finished_ones(tmp_path):
     assert len(done) == 1 and done[0]["task"] == "navigation"
     assert "left by a killed run" not in (half / "progress.csv").read_text()
     path = results / "baseline-navigation-s0.json"
+    assert json.loads(path.read_text())["env"]["room_size"] == env_config("tiny").room_size
     stamp = path.stat().st_mtime_ns
     lines = []
     assert run_grid(1, ("navigation",), runs=runs, results=results, config="tiny", log=lines.append) == []

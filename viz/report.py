@@ -101,6 +101,19 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
     def runs(method: str, task: str) -> list[dict]:
         return sorted((r for r in rs if r["method"] == method and r["task"] == task), key=lambda r: r["seed"])
 
+    # One report, one world: results of different worlds would average incomparable runs.
+    worlds: dict[str, list[str]] = {}
+    for r in rs:
+        if "env" in r:
+            worlds.setdefault(json.dumps(r["env"], sort_keys=True), []).append(r["_file"])
+    if len(worlds) > 1:
+        groups = "; ".join(f"{', '.join(files)}" for files in worlds.values())
+        raise ValueError(f"{results}: result files of {len(worlds)} different worlds (env configs): {groups}; "
+                         "move the older ones to an archive folder")
+    unrecorded = [r["_file"] for r in rs if "env" not in r]
+    world = ", ".join(f"{k}={v}" for k, v in json.loads(next(iter(worlds))).items()) if worlds else "not recorded"
+    if worlds and unrecorded:
+        world += f" (not recorded in {', '.join(unrecorded)})"
     machines = sorted({f"{r['machine'].get('cpu')} ({r['machine'].get('cores')} cores)" for r in rs if "machine" in r})
     revisions = sorted({r.get("git_revision", "?")[:12] for r in rs})
     lines = ["# dronekt benchmark report", "",
@@ -109,7 +122,8 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
              "Mean ± sample standard deviation over seeds, of converged runs (the stopping rule: success rate "
              ">= 90 % in 5 consecutive PPO iterations); runs that hit their step budget are counted and shown "
              "as not converged, never dropped.", "",
-             f"Machine: {', '.join(machines) or 'none'}. Code revisions: {', '.join(revisions) or 'none'}.", ""]
+             f"Machine: {', '.join(machines) or 'none'}. Code revisions: {', '.join(revisions) or 'none'}.", "",
+             f"World (the resolved EnvConfig of the runs): {world}.", ""]
 
     lines += ["## Table 1: training from scratch (baseline)", "",
               "Reproduce: `dronekt benchmark run --tasks navigation search-depth search-rgbd search-rgb`.", "",
