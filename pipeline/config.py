@@ -12,23 +12,25 @@ from typing import Any
 class EnvConfig:
     """Difficulty and physics of one world. Every length is in metres, every angle in degrees."""
 
-    room_size: float = 8.0  # side of the square room
+    room_size: float = 6.0  # side of the square room
     wall_height: float = 2.5
-    n_pillars: int = 4
+    n_pillars: int = 3
     pillar_radius: float = 0.25
-    n_distractors: int = 2  # boxes of the target's footprint in other colours, taller (distractor_height)
+    n_distractors: int = 2  # boxes of the target's footprint in other colours, as tall as the walls
     n_partitions: int = 0  # interior wall segments that occlude the target (2 made navigation need > 500k steps)
     partition_length: float = 2.5
     target_size: float = 0.6  # footprint side of the target (and distractor) boxes
-    box_height: float = 1.0  # the target box's height
-    # Distractors of the target's very shape made depth search unsolvable: depth cannot see colour,
-    # so a depth agent could only guess among the boxes (zero-shot 27 %, fine-tuning stuck at 16-38 %
-    # per iteration). Twice as tall, they differ in shape: depth must learn it, colour sees it at once.
-    distractor_height: float = 2.0
-    min_start_distance: float = 2.5  # from the drone's start to the target's centre
+    # The target is a low crate below the flight altitude; everything else stands floor to ceiling.
+    # Depth cannot see colour: with distractors of the target's very shape (world 1) a depth agent
+    # could only guess (zero-shot 27 %); with distractors twice a 1 m target's height (world 2) depth
+    # from scratch still found the target in at most 24 % of episodes after 500k steps. A crate
+    # seen from above, against the floor, is the one object whose top edge depth sees (world 3).
+    box_height: float = 0.6  # the target box's height
+    distractor_height: float = 2.5
+    min_start_distance: float = 2.0  # from the drone's start to the target's centre
     max_steps: int = 200  # agent steps before truncation
     # Flight.
-    altitude: float = 0.5
+    altitude: float = 1.0
     forward_speed: float = 1.0  # m/s commanded by the forward actions
     yaw_rate: float = 90.0  # deg/s commanded by the yaw actions
     agent_hz: int = 10
@@ -75,9 +77,10 @@ class EnvConfig:
                 "EnvConfig.control_hz must divide physics_hz and agent_hz must divide control_hz, "
                 f"got physics_hz={self.physics_hz} control_hz={self.control_hz} agent_hz={self.agent_hz}"
             )
-        if self.altitude >= min(self.wall_height, self.box_height, self.distractor_height):
+        # The drone may fly higher than the target (success is measured horizontally), never over obstacles.
+        if self.altitude >= min(self.wall_height, self.distractor_height):
             raise ValueError(
-                f"EnvConfig.altitude ({self.altitude}) must be below wall_height, box_height and distractor_height"
+                f"EnvConfig.altitude ({self.altitude}) must be below wall_height and distractor_height"
             )
         if self.depth_range * 1000 > 65535:
             raise ValueError(f"EnvConfig.depth_range must be at most 65.535 m (uint16 mm), got {self.depth_range}")

@@ -15,7 +15,7 @@ from pipeline.config import EnvConfig, env_config
 from pipeline.env import DroneEnv
 from pipeline.views import depth_u8
 
-EMPTY = env_config("default", n_pillars=0, n_distractors=0)
+EMPTY = env_config("default", n_pillars=0, n_distractors=0, room_size=8.0)  # the layouts below fit 8 m
 
 
 @pytest.mark.parametrize("env_id", sorted(pipeline.ENV_IDS.values()))
@@ -141,7 +141,7 @@ def test_depth_reads_the_distance_to_a_wall(layout):
 def test_red_target_in_front_shows_red(layout):
     env = DroneEnv(view="rgb", config=EMPTY)
     obs, _ = env.reset(options={"layout": layout(start=(-1, 0), yaw=0, target=(0.5, 0))})
-    r, g, b = obs[35:50, 35:50, -3:].reshape(-1, 3).astype(int).mean(axis=0)
+    r, g, b = obs[70:80, 35:50, -3:].reshape(-1, 3).astype(int).mean(axis=0)  # the crate, below the horizon
     assert r > 120 and g < 50 and b < 50
     env.close()
 
@@ -149,17 +149,18 @@ def test_red_target_in_front_shows_red(layout):
 def test_distractors_differ_from_the_target_in_shape_only(layout):
     """Depth sees no colour: the distractors must differ in shape, or depth search is a guess."""
     cfg = env_config(EMPTY, n_distractors=1)
-    for height in [cfg.distractor_height, cfg.box_height]:
-        env = DroneEnv(view="depth", config=env_config(cfg, distractor_height=height), extra_views=("depth_mm",))
-        _, info = env.reset(options={"layout": layout(start=(-1, 0), yaw=0, target=(1.5, 0.7),
-                                                      distractors=[(1.5, -0.7)])})
-        d = info["views"]["depth_mm"] / 1000  # the target left of centre, the distractor right
-        assert d[50:60, 24:30].mean() == pytest.approx(d[50:60, 54:60].mean(), abs=0.05)  # same faces below 1 m
-        assert d[5:15, 24:30].mean() > 4.5  # above the target: the far wall
-        assert (d[5:15, 54:60].mean() < 3.0) == (height > cfg.box_height)  # above 1 m: the taller box
-        env.close()
-    old = {k: v for k, v in cfg.to_dict().items() if k != "distractor_height"}  # a config of revision 9fe78e8
-    assert env_config(old).distractor_height == cfg.box_height
+    assert cfg.box_height < cfg.altitude < cfg.distractor_height  # a crate seen from above; the rest too tall
+    env = DroneEnv(view="depth", config=cfg, extra_views=("depth_mm",))
+    _, info = env.reset(options={"layout": layout(start=(-1, 0), yaw=0, target=(1.5, 0.7), distractors=[(1.5, -0.7)])})
+    env.close()
+    d = info["views"]["depth_mm"] / 1000  # the target left of centre, the distractor right
+    face = d[66:72, 54:60].mean()  # rays that meet the distractor's face below the target's top
+    assert d[66:72, 24:30].mean() == pytest.approx(face, abs=0.05)  # the target's face, at the same distance
+    assert d[26:32, 54:60].mean() == pytest.approx(face, abs=0.1)  # above the crate the distractor goes on ...
+    assert d[26:32, 24:30].mean() > face + 1.0  # ... while over the target the far wall shows
+    # A config written before distractors had their own height (revision 9fe78e8): the target's.
+    old = {k: v for k, v in cfg.to_dict().items() if k != "distractor_height"} | {"altitude": 0.5, "box_height": 1.0}
+    assert env_config(old).distractor_height == 1.0
 
 
 def test_collision_success_and_truncation(layout):
