@@ -22,6 +22,25 @@ def _bench(args: argparse.Namespace) -> None:
     bench.print_table(results, args.json)
 
 
+def _world_overrides(pairs: list[str]) -> dict:
+    """`--set room_size=8 n_pillars=4` -> {"room_size": 8.0, "n_pillars": 4}, typed by EnvConfig's fields."""
+    import dataclasses
+
+    from pipeline.config import EnvConfig
+
+    types = {f.name: f.type for f in dataclasses.fields(EnvConfig)}
+    out = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or key not in types:
+            raise ValueError(f"--set {pair!r}: expected FIELD=VALUE with FIELD one of {sorted(types)}")
+        try:
+            out[key] = int(value) if types[key] == "int" else float(value)
+        except ValueError:
+            raise ValueError(f"--set {pair!r}: {key} takes a {types[key]}, got {value!r}") from None
+    return out
+
+
 def _train(args: argparse.Namespace) -> None:
     from pipeline.config import env_config, ppo_config
     from pipeline.train import train
@@ -29,7 +48,8 @@ def _train(args: argparse.Namespace) -> None:
     ppo = ppo_config(args.config, max_steps=args.max_steps, n_envs=args.workers)
     kind = "source" if args.task == "navigation" else "baseline"
     out = args.out or f"runs/{kind}/{args.task}-{args.config}-s{args.seed}"
-    result = train(args.task, args.seed, out, env_config(args.config), ppo, arch=args.arch,
+    world = env_config(args.config, **_world_overrides(args.set))
+    result = train(args.task, args.seed, out, world, ppo, arch=args.arch,
                    progress_bar=not args.no_progress and sys.stdout.isatty())
     s = result.summary
     print(f"{args.task} seed {args.seed}: {'converged' if s['converged'] else 'NOT converged'} after "
@@ -182,6 +202,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--max-steps", type=int, help="step budget; a run that hits it is not converged")
     t.add_argument("--workers", type=int, help="envs in subprocesses (default: the preset's)")
     t.add_argument("--arch", choices=["mlp", *ARCHS], help="network (navigation: mlp; search: nature_cnn)")
+    t.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
+                   help="change the world's EnvConfig fields (calibration), e.g. --set room_size=8 n_pillars=4")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
 

@@ -90,6 +90,19 @@ def test_bad_checkpoints_and_tasks(tiny_run, tmp_path, capsys):
         train("search-thermal", 0, tmp_path / "x", env_config("tiny"), ppo_config("tiny"))
 
 
+def test_train_cli_changes_the_world_with_set(tmp_path, capsys):
+    out = tmp_path / "wide"
+    assert main(["train", "--task", "navigation", "--config", "tiny", "--set", "room_size=5", "n_pillars=2",
+                 "--out", str(out), "--no-progress"]) == 0
+    env = json.loads((out / "config.json").read_text())["env"]
+    assert env["room_size"] == 5.0 and env["n_pillars"] == 2 and env["max_steps"] == env_config("tiny").max_steps
+    for bad, named in [("nope=1", "nope"), ("n_pillars=two", "n_pillars"), ("room_size=-3", "room_size")]:
+        assert main(["train", "--task", "navigation", "--config", "tiny", "--set", bad,
+                     "--out", str(tmp_path / "bad")]) == 2
+        assert named in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
 @pytest.mark.slow
 def test_navigation_from_scratch_meets_the_rule(tmp_path):
     result = train("navigation", 0, tmp_path / "nav", env_config("default"), ppo_config("default"))

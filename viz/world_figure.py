@@ -16,7 +16,7 @@ from pipeline.views import depth_u8  # noqa: E402
 from pipeline.world import DISTRACTOR_RGBA, PARTITION_RGBA, PILLAR_RGBA, TARGET_RGBA  # noqa: E402
 
 
-def world_figure(out: str | Path, config="default", seed: int = 7, steps: int = 3):
+def world_figure(out: str | Path, config="default", seed: int = 13, steps: int = 3):
     env = DroneEnv(view="nav", config=config, extra_views=("rgb", "depth", "rgbd", "depth_mm"))
     obs, info = env.reset(seed=seed)
     for _ in range(steps):
