@@ -27,11 +27,28 @@ PROGRESS_COLUMNS = [
     "iteration", "timesteps", "wall_seconds", "success_rate", "episodes", "collision_rate", "ep_return_mean",
     "ep_len_mean",
     "policy_loss", "value_loss", "entropy_loss", "approx_kl", "clip_fraction", "explained_variance",
-    "rollout_seconds", "update_seconds",
+    "rollout_seconds", "update_seconds", "cpu_steal",
 ]
 _LOSS_KEYS = {"policy_loss": "train/policy_gradient_loss", "value_loss": "train/value_loss",
               "entropy_loss": "train/entropy_loss", "approx_kl": "train/approx_kl",
               "clip_fraction": "train/clip_fraction", "explained_variance": "train/explained_variance"}
+
+
+def cpu_jiffies() -> tuple[int, int] | None:
+    """(steal, total) CPU time since boot from /proc/stat (Linux), in jiffies. Steal is the time the
+    hypervisor gave to other guests: on a shared VM it slows every phase without any change here."""
+    try:
+        fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+    except (OSError, ValueError):
+        return None
+    return fields[7], sum(fields)
+
+
+def steal_fraction(start: tuple[int, int] | None, end: tuple[int, int] | None) -> float | None:
+    """The share of the machine's CPU time stolen between two cpu_jiffies() readings (None if unknown)."""
+    if start is None or end is None or end[1] <= start[1]:
+        return None
+    return round((end[0] - start[0]) / (end[1] - start[1]), 4)
 
 
 class StoppingRule:
@@ -70,6 +87,7 @@ class IterationCallback(BaseCallback):
 
     def _on_training_start(self) -> None:
         self.t0 = time.perf_counter()
+        self.jiffies0 = cpu_jiffies()
         with open(self.path, "w", newline="") as f:
             csv.writer(f).writerow(PROGRESS_COLUMNS)
 
@@ -77,6 +95,7 @@ class IterationCallback(BaseCallback):
         self._flush()
         self.successes, self.collisions, self.returns, self.lengths = [], [], [], []
         self.rollout_t0 = time.perf_counter()
+        self.rollout_jiffies = cpu_jiffies()
 
     def _on_step(self) -> bool:
         for done, info in zip(self.locals["dones"], self.locals["infos"]):
@@ -108,7 +127,8 @@ class IterationCallback(BaseCallback):
         if self.pending is None:
             return
         now = time.perf_counter()
-        row = dict(self.pending, wall_seconds=round(now - self.t0, 3), update_seconds=round(now - self.rollout_t1, 3))
+        row = dict(self.pending, wall_seconds=round(now - self.t0, 3), update_seconds=round(now - self.rollout_t1, 3),
+                   cpu_steal=steal_fraction(self.rollout_jiffies, cpu_jiffies()))
         values = self.model.logger.name_to_value
         row.update({k: float(values[v]) if v in values else float("nan") for k, v in _LOSS_KEYS.items()})
         with open(self.path, "a", newline="") as f:
@@ -184,6 +204,7 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
         "wall_seconds": end["wall_seconds"], "timesteps": int(end["timesteps"]), "iterations": end["iteration"],
         "total_wall_seconds": round(time.perf_counter() - t_start, 3),
         "final_success_rate": callback.rows[-1]["success_rate"] if callback.rows else None,
+        "cpu_steal": steal_fraction(getattr(callback, "jiffies0", None), cpu_jiffies()),
         "machine": machine(),
     }
     write_json(out / "summary.json", summary)

@@ -8,7 +8,7 @@ from stable_baselines3 import PPO
 
 from pipeline.cli import main
 from pipeline.config import env_config, ppo_config
-from pipeline.train import PROGRESS_COLUMNS, StoppingRule, evaluate, load_agent, train
+from pipeline.train import PROGRESS_COLUMNS, StoppingRule, evaluate, load_agent, steal_fraction, train
 
 
 @pytest.mark.parametrize("rates, met_at", [
@@ -33,6 +33,11 @@ def tiny_run(tmp_path_factory):
     return train("navigation", 0, out, env_config("tiny"), ppo)
 
 
+def test_steal_fraction():
+    assert steal_fraction((10, 1000), (30, 1200)) == 0.1  # 20 of 200 jiffies went to other guests
+    assert steal_fraction(None, (30, 1200)) is None and steal_fraction((10, 1000), (10, 1000)) is None
+
+
 def test_tiny_run_writes_every_file(tiny_run):
     out = tiny_run.run_dir
     for name in ["config.json", "command.txt", "git_revision.txt", "model.zip", "progress.csv", "summary.json"]:
@@ -43,8 +48,9 @@ def test_tiny_run_writes_every_file(tiny_run):
     assert [int(r["iteration"]) for r in rows] == [1, 2, 3, 4, 5]
     assert all(float(r["value_loss"]) > 0 for r in rows)  # each row holds its own update's losses
     assert all(0 <= float(r["collision_rate"]) <= 1 - float(r["success_rate"]) for r in rows)
+    assert all(0 <= float(r["cpu_steal"]) < 1 for r in rows)  # the hypervisor's share of the CPU (Linux)
     summary = json.loads((out / "summary.json").read_text())
-    for key in ["task", "seed", "converged", "wall_seconds", "timesteps", "iterations", "machine"]:
+    for key in ["task", "seed", "converged", "wall_seconds", "timesteps", "iterations", "cpu_steal", "machine"]:
         assert key in summary
     assert summary["converged"] is True and summary["iterations"] == 5 and summary["timesteps"] == 5 * 128
     config = json.loads((out / "config.json").read_text())
