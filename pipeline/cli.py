@@ -28,16 +28,16 @@ def _world_overrides(pairs: list[str]) -> dict:
 
     from pipeline.config import EnvConfig
 
-    types = {f.name: f.type for f in dataclasses.fields(EnvConfig)}
+    kinds = {f.name: type(f.default) for f in dataclasses.fields(EnvConfig)}  # int or float
     out = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
-        if not sep or key not in types:
-            raise ValueError(f"--set {pair!r}: expected FIELD=VALUE with FIELD one of {sorted(types)}")
+        if not sep or key not in kinds:
+            raise ValueError(f"--set {pair!r}: expected FIELD=VALUE with FIELD one of {sorted(kinds)}")
         try:
-            out[key] = int(value) if types[key] == "int" else float(value)
+            out[key] = kinds[key](value)
         except ValueError:
-            raise ValueError(f"--set {pair!r}: {key} takes a {types[key]}, got {value!r}") from None
+            raise ValueError(f"--set {pair!r}: {key} takes a {kinds[key].__name__}, got {value!r}") from None
     return out
 
 

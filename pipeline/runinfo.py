@@ -50,6 +50,23 @@ def machine() -> dict[str, Any]:
             "torch": torch.__version__, "platform": platform.platform()}
 
 
+def cpu_jiffies() -> tuple[int, int] | None:
+    """(steal, total) CPU time since boot from /proc/stat (Linux), in jiffies. Steal is the time the
+    hypervisor gave to other guests: on a shared VM it slows every phase without any change here."""
+    try:
+        fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+    except (OSError, ValueError):
+        return None
+    return fields[7], sum(fields)
+
+
+def steal_fraction(start: tuple[int, int] | None, end: tuple[int, int] | None) -> float | None:
+    """The share of the machine's CPU time stolen between two cpu_jiffies() readings (None if unknown)."""
+    if start is None or end is None or end[1] <= start[1]:
+        return None
+    return round((end[0] - start[0]) / (end[1] - start[1]), 4)
+
+
 def sha256(path: str | Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

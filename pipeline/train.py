@@ -20,7 +20,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMoni
 from pipeline.config import EnvConfig, PPOConfig, env_config
 from pipeline.env import TASKS, DroneEnv, check_task
 from pipeline.policies import policy_spec
-from pipeline.runinfo import SEED_BASE, machine, read_json, start_run, write_json
+from pipeline.runinfo import SEED_BASE, cpu_jiffies, machine, read_json, start_run, steal_fraction, write_json
 from pipeline.views import observation_space
 
 PROGRESS_COLUMNS = [
@@ -32,23 +32,6 @@ PROGRESS_COLUMNS = [
 _LOSS_KEYS = {"policy_loss": "train/policy_gradient_loss", "value_loss": "train/value_loss",
               "entropy_loss": "train/entropy_loss", "approx_kl": "train/approx_kl",
               "clip_fraction": "train/clip_fraction", "explained_variance": "train/explained_variance"}
-
-
-def cpu_jiffies() -> tuple[int, int] | None:
-    """(steal, total) CPU time since boot from /proc/stat (Linux), in jiffies. Steal is the time the
-    hypervisor gave to other guests: on a shared VM it slows every phase without any change here."""
-    try:
-        fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
-    except (OSError, ValueError):
-        return None
-    return fields[7], sum(fields)
-
-
-def steal_fraction(start: tuple[int, int] | None, end: tuple[int, int] | None) -> float | None:
-    """The share of the machine's CPU time stolen between two cpu_jiffies() readings (None if unknown)."""
-    if start is None or end is None or end[1] <= start[1]:
-        return None
-    return round((end[0] - start[0]) / (end[1] - start[1]), 4)
 
 
 class StoppingRule:
@@ -204,7 +187,7 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
         "wall_seconds": end["wall_seconds"], "timesteps": int(end["timesteps"]), "iterations": end["iteration"],
         "total_wall_seconds": round(time.perf_counter() - t_start, 3),
         "final_success_rate": callback.rows[-1]["success_rate"] if callback.rows else None,
-        "cpu_steal": steal_fraction(getattr(callback, "jiffies0", None), cpu_jiffies()),
+        "cpu_steal": steal_fraction(callback.jiffies0, cpu_jiffies()),
         "machine": machine(),
     }
     write_json(out / "summary.json", summary)

@@ -8,7 +8,8 @@ from stable_baselines3 import PPO
 
 from pipeline.cli import main
 from pipeline.config import env_config, ppo_config
-from pipeline.train import PROGRESS_COLUMNS, StoppingRule, evaluate, load_agent, steal_fraction, train
+from pipeline.runinfo import steal_fraction
+from pipeline.train import PROGRESS_COLUMNS, StoppingRule, evaluate, load_agent, train
 
 
 @pytest.mark.parametrize("rates, met_at", [

@@ -107,7 +107,7 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
         if "env" in r:
             worlds.setdefault(json.dumps(r["env"], sort_keys=True), []).append(r["_file"])
     if len(worlds) > 1:
-        groups = "; ".join(f"{', '.join(files)}" for files in worlds.values())
+        groups = "; ".join(", ".join(files) for files in worlds.values())
         raise ValueError(f"{results}: result files of {len(worlds)} different worlds (env configs): {groups}; "
                          "move the older ones to an archive folder")
     unrecorded = [r["_file"] for r in rs if "env" not in r]
