@@ -51,6 +51,17 @@ def test_report_means_spreads_reductions_and_missing_cells(tmp_path):
     assert "test cpu (2 cores)" in text
 
 
+def test_report_gives_the_stopping_rules_floor(tmp_path):
+    # 10 fine-tuning iterations of 1,000 steps after a 500-step dataset: the floor is 500 + 5 x 1,000.
+    results = tmp_path / "results"
+    _write(results, [_result("baseline", "search-rgb", 0, steps=55_000),
+                     _result("proposed", "search-rgb", 0, steps=10_500, iterations=10)])
+    text = build_report(results, tmp_path / "REPORT.md").read_text()
+    floor = next(line for line in text.splitlines() if line.startswith("| rgb | 1,000 |"))
+    assert "| 5,500 | 90.00 % | 80.91 % |" in floor  # 1 - 5,500 / 55,000; measured 1 - 10,500 / 55,000
+    assert next(line for line in text.splitlines() if line.startswith("| depth | missing | missing | missing"))
+
+
 def test_report_rejects_a_broken_result_file(tmp_path):
     (tmp_path / "r").mkdir()
     (tmp_path / "r" / "baseline-x-s0.json").write_text(json.dumps({"task": "x"}))

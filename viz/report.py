@@ -17,9 +17,11 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from pipeline.config import PPOConfig  # noqa: E402
 from viz.curves import ema  # noqa: E402
 
 SENSORS = ("depth", "rgbd", "rgb")
+RULE_ITERATIONS = PPOConfig().patience  # the stopping rule: success >= 90 % in 5 consecutive iterations
 TASK_NAMES = {"navigation": "TN depth", "search-depth": "TS depth", "search-rgbd": "TS RGB-D", "search-rgb": "TS RGB"}
 # The paper's numbers (Jang & Kim), for the columns beside ours.
 PAPER = {
@@ -147,6 +149,27 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
                      f"{cell(p, 'pretrain_seconds')} | {cell(p, 'finetune_seconds')} | {cell(p, 'wall_seconds')} | "
                      f"{reduction(b, p, 'wall_seconds')} | {cell(b, 'timesteps')} | {cell(p, 'timesteps')} | "
                      f"{reduction(b, p, 'timesteps')} | {PAPER['reduction'][sensor]} % |")
+    lines += [""]
+
+    # The stopping rule needs 5 iterations of fine-tuning even from a perfect pre-trained agent,
+    # so the proposed method can never cost fewer steps than the dataset plus those 5 rollouts.
+    lines += ["The stopping rule's floor: even a pre-trained agent that meets the rule at once fine-tunes for "
+              f"{RULE_ITERATIONS} iterations, so the proposed method costs at least its dataset plus "
+              f"{RULE_ITERATIONS} rollouts; that caps its possible reduction in steps against the baseline.", "",
+              "| sensor | iteration (env steps) | floor: dataset + 5 iterations | most reduction possible (steps) | "
+              "measured |", "|---|---|---|---|---|"]
+    for sensor in SENSORS:
+        task = f"search-{sensor}"
+        b = stats([r["timesteps"] for r in runs("baseline", task) if r["converged"]])
+        p = [r for r in runs("proposed", task) if r.get("iterations")]
+        if not p:
+            lines.append(f"| {sensor} | missing | missing | missing | missing |")
+            continue
+        iteration = statistics.fmean(r["finetune_timesteps"] / r["iterations"] for r in p)
+        floor = statistics.fmean(r["dataset_steps"] for r in p) + RULE_ITERATIONS * iteration
+        most = f"{100 * (1 - floor / b[0]):.2f} %" if b else "missing (no converged baseline)"
+        lines.append(f"| {sensor} | {iteration:,.0f} | {floor:,.0f} | {most} | "
+                     f"{reduction(runs('baseline', task), runs('proposed', task), 'timesteps')} |")
     lines += [""]
 
     lines += ["## Table 3: Phase 1 datasets", "", "One dataset per seed serves all three sensors.", "",
