@@ -151,13 +151,13 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
                      f"{reduction(b, p, 'timesteps')} | {PAPER['reduction'][sensor]} % |")
     lines += [""]
 
-    # The stopping rule needs 5 iterations of fine-tuning even from a perfect pre-trained agent,
-    # so the proposed method can never cost fewer steps than the dataset plus those 5 rollouts.
+    # The stopping rule needs RULE_ITERATIONS of fine-tuning even from a perfect pre-trained agent,
+    # so the proposed method can never cost fewer steps than its dataset plus those rollouts.
     lines += ["The stopping rule's floor: even a pre-trained agent that meets the rule at once fine-tunes for "
               f"{RULE_ITERATIONS} iterations, so the proposed method costs at least its dataset plus "
               f"{RULE_ITERATIONS} rollouts; that caps its possible reduction in steps against the baseline.", "",
-              "| sensor | iteration (env steps) | floor: dataset + 5 iterations | most reduction possible (steps) | "
-              "measured |", "|---|---|---|---|---|"]
+              f"| sensor | iteration (env steps) | floor: dataset + {RULE_ITERATIONS} iterations | "
+              "most reduction possible (steps) | measured |", "|---|---|---|---|---|"]
     for sensor in SENSORS:
         task = f"search-{sensor}"
         b = stats([r["timesteps"] for r in runs("baseline", task) if r["converged"]])
