@@ -159,17 +159,16 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
               f"| sensor | iteration (env steps) | floor: dataset + {RULE_ITERATIONS} iterations | "
               "most reduction possible (steps) | measured |", "|---|---|---|---|---|"]
     for sensor in SENSORS:
-        task = f"search-{sensor}"
-        b = stats([r["timesteps"] for r in runs("baseline", task) if r["converged"]])
-        p = [r for r in runs("proposed", task) if r.get("iterations")]
-        if not p:
+        base, prop = runs("baseline", f"search-{sensor}"), runs("proposed", f"search-{sensor}")
+        timed = [r for r in prop if r.get("iterations")]
+        if not timed:
             lines.append(f"| {sensor} | missing | missing | missing | missing |")
             continue
-        iteration = statistics.fmean(r["finetune_timesteps"] / r["iterations"] for r in p)
-        floor = statistics.fmean(r["dataset_steps"] for r in p) + RULE_ITERATIONS * iteration
+        b = stats([r["timesteps"] for r in base if r["converged"]])
+        iteration = statistics.fmean(r["finetune_timesteps"] / r["iterations"] for r in timed)
+        floor = statistics.fmean(r["dataset_steps"] for r in timed) + RULE_ITERATIONS * iteration
         most = f"{100 * (1 - floor / b[0]):.2f} %" if b else "missing (no converged baseline)"
-        lines.append(f"| {sensor} | {iteration:,.0f} | {floor:,.0f} | {most} | "
-                     f"{reduction(runs('baseline', task), runs('proposed', task), 'timesteps')} |")
+        lines.append(f"| {sensor} | {iteration:,.0f} | {floor:,.0f} | {most} | {reduction(base, prop, 'timesteps')} |")
     lines += [""]
 
     lines += ["## Table 3: Phase 1 datasets", "", "One dataset per seed serves all three sensors.", "",
