@@ -19,6 +19,7 @@ from pipeline.runinfo import read_json, write_json
 
 BASELINE_TASKS = ("navigation", "search-depth", "search-rgbd", "search-rgb")
 SENSORS = ("depth", "rgbd", "rgb")
+METHODS = ("baseline", "proposed")
 RESULTS = Path("reports/results")
 
 
@@ -97,8 +98,10 @@ def run_proposed(sensor: str, seed: int, runs: Path, results: Path, config: str,
     return result
 
 
-def plan(seeds: int, tasks: tuple[str, ...]) -> list[tuple[str, str, int]]:
-    """(method, task, seed), in the order of `tasks`, every seed completing its comparisons before the next."""
+def plan(seeds: int, tasks: tuple[str, ...], methods: tuple[str, ...] = METHODS) -> list[tuple[str, str, int]]:
+    """(method, task, seed), in the order of `tasks`, every seed completing its comparisons before the next.
+
+    `methods` picks a part of the grid, e.g. only the baselines, which do not depend on the transfer method."""
     jobs = []
     for seed in range(seeds):
         for task in tasks:
@@ -106,19 +109,23 @@ def plan(seeds: int, tasks: tuple[str, ...]) -> list[tuple[str, str, int]]:
                 jobs.append(("baseline", task, seed))
             else:
                 jobs += [("proposed", task, seed), ("baseline", task, seed)]
-    return jobs
+    return [job for job in jobs if job[0] in methods]
 
 
 def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str | Path = "runs/benchmark",
              results: str | Path = RESULTS, config: str = "default", max_steps: int | None = None,
-             episodes: int = 300, workers: int = 2, log=print) -> list[dict[str, Any]]:
+             episodes: int = 300, workers: int = 2, methods: tuple[str, ...] = METHODS,
+             log=print) -> list[dict[str, Any]]:
     runs, results = Path(runs), Path(results)
     results.mkdir(parents=True, exist_ok=True)
     unknown = sorted(set(tasks) - set(BASELINE_TASKS))
     if unknown:
         raise ValueError(f"unknown benchmark task(s) {unknown}; choose from {list(BASELINE_TASKS)}")
+    unknown = sorted(set(methods) - set(METHODS))
+    if unknown:
+        raise ValueError(f"unknown benchmark method(s) {unknown}; choose from {list(METHODS)}")
     done = []
-    for method, task, seed in plan(seeds, tasks):
+    for method, task, seed in plan(seeds, tasks, methods):
         path = result_path(results, method, task, seed)
         if path.exists():
             log(f"skip {method} {task} seed {seed}: {path} exists")

@@ -84,6 +84,9 @@ def test_plan_orders_each_seed_completely():
     jobs = plan(2, ("navigation", "search-rgb"))
     assert jobs == [("baseline", "navigation", 0), ("proposed", "search-rgb", 0), ("baseline", "search-rgb", 0),
                     ("baseline", "navigation", 1), ("proposed", "search-rgb", 1), ("baseline", "search-rgb", 1)]
+    assert plan(2, ("navigation", "search-rgb"), ("baseline",)) == [
+        ("baseline", "navigation", 0), ("baseline", "search-rgb", 0),
+        ("baseline", "navigation", 1), ("baseline", "search-rgb", 1)]
 
 
 def test_runner_skips_finished_runs_and_redoes_half_finished_ones(tmp_path):
@@ -102,3 +105,5 @@ def test_runner_skips_finished_runs_and_redoes_half_finished_ones(tmp_path):
     assert path.stat().st_mtime_ns == stamp and lines[0].startswith("skip")
     with pytest.raises(ValueError, match="search-thermal"):
         run_grid(1, ("search-thermal",), runs=runs, results=results)
+    with pytest.raises(ValueError, match="distilled"):
+        run_grid(1, ("navigation",), runs=runs, results=results, methods=("distilled",))
