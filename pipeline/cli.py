@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 from pathlib import Path
@@ -22,30 +23,51 @@ def _bench(args: argparse.Namespace) -> None:
     bench.print_table(results, args.json)
 
 
-def _world_overrides(pairs: list[str]) -> dict:
-    """`--set room_size=8 n_pillars=4` -> {"room_size": 8.0, "n_pillars": 4}, typed by EnvConfig's fields."""
-    import dataclasses
-
-    from pipeline.config import EnvConfig
-
-    kinds = {f.name: type(f.default) for f in dataclasses.fields(EnvConfig)}  # int or float
+def _field_overrides(pairs: list[str], cls: type, flag: str) -> dict:
+    """`--set room_size=8 n_pillars=4` -> {"room_size": 8.0, "n_pillars": 4}, typed by the dataclass's
+    defaults (int, float or bool; `none` where a field may be None, e.g. `--ppo target_kl=none`)."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
     out = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
-        if not sep or key not in kinds:
-            raise ValueError(f"--set {pair!r}: expected FIELD=VALUE with FIELD one of {sorted(kinds)}")
-        try:
-            out[key] = kinds[key](value)
-        except ValueError:
-            raise ValueError(f"--set {pair!r}: {key} takes a {kinds[key].__name__}, got {value!r}") from None
+        if not sep or key not in fields:
+            raise ValueError(f"{flag} {pair!r}: expected FIELD=VALUE with FIELD one of {sorted(fields)}")
+        default, optional = fields[key].default, "None" in str(fields[key].type)
+        kind = float if default is None else type(default)
+        if optional and value.lower() == "none":
+            out[key] = None
+        elif kind is bool:
+            if value.lower() not in ("true", "false"):
+                raise ValueError(f"{flag} {pair!r}: {key} takes true or false, got {value!r}")
+            out[key] = value.lower() == "true"
+        else:
+            try:
+                out[key] = kind(value)
+            except ValueError:
+                raise ValueError(f"{flag} {pair!r}: {key} takes a {kind.__name__}"
+                                 f"{' or none' if optional else ''}, got {value!r}") from None
     return out
+
+
+def _world_overrides(pairs: list[str]) -> dict:
+    from pipeline.config import EnvConfig
+
+    return _field_overrides(pairs, EnvConfig, "--set")
+
+
+def _ppo_overrides(pairs: list[str]) -> dict:
+    from pipeline.config import PPOConfig
+
+    return _field_overrides(pairs, PPOConfig, "--ppo")
 
 
 def _train(args: argparse.Namespace) -> None:
     from pipeline.config import env_config, ppo_config
     from pipeline.train import train
 
-    ppo = ppo_config(args.config, max_steps=args.max_steps, n_envs=args.workers)
+    # replace(), not ppo_config(), takes --ppo: ppo_config drops None (an unset flag), --ppo target_kl=none is not
+    ppo = dataclasses.replace(ppo_config(args.config, max_steps=args.max_steps, n_envs=args.workers),
+                              **_ppo_overrides(args.ppo))
     kind = "source" if args.task == "navigation" else "baseline"
     out = args.out or f"runs/{kind}/{args.task}-{args.config}-s{args.seed}"
     world = env_config(args.config, **_world_overrides(args.set))
@@ -145,8 +167,9 @@ def _finetune(args: argparse.Namespace) -> None:
 
     preset = "tiny" if args.config == "tiny" else "default"
     overrides = {**FINETUNE_OVERRIDES, "max_steps": args.max_steps, "n_envs": args.workers}
+    ppo = dataclasses.replace(ppo_config(preset, **overrides), **_ppo_overrides(args.ppo))
     out = args.out or f"runs/finetune/{Path(args.pretrained).name}"
-    s = finetune(args.pretrained, args.seed, out, ppo_config(preset, **overrides), sensor=args.sensor,
+    s = finetune(args.pretrained, args.seed, out, ppo, sensor=args.sensor,
                  progress_bar=not args.no_progress and sys.stdout.isatty()).summary
     print(f"{s['task']}: {'converged' if s['converged'] else 'NOT converged'}; "
           f"phase 1 {s['collect_seconds']:.0f} s ({s['dataset_steps']} steps), phase 2 {s['pretrain_seconds']:.0f} s "
@@ -204,6 +227,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--arch", choices=["mlp", *ARCHS], help="network (navigation: mlp; search: nature_cnn)")
     t.add_argument("--set", nargs="+", default=[], metavar="FIELD=VALUE",
                    help="change the world's EnvConfig fields (calibration), e.g. --set room_size=8 n_pillars=4")
+    t.add_argument("--ppo", nargs="+", default=[], metavar="FIELD=VALUE",
+                   help="change PPOConfig fields, e.g. --ppo learning_rate=1e-4 (baselines keep the defaults)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
 
@@ -255,6 +280,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--sensor", choices=["depth", "rgbd", "rgb"], help="refuse a run pre-trained for another sensor")
     f.add_argument("--config", default="default", choices=["default", "tiny"], help="PPO preset")
     f.add_argument("--workers", type=int, help="envs in subprocesses")
+    f.add_argument("--ppo", nargs="+", default=[], metavar="FIELD=VALUE",
+                   help="change PPOConfig fields over FINETUNE_OVERRIDES, e.g. --ppo learning_rate=3e-4 target_kl=none")
     f.add_argument("--no-progress", action="store_true")
     f.set_defaults(func=_finetune)
 

@@ -72,6 +72,21 @@ def test_another_sensor_or_a_non_pretraining_run_is_refused(pretrained, tiny_sou
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
+def test_finetune_cli_changes_ppo_fields_over_the_finetune_defaults(pretrained, tmp_path, capsys):
+    from pipeline.cli import main
+
+    out = tmp_path / "plain-ppo"
+    assert main(["finetune", "--pretrained", str(pretrained), "--config", "tiny", "--max-steps", "128", "--out",
+                 str(out), "--no-progress", "--ppo", "learning_rate=3e-4", "target_kl=none", "ent_coef=0.01"]) == 0
+    ppo = json.loads((out / "config.json").read_text())["ppo"]
+    assert ppo["learning_rate"] == 3e-4 and ppo["target_kl"] is None and ppo["ent_coef"] == 0.01
+    for bad, named in [("lr=1", "lr"), ("target_kl=small", "target_kl"), ("share_features=yes", "share_features")]:
+        assert main(["finetune", "--pretrained", str(pretrained), "--config", "tiny", "--out", str(tmp_path / "bad"),
+                     "--ppo", bad]) == 2
+        assert named in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
 def test_make_smoke_runs_the_chain(tmp_path):
     venv = Path(sys.executable).parent.parent
     proc = subprocess.run(["make", "-s", "smoke", f"VENV={venv}", f"SMOKE_DIR={tmp_path}", "WORKERS=2"], cwd=ROOT,
