@@ -10,6 +10,7 @@ from typing import Any
 
 import gymnasium as gym
 import torch
+from stable_baselines3.common.preprocessing import is_image_space, preprocess_obs
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
 from torch import nn
 
@@ -74,16 +75,27 @@ def policy_spec(task: str, arch: str | None = None, share_features: bool = False
                          "net_arch": {"pi": [], "vf": []}}
 
 
+def preprocess(policy, obs: torch.Tensor) -> torch.Tensor:
+    """SB3's `preprocess_obs`, once for actor and critic (SB3's `extract_features` repeats it for each).
+
+    Under bfloat16 autocast (Phase 2) images go from uint8 straight to bfloat16: the float32 copy,
+    its division and autocast's cast back cost more than the convolutions (RGB-D: 75 % of the
+    forward pass, `torch.profiler`)."""
+    if is_image_space(policy.observation_space) and policy.normalize_images:
+        bf16 = torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
+        return obs.to(torch.bfloat16 if bf16 else torch.float32) / 255.0
+    return preprocess_obs(obs, policy.observation_space, normalize_images=policy.normalize_images)
+
+
 def logits_and_value(policy, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The raw action logits (before Softmax) and the value of a batch of observations.
 
     `obs` is what `policy.obs_to_tensor` returns (channels first for images, not normalised).
     """
-    features = policy.extract_features(obs)
+    x = preprocess(policy, obs)
     if policy.share_features_extractor:
-        latent_pi, latent_vf = policy.mlp_extractor(features)
+        latent_pi, latent_vf = policy.mlp_extractor(policy.features_extractor(x))
     else:
-        pi_features, vf_features = features
-        latent_pi = policy.mlp_extractor.forward_actor(pi_features)
-        latent_vf = policy.mlp_extractor.forward_critic(vf_features)
+        latent_pi = policy.mlp_extractor.forward_actor(policy.pi_features_extractor(x))
+        latent_vf = policy.mlp_extractor.forward_critic(policy.vf_features_extractor(x))
     return policy.action_net(latent_pi), policy.value_net(latent_vf).squeeze(-1)

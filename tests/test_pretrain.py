@@ -226,3 +226,18 @@ def test_a_collection_and_its_relabel_round_train_together(rgbd_run, tiny_datase
     (other / MANIFEST).write_text(json.dumps(m))
     with pytest.raises(DatasetError, match=r"another world than .*room_size"):
         TransferDataModule([tiny_dataset, other], "rgbd")
+
+
+def test_logits_and_value_are_sb3s_and_bf16_stays_close_to_float32():
+    policy = build_policy("search-rgbd", env_config("tiny"), "nature_cnn", 0).policy
+    obs = torch.randint(0, 256, (8, *policy.observation_space.shape), dtype=torch.uint8,
+                        generator=torch.Generator().manual_seed(0))
+    with torch.no_grad():
+        logits, value = logits_and_value(policy, obs)
+        assert torch.allclose(torch.log_softmax(logits, -1), policy.get_distribution(obs).distribution.logits,
+                              atol=1e-6)
+        assert torch.allclose(value, policy.predict_values(obs).squeeze(-1), atol=1e-6)
+        with torch.autocast("cpu", dtype=torch.bfloat16):  # Phase 2's precision: images go to bf16 directly
+            logits16, value16 = logits_and_value(policy, obs)
+    assert logits16.dtype == torch.bfloat16
+    assert torch.allclose(logits16.float(), logits, atol=0.02) and torch.allclose(value16.float(), value, atol=0.02)
