@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.config import FINETUNE_OVERRIDES, env_config, ppo_config
-from pipeline.runinfo import read_json, write_json
+from pipeline.runinfo import read_json, sha256, write_json
 
 BASELINE_TASKS = ("navigation", "search-depth", "search-rgbd", "search-rgb")
 SENSORS = ("depth", "rgbd", "rgb")
@@ -49,6 +49,19 @@ def _fresh(path: Path) -> Path:
     return path
 
 
+def check_source(dataset: Path, source: Path) -> str:
+    """The source agent's sha256, if the dataset was collected with it: a dataset of a source agent
+    since retrained (a lost runs/ folder) would mix two sources in one table."""
+    from pipeline.train import model_path
+
+    current = sha256(model_path(source))
+    recorded = read_json(dataset / "manifest.json")["source"]["sha256"]
+    if recorded != current:
+        raise ValueError(f"{dataset}: collected with another source agent (sha256 {recorded[:12]}) than "
+                         f"{source} ({current[:12]}); move the dataset away to collect it again with this source")
+    return current
+
+
 def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, max_steps: int | None) -> dict:
     from pipeline.train import train
 
@@ -78,6 +91,7 @@ def run_proposed(sensor: str, seed: int, runs: Path, results: Path, config: str,
     manifest = read_json(dataset / "manifest.json") if (dataset / "manifest.json").exists() else {}
     if not manifest.get("complete"):
         collect(source, episodes, dataset, workers=workers, seed=seed, resume=dataset.exists())
+    source_sha256 = check_source(dataset, source)
     pre = _fresh(runs / "pretrain" / sensor / f"s{seed}")
     if not (pre / "summary.json").exists():
         pretrain(dataset, sensor, pre, seed=seed)
@@ -93,7 +107,7 @@ def run_proposed(sensor: str, seed: int, runs: Path, results: Path, config: str,
     result = {"task": f"search-{sensor}", "method": "proposed", "seed": seed, **{k: s[k] for k in keys},
               "timesteps": s["total_timesteps"], "wall_seconds": s["total_seconds"], "config": config,
               "env": _world(fine), "curve": _curve(fine), "machine": s["machine"],
-              "git_revision": _revision(fine), "pretrain_git_revision": _revision(pre)}
+              "git_revision": _revision(fine), "pretrain_git_revision": _revision(pre), "source_sha256": source_sha256}
     write_json(result_path(results, "proposed", f"search-{sensor}", seed), result)
     return result
 

@@ -1,10 +1,11 @@
 """The benchmark grid runner (resumable) and the report built from result files."""
 
 import json
+import shutil
 
 import pytest
 
-from pipeline.benchmark import plan, run_grid
+from pipeline.benchmark import check_source, plan, run_grid
 from pipeline.config import env_config
 from viz.report import build_report, load_results
 
@@ -107,3 +108,14 @@ def test_runner_skips_finished_runs_and_redoes_half_finished_ones(tmp_path):
         run_grid(1, ("search-thermal",), runs=runs, results=results)
     with pytest.raises(ValueError, match="distilled"):
         run_grid(1, ("navigation",), runs=runs, results=results, methods=("distilled",))
+
+
+def test_a_dataset_of_another_source_agent_is_refused(tiny_dataset, tiny_source, tmp_path):
+    assert check_source(tiny_dataset, tiny_source) == json.loads((tiny_dataset / "manifest.json").read_text())[
+        "source"]["sha256"]
+    retrained = tmp_path / "navigation"
+    shutil.copytree(tiny_source, retrained)
+    with open(retrained / "model.zip", "ab") as f:
+        f.write(b"another agent")
+    with pytest.raises(ValueError, match="collected with another source agent"):
+        check_source(tiny_dataset, retrained)
