@@ -14,7 +14,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import FINETUNE_OVERRIDES, env_config, ppo_config
+from pipeline.config import FINETUNE_OVERRIDES, PRETRAIN_PRESETS, env_config, ppo_config
 from pipeline.runinfo import read_json, sha256, write_json
 
 BASELINE_TASKS = ("navigation", "search-depth", "search-rgbd", "search-rgb")
@@ -94,7 +94,7 @@ def run_proposed(sensor: str, seed: int, runs: Path, results: Path, config: str,
     source_sha256 = check_source(dataset, source)
     pre = _fresh(runs / "pretrain" / sensor / f"s{seed}")
     if not (pre / "summary.json").exists():
-        pretrain(dataset, sensor, pre, seed=seed)
+        pretrain(dataset, sensor, pre, seed=seed, **PRETRAIN_PRESETS[config])
     fine = _fresh(runs / "finetune" / sensor / f"s{seed}")
     if (fine / "summary.json").exists():
         s = read_json(fine / "summary.json")

@@ -193,6 +193,13 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+# Phase 2 settings per preset (pretrain's keyword arguments): "tiny" keeps a grid of the tiny world tiny.
+PRETRAIN_PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": dict(max_epochs=2, eval_episodes=2),
+    "default": {},
+}
+
+
 # Phase 3 starts from a good policy: smaller, KL-bounded steps so the first updates, made while
 # the critic still adapts, do not wreck it, and little entropy bonus so it does not flatten it.
 FINETUNE_OVERRIDES: dict[str, Any] = dict(learning_rate=1e-4, ent_coef=0.001, target_kl=0.03)
@@ -205,4 +212,4 @@ def ppo_config(preset: str = "default", **overrides: Any) -> PPOConfig:
     return PPOConfig(**values)
 
 
-__all__ = ["EnvConfig", "PPOConfig", "PRESETS", "env_config", "ppo_config"]
+__all__ = ["EnvConfig", "PPOConfig", "PRESETS", "PRETRAIN_PRESETS", "env_config", "ppo_config"]

@@ -119,3 +119,22 @@ def test_a_dataset_of_another_source_agent_is_refused(tiny_dataset, tiny_source,
         f.write(b"another agent")
     with pytest.raises(ValueError, match="collected with another source agent"):
         check_source(tiny_dataset, retrained)
+
+
+def test_a_proposed_run_records_every_phase_and_is_skipped_after(tiny_dataset, tiny_source, tmp_path):
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    shutil.copytree(tiny_source, runs / "baseline" / "navigation" / "s0")  # the source, trained by the fixture
+    shutil.copytree(tiny_dataset, runs / "datasets" / "s0")  # its dataset: no collection here
+    [r] = run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),
+                   log=lambda _: None)
+    manifest = json.loads((tiny_dataset / "manifest.json").read_text())
+    assert r["source_sha256"] == manifest["source"]["sha256"]
+    assert r["dataset_steps"] == manifest["counts"]["steps"] and r["pretrain_epochs"] == 2  # the tiny preset's Phase 2
+    assert r["timesteps"] == r["dataset_steps"] + r["finetune_timesteps"] > r["finetune_timesteps"] > 0
+    assert r["wall_seconds"] == pytest.approx(r["collect_seconds"] + r["pretrain_seconds"] + r["finetune_seconds"],
+                                              rel=1e-6)
+    assert 0 <= r["pretrain_success_rate"] <= 1 and r["curve"][0][0] == 1
+    assert json.loads((results / "proposed-search-depth-s0.json").read_text()) == r
+    lines = []
+    assert run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),
+                    log=lines.append) == [] and lines[0].startswith("skip proposed")
