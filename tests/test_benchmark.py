@@ -16,6 +16,7 @@ def _result(method, task, seed, converged=True, seconds=100.0, steps=1000, **ext
          "curve": [[1, 4096, 0.5], [2, 8192, 0.95]]}
     if method == "proposed":
         r.update(collect_seconds=10.0, pretrain_seconds=20.0, finetune_seconds=seconds - 30, pretrain_epochs=40,
+                 pretrain_git_revision="abc",
                  pretrain_policy_loss=0.1, pretrain_value_loss=0.2, pretrain_success_rate=0.8, dataset_steps=500,
                  dataset_success_rate=0.9, finetune_timesteps=steps - 500)
     r.update(extra)
@@ -50,6 +51,8 @@ def test_report_means_spreads_reductions_and_missing_cells(tmp_path):
     assert "| TS RGB | 0, 1, 2* |" in text
     assert (tmp_path / "fig2_baseline.png").is_file() and (tmp_path / "fig3_finetune.png").is_file()
     assert "test cpu (2 cores)" in text
+    phase2 = next(line for line in text.splitlines() if line.startswith("| rgb |") and "s0: 0.5 (" in line)
+    assert "s0: 0.5 (abc), s1: 0.5 (abc)" in phase2  # 20 s over 40 epochs, per seed, with its Phase 2 code
 
 
 def test_report_gives_the_stopping_rules_floor(tmp_path):

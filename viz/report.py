@@ -183,13 +183,17 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
     lines += [""]
 
     lines += ["## Table 4: Phase 2 pre-training", "",
-              "| sensor | epochs | seconds | policy loss (eq. 2) | value loss (eq. 3) | "
-              "paper epochs / s / L_pi / L_v |",
-              "|---|---|---|---|---|---|"]
+              "| sensor | epochs | seconds | per seed: s per epoch (code revision) | policy loss (eq. 2) | "
+              "value loss (eq. 3) | paper epochs / s / L_pi / L_v |",
+              "|---|---|---|---|---|---|---|"]
     for sensor in SENSORS:
         p = runs("proposed", f"search-{sensor}")
+        # Seconds per epoch compare Phase 2's speed across runs that stopped at different epochs;
+        # the revision shows which code pre-trained (a resumed grid mixes them).
+        per = ", ".join(f"s{r['seed']}: {r['pretrain_seconds'] / r['pretrain_epochs']:.1f} "
+                        f"({r.get('pretrain_git_revision', '?')[:7]})" for r in p) or "missing"
         lines.append(f"| {sensor} | {fmt(stats([r['pretrain_epochs'] for r in p]))} | "
-                     f"{fmt(stats([r['pretrain_seconds'] for r in p]))} | "
+                     f"{fmt(stats([r['pretrain_seconds'] for r in p]))} | {per} | "
                      f"{fmt(stats([r['pretrain_policy_loss'] for r in p]), 3)} | "
                      f"{fmt(stats([r['pretrain_value_loss'] for r in p]), 3)} | {PAPER['epochs'][sensor]} / "
                      f"{PAPER['pretrain_seconds'][sensor]} / {PAPER['policy_loss'][sensor]} / "
