@@ -138,6 +138,7 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
         raise ValueError(f"unknown benchmark method(s) {unknown}; choose from {list(METHODS)}")
+    env_config(config), ppo_config(config)  # an unknown preset fails here, before any run
     done = []
     for method, task, seed in plan(seeds, tasks, methods):
         path = result_path(results, method, task, seed)

@@ -111,6 +111,8 @@ def test_runner_skips_finished_runs_and_redoes_half_finished_ones(tmp_path):
         run_grid(1, ("search-thermal",), runs=runs, results=results)
     with pytest.raises(ValueError, match="distilled"):
         run_grid(1, ("navigation",), runs=runs, results=results, methods=("distilled",))
+    with pytest.raises(ValueError, match="preset 'huge'"):
+        run_grid(1, ("navigation",), runs=runs, results=results, config="huge")
 
 
 def test_a_dataset_of_another_source_agent_is_refused(tiny_dataset, tiny_source, tmp_path):
