@@ -152,7 +152,7 @@ def _pretrain(args: argparse.Namespace) -> None:
 
     out = args.out or f"runs/pretrain/{args.sensor}-{args.arch}-s{args.seed}"
     s = pretrain(args.dataset, args.sensor, out, arch=args.arch, seed=args.seed, max_epochs=args.max_epochs,
-                 patience=args.patience, learning_rate=args.lr, batch_size=args.batch_size,
+                 patience=args.patience, min_delta=args.min_delta, learning_rate=args.lr, batch_size=args.batch_size,
                  eval_episodes=args.eval_episodes, env_cfg=env_config(args.config) if args.config else None,
                  progress=not args.no_progress and sys.stderr.isatty(), precision=args.precision,
                  frame_stack=args.frame_stack)
@@ -262,6 +262,8 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--out", help="run folder (default runs/pretrain/SENSOR-ARCH-sSEED)")
     pt.add_argument("--max-epochs", type=int, default=1000)
     pt.add_argument("--patience", type=int, default=30, help="early stopping on the validation loss")
+    pt.add_argument("--min-delta", type=float, default=0.0,
+                    help="least fall of the validation loss that resets the patience (default 0: any fall)")
     pt.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate (the paper's alpha)")
     pt.add_argument("--batch-size", type=int, default=256)
     pt.add_argument("--precision", default="bf16-mixed", choices=["bf16-mixed", "32-true"],

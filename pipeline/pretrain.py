@@ -230,13 +230,16 @@ def val_losses(module: PretrainModule, dm: TransferDataModule) -> tuple[float, f
 
 
 def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str | Path, arch: str = "nature_cnn",
-             seed: int = 0, max_epochs: int = 1000, patience: int = 30, learning_rate: float = 5e-4,
+             seed: int = 0, max_epochs: int = 1000, patience: int = 30, min_delta: float = 0.0,
+             learning_rate: float = 5e-4,
              batch_size: int = 256, eval_episodes: int = 100, env_cfg: EnvConfig | None = None, progress: bool = False,
              precision: str = "bf16-mixed", frame_stack: int | None = None) -> dict[str, Any]:
     """Phase 2 into a run folder: Lightning checkpoint, model.zip (SB3 PPO), metrics CSV, summary.json.
 
     `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on
     this project's CPU (1,630 against 675 samples/s, 3 RGB frames); "32-true" is plain float32.
+    `min_delta` is the least fall of the validation loss that counts as better and resets the
+    patience (0, the paper's rule: any fall; tiny falls can then keep a run going for hundreds of epochs).
     `frame_stack` (default: the dataset's env config) sets the target task's observation: a
     dataset holds single frames, so one serves any stack depth. Several datasets of one world
     (a collection and its relabel rounds) train together; the summary sums their steps and seconds.
@@ -252,7 +255,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     names = [str(p) for p in dm.paths]
     data = names[0] if len(names) == 1 else names
     out = start_run(out, {"phase": "pretrain", "dataset": data, "sensor": sensor, "task": task, "arch": arch,
-                          "seed": seed, "max_epochs": max_epochs, "patience": patience,
+                          "seed": seed, "max_epochs": max_epochs, "patience": patience, "min_delta": min_delta,
                           "learning_rate": learning_rate, "batch_size": batch_size, "precision": precision,
                           "env": cfg.to_dict(),
                           "train_episodes": dm.train_episodes, "val_episodes": dm.val_episodes})
@@ -271,7 +274,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     trainer = L.Trainer(
         max_epochs=max_epochs, accelerator="cpu", devices=1, precision=precision,
         logger=CSVLogger(out, name="", version="logs"),
-        callbacks=[EarlyStopping(monitor="val/loss", patience=patience, mode="min"), checkpoint],
+        callbacks=[EarlyStopping(monitor="val/loss", patience=patience, min_delta=min_delta, mode="min"), checkpoint],
         enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0,
         log_every_n_steps=1, deterministic=False)
     trainer.fit(module, datamodule=dm)

@@ -52,6 +52,14 @@ def test_short_pretraining_lowers_the_validation_loss(tiny_dataset, tmp_path, se
     assert PPO.load(tmp_path / "r" / "model.zip").observation_space.shape[0] == channels
 
 
+def test_a_fall_below_min_delta_does_not_reset_the_patience(tiny_dataset, tmp_path):
+    # Epoch 1 beats "no loss yet"; no later fall is 1e9, so patience 1 stops the run after epoch 2
+    # (the checkpoint still keeps the lower of the two losses).
+    s = pretrain(tiny_dataset, "depth", tmp_path / "d", max_epochs=8, patience=1, min_delta=1e9, eval_episodes=0)
+    assert s["epochs"] == 2 and s["best_epoch"] in (1, 2)
+    assert json.loads((tmp_path / "d" / "config.json").read_text())["min_delta"] == 1e9
+
+
 def test_one_dataset_serves_another_stack_depth(tiny_dataset, tiny_source, tmp_path):
     s = pretrain(tiny_dataset, "rgb", tmp_path / "k1", frame_stack=1, max_epochs=1, eval_episodes=2)
     model = PPO.load(tmp_path / "k1" / "model.zip")
