@@ -231,9 +231,9 @@ def val_losses(module: PretrainModule, dm: TransferDataModule) -> tuple[float, f
 
 def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str | Path, arch: str = "nature_cnn",
              seed: int = 0, max_epochs: int = 1000, patience: int = 30, min_delta: float = 0.0,
-             learning_rate: float = 5e-4,
-             batch_size: int = 256, eval_episodes: int = 100, env_cfg: EnvConfig | None = None, progress: bool = False,
-             precision: str = "bf16-mixed", frame_stack: int | None = None) -> dict[str, Any]:
+             learning_rate: float = 5e-4, batch_size: int = 256, eval_episodes: int = 100,
+             env_cfg: EnvConfig | None = None, progress: bool = False, precision: str = "bf16-mixed",
+             frame_stack: int | None = None) -> dict[str, Any]:
     """Phase 2 into a run folder: Lightning checkpoint, model.zip (SB3 PPO), metrics CSV, summary.json.
 
     `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on
