@@ -14,7 +14,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import FINETUNE_OVERRIDES, PRETRAIN_PRESETS, env_config, ppo_config
+from pipeline.config import FINETUNE_OVERRIDES, env_config, ppo_config, pretrain_config
 from pipeline.runinfo import read_json, sha256, write_json
 
 BASELINE_TASKS = ("navigation", "search-depth", "search-rgbd", "search-rgb")
@@ -94,7 +94,7 @@ def run_proposed(sensor: str, seed: int, runs: Path, results: Path, config: str,
     source_sha256 = check_source(dataset, source)
     pre = _fresh(runs / "pretrain" / sensor / f"s{seed}")
     if not (pre / "summary.json").exists():
-        pretrain(dataset, sensor, pre, seed=seed, **PRETRAIN_PRESETS[config])
+        pretrain(dataset, sensor, pre, seed=seed, **pretrain_config(config))
     fine = _fresh(runs / "finetune" / sensor / f"s{seed}")
     if (fine / "summary.json").exists():
         s = read_json(fine / "summary.json")
@@ -138,7 +138,7 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
         raise ValueError(f"unknown benchmark method(s) {unknown}; choose from {list(METHODS)}")
-    env_config(config), ppo_config(config)  # an unknown preset fails here, before any run
+    env_config(config), ppo_config(config), pretrain_config(config)  # an unknown preset fails here, before any run
     done = []
     for method, task, seed in plan(seeds, tasks, methods):
         path = result_path(results, method, task, seed)

@@ -214,6 +214,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dronekt", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
+    from pipeline.config import MIN_DELTA
     from pipeline.env import TASKS
     from pipeline.policies import ARCHS
 
@@ -262,8 +263,8 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--out", help="run folder (default runs/pretrain/SENSOR-ARCH-sSEED)")
     pt.add_argument("--max-epochs", type=int, default=1000)
     pt.add_argument("--patience", type=int, default=30, help="early stopping on the validation loss")
-    pt.add_argument("--min-delta", type=float, default=0.0,
-                    help="least fall of the validation loss that resets the patience (default 0: any fall)")
+    pt.add_argument("--min-delta", type=float, default=MIN_DELTA,
+                    help=f"least fall of the validation loss that resets the patience (default {MIN_DELTA}; 0 is the paper's rule)")
     pt.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate (the paper's alpha)")
     pt.add_argument("--batch-size", type=int, default=256)
     pt.add_argument("--precision", default="bf16-mixed", choices=["bf16-mixed", "32-true"],

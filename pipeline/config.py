@@ -193,6 +193,13 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+# Phase 2: the least fall of the summed validation MSE that resets the patience. Replayed on the six
+# benchmark pre-trainings of session 7 (docs/calibration.md), 0.02 leaves five stopping at the same
+# epoch with the same checkpoint and stops RGB seed 1 at 75 epochs instead of 246 (gains under 1 %
+# each kept resetting the paper's rule, which counts any fall), zero-shot 68 % against 66 %.
+MIN_DELTA = 0.02
+
+
 # Phase 2 settings per preset (pretrain's keyword arguments): "tiny" keeps a grid of the tiny world tiny.
 PRETRAIN_PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(max_epochs=2, eval_episodes=2),
@@ -212,4 +219,11 @@ def ppo_config(preset: str = "default", **overrides: Any) -> PPOConfig:
     return PPOConfig(**values)
 
 
-__all__ = ["EnvConfig", "PPOConfig", "PRESETS", "PRETRAIN_PRESETS", "env_config", "ppo_config"]
+def pretrain_config(preset: str = "default") -> dict[str, Any]:
+    """Phase 2's keyword arguments for `pretrain` under a preset."""
+    if preset not in PRETRAIN_PRESETS:
+        raise ValueError(f"unknown pre-training preset {preset!r}; choose from {sorted(PRETRAIN_PRESETS)}")
+    return dict(PRETRAIN_PRESETS[preset])
+
+
+__all__ = ["EnvConfig", "PPOConfig", "MIN_DELTA", "PRESETS", "PRETRAIN_PRESETS", "env_config", "ppo_config", "pretrain_config"]

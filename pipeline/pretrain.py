@@ -22,7 +22,7 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torch.nn import functional as F
 
-from pipeline.config import EnvConfig, ppo_config, world_diff
+from pipeline.config import MIN_DELTA, EnvConfig, ppo_config, world_diff
 from pipeline.dataset import Dataset, DatasetError
 from pipeline.env import ACTION_NAMES, DroneEnv
 from pipeline.policies import logits_and_value
@@ -230,7 +230,7 @@ def val_losses(module: PretrainModule, dm: TransferDataModule) -> tuple[float, f
 
 
 def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str | Path, arch: str = "nature_cnn",
-             seed: int = 0, max_epochs: int = 1000, patience: int = 30, min_delta: float = 0.0,
+             seed: int = 0, max_epochs: int = 1000, patience: int = 30, min_delta: float = MIN_DELTA,
              learning_rate: float = 5e-4, batch_size: int = 256, eval_episodes: int = 100,
              env_cfg: EnvConfig | None = None, progress: bool = False, precision: str = "bf16-mixed",
              frame_stack: int | None = None) -> dict[str, Any]:
@@ -239,7 +239,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on
     this project's CPU (1,630 against 675 samples/s, 3 RGB frames); "32-true" is plain float32.
     `min_delta` is the least fall of the validation loss that counts as better and resets the
-    patience (0, the paper's rule: any fall; tiny falls can then keep a run going for hundreds of epochs).
+    patience (0 is the paper's rule, any fall; see MIN_DELTA).
     `frame_stack` (default: the dataset's env config) sets the target task's observation: a
     dataset holds single frames, so one serves any stack depth. Several datasets of one world
     (a collection and its relabel rounds) train together; the summary sums their steps and seconds.

@@ -6,7 +6,7 @@ import shutil
 import pytest
 
 from pipeline.benchmark import check_source, plan, run_grid
-from pipeline.config import env_config
+from pipeline.config import PRESETS, PRETRAIN_PRESETS, TRAIN_PRESETS, env_config, pretrain_config
 from viz.report import build_report, load_results
 
 
@@ -113,6 +113,16 @@ def test_runner_skips_finished_runs_and_redoes_half_finished_ones(tmp_path):
         run_grid(1, ("navigation",), runs=runs, results=results, methods=("distilled",))
     with pytest.raises(ValueError, match="preset 'huge'"):
         run_grid(1, ("navigation",), runs=runs, results=results, config="huge")
+
+
+def test_every_preset_sets_the_world_ppo_and_phase_2():
+    # `--config NAME` picks one entry from each table; a name missing from one would fail mid-grid.
+    assert set(PRESETS) == set(TRAIN_PRESETS) == set(PRETRAIN_PRESETS)
+    settings = pretrain_config("tiny")
+    settings["max_epochs"] = 10**6  # a copy: a caller cannot change the preset for the next run
+    assert pretrain_config("tiny")["max_epochs"] == PRETRAIN_PRESETS["tiny"]["max_epochs"] < 10**6
+    with pytest.raises(ValueError, match="pre-training preset 'huge'"):
+        pretrain_config("huge")
 
 
 def test_a_dataset_of_another_source_agent_is_refused(tiny_dataset, tiny_source, tmp_path):
