@@ -84,6 +84,8 @@ def _evaluate(args: argparse.Namespace) -> None:
 
     from pipeline.train import evaluate, load_agent
 
+    if args.log and args.temperature != 1.0:
+        raise ValueError("evaluate --log flies the policy as collect does; it takes no --temperature")
     model, meta = load_agent(args.checkpoint, args.task)
     if args.log:  # the same flights, logged as a dataset
         from pipeline.collect import collect
@@ -96,7 +98,7 @@ def _evaluate(args: argparse.Namespace) -> None:
                   "deterministic": args.deterministic, "log": args.log,
                   "outcomes": dict(sorted(Counter(e["outcome"] for e in eps).items()))}
     else:
-        result = evaluate(model, meta, args.episodes, args.deterministic)
+        result = evaluate(model, meta, args.episodes, args.deterministic, temperature=args.temperature)
     if args.json:
         print(json.dumps(result))
     else:
@@ -237,6 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("checkpoint", help="a run folder or a model.zip")
     e.add_argument("--episodes", type=int, default=100)
     e.add_argument("--deterministic", action="store_true", help="argmax actions instead of sampling")
+    e.add_argument("--temperature", type=float, default=1.0,
+                   help="sample from softmax(logits / T): below 1 sharper (--deterministic is the limit 0)")
     e.add_argument("--task", choices=list(TASKS), help="refuse a checkpoint of another task")
     e.add_argument("--json", action="store_true", help="one JSON line")
     e.add_argument("--log", metavar="DIR", help="also write the flights as a dataset (same format as collect)")

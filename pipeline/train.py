@@ -231,9 +231,23 @@ def load_agent(path: str | Path, task: str | None = None) -> tuple[PPO, dict[str
     return model, meta
 
 
+def act(model: PPO, obs: np.ndarray, deterministic: bool = False, temperature: float = 1.0) -> int:
+    """The policy's action: argmax, or sampled from softmax(logits / temperature)."""
+    if deterministic or temperature == 1.0:
+        return int(model.predict(obs, deterministic=deterministic)[0])
+    with torch.no_grad():
+        obs_t, _ = model.policy.obs_to_tensor(obs)
+        logits = model.policy.get_distribution(obs_t).distribution.logits
+        return int(torch.distributions.Categorical(logits=logits / temperature).sample().item())
+
+
 def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: bool = False,
-             env_cfg: EnvConfig | None = None, seed_base: int = SEED_BASE["eval"]) -> dict[str, Any]:
-    """Fly `episodes` episodes on fresh worlds (the evaluation seed range)."""
+             env_cfg: EnvConfig | None = None, seed_base: int = SEED_BASE["eval"],
+             temperature: float = 1.0) -> dict[str, Any]:
+    """Fly `episodes` episodes on fresh worlds (the evaluation seed range). A `temperature` below 1
+    samples a sharper policy: what a target pre-trained on the source's logits / T would fly."""
+    if not (isinstance(temperature, (int, float)) and math.isfinite(temperature) and temperature > 0):
+        raise ValueError(f"temperature must be a positive number, got {temperature!r}")
     cfg = env_cfg or env_config(meta["env_config"])
     env = DroneEnv(task=meta["task"], config=cfg)
     successes, returns, lengths, outcomes = [], [], [], []
@@ -242,8 +256,7 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
             obs, _ = env.reset(seed=seed_base + k)
             total, done, info, steps = 0.0, False, {}, 0
             while not done:
-                action, _ = model.predict(obs, deterministic=deterministic)
-                obs, reward, terminated, truncated, info = env.step(int(action))
+                obs, reward, terminated, truncated, info = env.step(act(model, obs, deterministic, temperature))
                 total += reward
                 steps += 1
                 done = terminated or truncated
@@ -255,4 +268,5 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
         env.close()
     return {"success_rate": float(np.mean(successes)), "mean_return": float(np.mean(returns)),
             "mean_length": float(np.mean(lengths)), "episodes": episodes, "deterministic": deterministic,
+            "temperature": temperature,
             "outcomes": dict(sorted(Counter(outcomes).items()))}

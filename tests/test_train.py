@@ -8,8 +8,9 @@ from stable_baselines3 import PPO
 
 from pipeline.cli import main
 from pipeline.config import env_config, ppo_config
+from pipeline.env import DroneEnv
 from pipeline.runinfo import steal_fraction
-from pipeline.train import PROGRESS_COLUMNS, StoppingRule, evaluate, load_agent, train
+from pipeline.train import PROGRESS_COLUMNS, StoppingRule, act, evaluate, load_agent, train
 
 
 @pytest.mark.parametrize("rates, met_at", [
@@ -72,6 +73,21 @@ def test_run_loads_with_plain_ppo_and_evaluates(tiny_run):
     assert sum(result["outcomes"].values()) == 3 and set(result["outcomes"]) <= {"success", "collision", "flip",
                                                                                  "altitude", "truncated"}
     assert result["outcomes"].get("success", 0) == round(3 * result["success_rate"])
+
+
+def test_a_temperature_near_zero_flies_the_argmax_policy(tiny_run):
+    agent, meta = load_agent(tiny_run.run_dir, task="navigation")
+    env = DroneEnv(task="navigation", config=env_config("tiny"))
+    try:
+        observations = [env.reset(seed=k)[0] for k in range(20)]
+    finally:
+        env.close()
+    # The tiny run's policy is near uniform: sampling at T = 1 would miss the argmax often.
+    assert [act(agent, o, temperature=1e-6) for o in observations] == [act(agent, o, deterministic=True)
+                                                                      for o in observations]
+    assert evaluate(agent, meta, episodes=1, temperature=0.5)["temperature"] == 0.5
+    with pytest.raises(ValueError, match="temperature must be a positive number, got 0"):
+        evaluate(agent, meta, episodes=1, temperature=0)
 
 
 def test_evaluate_cli_json(tiny_run, capsys):
