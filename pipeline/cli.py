@@ -157,7 +157,7 @@ def _pretrain(args: argparse.Namespace) -> None:
                  patience=args.patience, min_delta=args.min_delta, learning_rate=args.lr, batch_size=args.batch_size,
                  eval_episodes=args.eval_episodes, env_cfg=env_config(args.config) if args.config else None,
                  progress=not args.no_progress and sys.stderr.isatty(), precision=args.precision,
-                 frame_stack=args.frame_stack)
+                 frame_stack=args.frame_stack, temperature=args.temperature)
     rate = f", pre-trained success rate {s['success_rate']:.1%}" if "success_rate" in s else ""
     print(f"{args.sensor}/{args.arch}: {s['epochs']} epochs in {s['wall_seconds']:.0f} s, val policy loss "
           f"{s['val_policy_loss']:.4f}, value loss {s['val_value_loss']:.4f}{rate} -> {out}")
@@ -273,6 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--batch-size", type=int, default=256)
     pt.add_argument("--precision", default="bf16-mixed", choices=["bf16-mixed", "32-true"],
                     help="bfloat16 autocast (2.4x faster on a CPU with AMX or AVX512-BF16) or float32")
+    pt.add_argument("--temperature", type=float, default=1.0,
+                    help="the saved policy samples from softmax(logits / T): below 1 sharper than the source")
     pt.add_argument("--frame-stack", type=int, help="frames per observation (default: the dataset's env config)")
     pt.add_argument("--eval-episodes", type=int, default=100, help="episodes for the success rate (Table 5)")
     pt.add_argument("--config", help="the target task's env preset; must match the dataset's")

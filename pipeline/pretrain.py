@@ -25,7 +25,7 @@ from torch.nn import functional as F
 from pipeline.config import MIN_DELTA, EnvConfig, ppo_config, world_diff
 from pipeline.dataset import Dataset, DatasetError
 from pipeline.env import ACTION_NAMES, DroneEnv
-from pipeline.policies import logits_and_value
+from pipeline.policies import check_temperature, logits_and_value, sharpen
 from pipeline.runinfo import machine, start_run, write_json
 from pipeline.views import stack_index
 
@@ -233,18 +233,21 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
              seed: int = 0, max_epochs: int = 1000, patience: int = 30, min_delta: float = MIN_DELTA,
              learning_rate: float = 5e-4, batch_size: int = 256, eval_episodes: int = 100,
              env_cfg: EnvConfig | None = None, progress: bool = False, precision: str = "bf16-mixed",
-             frame_stack: int | None = None) -> dict[str, Any]:
+             frame_stack: int | None = None, temperature: float = 1.0) -> dict[str, Any]:
     """Phase 2 into a run folder: Lightning checkpoint, model.zip (SB3 PPO), metrics CSV, summary.json.
 
     `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on
     this project's CPU (1,630 against 675 samples/s, 3 RGB frames); "32-true" is plain float32.
     `min_delta` is the least fall of the validation loss that counts as better and resets the
     patience (0 is the paper's rule, any fall; see MIN_DELTA).
+    `temperature` below 1 sharpens the saved policy (`sharpen`): it samples from softmax(logits / T),
+    the source's own policy at temperature T where the fit is good; the validation losses are the fit's.
     `frame_stack` (default: the dataset's env config) sets the target task's observation: a
     dataset holds single frames, so one serves any stack depth. Several datasets of one world
     (a collection and its relabel rounds) train together; the summary sums their steps and seconds.
     """
     task = SENSORS[check_sensor(sensor)]
+    check_temperature(temperature)
     t0 = time.perf_counter()
     dm = TransferDataModule(dataset, sensor, batch_size=batch_size, seed=seed, frame_stack=frame_stack)
     cfg = dm.env_config
@@ -257,6 +260,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     out = start_run(out, {"phase": "pretrain", "dataset": data, "sensor": sensor, "task": task, "arch": arch,
                           "seed": seed, "max_epochs": max_epochs, "patience": patience, "min_delta": min_delta,
                           "learning_rate": learning_rate, "batch_size": batch_size, "precision": precision,
+                          "temperature": temperature,
                           "env": cfg.to_dict(),
                           "train_episodes": dm.train_episodes, "val_episodes": dm.val_episodes})
     L.seed_everything(seed, verbose=False)
@@ -283,6 +287,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     module.load_state_dict(best["state_dict"])
     policy_loss, value_loss = val_losses(module, dm)
     model.policy.load_state_dict(module.policy.state_dict())
+    sharpen(model.policy, temperature)
     model.dronekt["pretrained_from"] = data
     model.save(out / "model.zip")
     train_seconds = time.perf_counter() - t0
@@ -291,7 +296,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
         "epochs": trainer.current_epoch, "best_epoch": int(best["epoch"]) + 1, "wall_seconds": round(train_seconds, 3),
         "load_seconds": round(dm.load_seconds, 3),
         "samples": {"train": len(dm.train_rows), "val": len(dm.val_rows)}, "frame_stack": dm.frame_stack,
-        "val_policy_loss": policy_loss, "val_value_loss": value_loss,
+        "val_policy_loss": policy_loss, "val_value_loss": value_loss, "temperature": temperature,
         "untrained_val_policy_loss": untrained[0], "untrained_val_value_loss": untrained[1],
         **dataset_totals(dm.datasets),
         "machine": machine(),

@@ -42,6 +42,26 @@ def test_model_zip_equals_the_lightning_checkpoint(rgbd_run, tiny_dataset):
     assert (out / "logs" / "metrics.csv").is_file()
 
 
+def test_a_temperature_sharpens_the_saved_policy_only(tiny_dataset, tmp_path):
+    out = tmp_path / "t"
+    s = pretrain(tiny_dataset, "depth", out, max_epochs=1, eval_episodes=0, temperature=0.5)
+    assert s["temperature"] == 0.5 and json.loads((out / "config.json").read_text())["temperature"] == 0.5
+    dm = TransferDataModule(tiny_dataset, "depth")
+    dm.setup()
+    obs = dm.batch(dm.val_rows[:16])[0]
+    module = PretrainModule(build_policy("search-depth", dm.env_config, "nature_cnn", 0).policy)
+    module.load_state_dict(torch.load(out / "checkpoints" / "best.ckpt", map_location="cpu",
+                                      weights_only=True)["state_dict"])
+    with torch.no_grad():
+        logits, value = logits_and_value(PPO.load(out / "model.zip", device="cpu").policy, obs)
+        fit_logits, fit_value = module(obs)
+    torch.testing.assert_close(logits, fit_logits / 0.5)  # the saved policy: the fit at T = 0.5
+    assert torch.equal(value, fit_value) and torch.equal(logits.argmax(-1), fit_logits.argmax(-1))
+    with pytest.raises(ValueError, match="temperature must be a positive number, got -1"):
+        pretrain(tiny_dataset, "depth", tmp_path / "bad", temperature=-1)
+    assert not (tmp_path / "bad").exists()  # refused before the run folder is made
+
+
 @pytest.mark.parametrize("arch", ARCHS)
 @pytest.mark.parametrize("sensor", ["depth", "rgbd", "rgb"])
 def test_short_pretraining_lowers_the_validation_loss(tiny_dataset, tmp_path, sensor, arch):
