@@ -245,7 +245,7 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
              env_cfg: EnvConfig | None = None, seed_base: int = SEED_BASE["eval"],
              temperature: float = 1.0) -> dict[str, Any]:
     """Fly `episodes` episodes on fresh worlds (the evaluation seed range). A `temperature` below 1
-    samples a sharper policy: what a target pre-trained on the source's logits / T would fly."""
+    samples a sharper policy: the one `pretrain --temperature T` saves (`policies.sharpen`)."""
     check_temperature(temperature)
     cfg = env_cfg or env_config(meta["env_config"])
     env = DroneEnv(task=meta["task"], config=cfg)
