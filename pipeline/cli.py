@@ -84,8 +84,9 @@ def _evaluate(args: argparse.Namespace) -> None:
 
     from pipeline.train import evaluate, load_agent
 
-    if args.log and args.temperature != 1.0:
-        raise ValueError("evaluate --log flies the policy as collect does; it takes no --temperature")
+    if args.temperature != 1.0 and (args.log or args.deterministic):
+        raise ValueError("evaluate --temperature samples actions: it goes with neither --deterministic "
+                         "nor --log (which flies the policy as collect does)")
     model, meta = load_agent(args.checkpoint, args.task)
     if args.log:  # the same flights, logged as a dataset
         from pipeline.collect import collect
@@ -268,7 +269,8 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--max-epochs", type=int, default=1000)
     pt.add_argument("--patience", type=int, default=30, help="early stopping on the validation loss")
     pt.add_argument("--min-delta", type=float, default=MIN_DELTA,
-                    help=f"least fall of the validation loss that resets the patience (default {MIN_DELTA}; 0 is the paper's rule)")
+                    help=f"least fall of the validation loss that resets the patience (default {MIN_DELTA}; "
+                         "0 is the paper's rule)")
     pt.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate (the paper's alpha)")
     pt.add_argument("--batch-size", type=int, default=256)
     pt.add_argument("--precision", default="bf16-mixed", choices=["bf16-mixed", "32-true"],

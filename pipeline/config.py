@@ -226,4 +226,5 @@ def pretrain_config(preset: str = "default") -> dict[str, Any]:
     return dict(PRETRAIN_PRESETS[preset])
 
 
-__all__ = ["EnvConfig", "PPOConfig", "MIN_DELTA", "PRESETS", "PRETRAIN_PRESETS", "env_config", "ppo_config", "pretrain_config"]
+__all__ = ["EnvConfig", "PPOConfig", "MIN_DELTA", "PRESETS", "PRETRAIN_PRESETS", "env_config", "ppo_config",
+           "pretrain_config"]

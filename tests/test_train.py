@@ -88,6 +88,7 @@ def test_a_temperature_near_zero_flies_the_argmax_policy(tiny_run):
     assert evaluate(agent, meta, episodes=1, temperature=0.5)["temperature"] == 0.5
     with pytest.raises(ValueError, match="temperature must be a positive number, got 0"):
         evaluate(agent, meta, episodes=1, temperature=0)
+    assert main(["evaluate", str(tiny_run.run_dir), "--deterministic", "--temperature", "0.5"]) == 2
 
 
 def test_evaluate_cli_json(tiny_run, capsys):
