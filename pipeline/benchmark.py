@@ -4,12 +4,15 @@ Cells: PPO from scratch (baseline) for navigation and the three target-search se
 (Table 1), and the proposed method for the three sensors (Tables 2-6): the navigation
 baseline of seed 0 is the source; each seed collects one dataset that serves all three
 sensors; each (sensor, seed) pre-trains and fine-tunes. A finished run leaves its result
-file and is skipped on a re-run; a run interrupted half-way is deleted and redone.
+file and is skipped on a re-run; a run interrupted half-way is deleted and redone; a finished
+run folder (or phase) is reused only if its config.json has the settings the grid asks for.
 """
 
 from __future__ import annotations
 
 import csv
+import inspect
+import json
 import shutil
 from pathlib import Path
 from typing import Any
@@ -49,6 +52,39 @@ def _fresh(path: Path) -> Path:
     return path
 
 
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """{"ppo": {"max_steps": 5}} -> {"ppo.max_steps": 5}, through JSON so that tuples compare as lists."""
+    out = {}
+    for k, v in json.loads(json.dumps(d)).items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def check_settings(run_dir: Path, expected: dict[str, Any]) -> None:
+    """A finished run folder is reused only if its config.json has the settings this grid asks for:
+    a default changed since (e.g. Phase 2's min_delta) would otherwise mix two settings in one table."""
+    recorded = _flat(read_json(run_dir / "config.json"))
+    diff = [f"{k} {recorded.get(k, 'not recorded')!r} (grid: {v!r})" for k, v in _flat(expected).items()
+            if k not in recorded or recorded[k] != v]
+    if diff:
+        raise ValueError(f"{run_dir}: finished under other settings than this grid's: {', '.join(diff)}; "
+                         "move the folder away to run it again")
+
+
+# The Phase 2 settings a pre-training folder records in its config.json.
+PRETRAIN_SETTINGS = ("arch", "max_epochs", "patience", "min_delta", "learning_rate", "batch_size", "precision",
+                     "temperature")
+
+
+def pretrain_settings(config: str) -> dict[str, Any]:
+    """pretrain's defaults under the preset's overrides, as its config.json records them."""
+    from pipeline.pretrain import pretrain
+
+    params = inspect.signature(pretrain).parameters
+    settings = {k: params[k].default for k in PRETRAIN_SETTINGS} | pretrain_config(config)
+    return {k: settings[k] for k in PRETRAIN_SETTINGS}
+
+
 def check_source(dataset: Path, source: Path) -> str:
     """The source agent's sha256, if the dataset was collected with it: a dataset of a source agent
     since retrained (a lost runs/ folder) would mix two sources in one table."""
@@ -66,10 +102,12 @@ def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, m
     from pipeline.train import train
 
     out = _fresh(runs / "baseline" / task / f"s{seed}")
+    env, ppo = env_config(config), ppo_config(config, max_steps=max_steps)
     if (out / "summary.json").exists():
+        check_settings(out, {"task": task, "seed": seed, "env": env.to_dict(), "ppo": ppo.to_dict()})
         s = read_json(out / "summary.json")
     else:
-        s = train(task, seed, out, env_config(config), ppo_config(config, max_steps=max_steps)).summary
+        s = train(task, seed, out, env, ppo).summary
     result = {"task": task, "method": "baseline", "seed": seed, "converged": s["converged"],
               "timesteps": s["timesteps"], "wall_seconds": s["wall_seconds"], "iterations": s["iterations"],
               "config": config, "env": _world(out), "curve": _curve(out), "machine": s["machine"],
@@ -93,13 +131,16 @@ def run_proposed(sensor: str, seed: int, runs: Path, results: Path, config: str,
         collect(source, episodes, dataset, workers=workers, seed=seed, resume=dataset.exists())
     source_sha256 = check_source(dataset, source)
     pre = _fresh(runs / "pretrain" / sensor / f"s{seed}")
-    if not (pre / "summary.json").exists():
+    if (pre / "summary.json").exists():
+        check_settings(pre, {"sensor": sensor, "seed": seed, **pretrain_settings(config)})
+    else:
         pretrain(dataset, sensor, pre, seed=seed, **pretrain_config(config))
     fine = _fresh(runs / "finetune" / sensor / f"s{seed}")
+    ppo = ppo_config(config, **FINETUNE_OVERRIDES, max_steps=max_steps)
     if (fine / "summary.json").exists():
+        check_settings(fine, {"pretrained": str(pre), "seed": seed, "ppo": ppo.to_dict()})
         s = read_json(fine / "summary.json")
     else:
-        ppo = ppo_config(config, **FINETUNE_OVERRIDES, max_steps=max_steps)
         s = finetune(pre, seed, fine, ppo).summary
     keys = ["converged", "collect_seconds", "pretrain_seconds", "finetune_seconds", "pretrain_epochs",
             "pretrain_policy_loss", "pretrain_value_loss", "pretrain_success_rate", "dataset_steps",

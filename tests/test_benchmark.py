@@ -107,6 +107,16 @@ def test_runner_skips_finished_runs_and_redoes_half_finished_ones(tmp_path):
     lines = []
     assert run_grid(1, ("navigation",), runs=runs, results=results, config="tiny", log=lines.append) == []
     assert path.stat().st_mtime_ns == stamp and lines[0].startswith("skip")
+    # A finished run folder without its result file (killed in between) gives the result again, unrun...
+    trained = (half / "model.zip").stat().st_mtime_ns
+    path.unlink()
+    [again] = run_grid(1, ("navigation",), runs=runs, results=results, config="tiny", log=lambda _: None)
+    assert again == done[0] and (half / "model.zip").stat().st_mtime_ns == trained
+    # ...but only under the settings the grid asks for: not a run of another step budget.
+    path.unlink()
+    with pytest.raises(ValueError, match=r"navigation/s0: finished under other settings.*ppo.max_steps"):
+        run_grid(1, ("navigation",), runs=runs, results=results, config="tiny", max_steps=4096, log=lambda _: None)
+    assert not path.exists() and (half / "model.zip").stat().st_mtime_ns == trained
     with pytest.raises(ValueError, match="search-thermal"):
         run_grid(1, ("search-thermal",), runs=runs, results=results)
     with pytest.raises(ValueError, match="distilled"):
@@ -153,3 +163,10 @@ def test_a_proposed_run_records_every_phase_and_is_skipped_after(tiny_dataset, t
     lines = []
     assert run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),
                     log=lines.append) == [] and lines[0].startswith("skip proposed")
+    # Phase 2 run under another rule than the grid's (here the paper's min_delta 0) is not reused.
+    (results / "proposed-search-depth-s0.json").unlink()
+    config = runs / "pretrain" / "depth" / "s0" / "config.json"
+    config.write_text(json.dumps({**json.loads(config.read_text()), "min_delta": 0.0}))
+    with pytest.raises(ValueError, match=r"depth/s0: finished under other settings.*min_delta 0.0 \(grid: 0.02\)"):
+        run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),
+                 log=lambda _: None)
