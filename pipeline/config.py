@@ -8,6 +8,13 @@ from dataclasses import dataclass
 from typing import Any
 
 
+def check_number(name: str, value: Any, zero: bool = False) -> Any:
+    """`value` if it is a finite number above 0 (at least 0 with `zero`), else a ValueError naming it."""
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and (value >= 0 if zero else value > 0)):
+        raise ValueError(f"{name} must be a {'non-negative' if zero else 'positive'} number, got {value!r}")
+    return value
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Difficulty and physics of one world. Every length is in metres, every angle in degrees."""
@@ -58,18 +65,14 @@ class EnvConfig:
             "fov_deg", "depth_range", "image_size", "max_steps", "success_distance",
         ]
         for name in positive:
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
-                raise ValueError(f"EnvConfig.{name} must be a positive number, got {value!r}")
+            check_number(f"EnvConfig.{name}", getattr(self, name))
         for name in ["n_pillars", "n_distractors", "n_partitions"]:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 0:
                 raise ValueError(f"EnvConfig.{name} must be a non-negative integer, got {value!r}")
         for name in ["min_start_distance", "yaw_rate", "success_bonus", "collision_penalty",
                      "time_penalty", "progress_scale"]:
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
-                raise ValueError(f"EnvConfig.{name} must be a non-negative number, got {value!r}")
+            check_number(f"EnvConfig.{name}", getattr(self, name), zero=True)
         if self.fov_deg >= 170:
             raise ValueError(f"EnvConfig.fov_deg must be below 170, got {self.fov_deg}")
         if self.physics_hz % self.control_hz or self.control_hz % self.agent_hz:
@@ -226,5 +229,5 @@ def pretrain_config(preset: str = "default") -> dict[str, Any]:
     return dict(PRETRAIN_PRESETS[preset])
 
 
-__all__ = ["EnvConfig", "PPOConfig", "MIN_DELTA", "PRESETS", "PRETRAIN_PRESETS", "env_config", "ppo_config",
-           "pretrain_config"]
+__all__ = ["EnvConfig", "PPOConfig", "MIN_DELTA", "PRESETS", "PRETRAIN_PRESETS", "check_number", "env_config",
+           "ppo_config", "pretrain_config"]

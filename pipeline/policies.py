@@ -6,7 +6,6 @@ weights load into PPO as they are.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import gymnasium as gym
@@ -14,6 +13,8 @@ import torch
 from stable_baselines3.common.preprocessing import is_image_space, preprocess_obs
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
 from torch import nn
+
+from pipeline.config import check_number
 
 ARCHS = ("nature_cnn", "impala")
 
@@ -102,16 +103,10 @@ def logits_and_value(policy, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     return policy.action_net(latent_pi), policy.value_net(latent_vf).squeeze(-1)
 
 
-def check_temperature(temperature: float) -> float:
-    if not (isinstance(temperature, (int, float)) and math.isfinite(temperature) and temperature > 0):
-        raise ValueError(f"temperature must be a positive number, got {temperature!r}")
-    return temperature
-
-
 @torch.no_grad()
 def sharpen(policy, temperature: float) -> None:
     """Scale the action head by 1 / temperature, in place: the policy then samples from
     softmax(logits / temperature), sharper below 1, and its argmax and value do not change."""
-    check_temperature(temperature)
+    check_number("temperature", temperature)
     policy.action_net.weight.div_(temperature)
     policy.action_net.bias.div_(temperature)

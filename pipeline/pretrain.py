@@ -22,10 +22,10 @@ from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torch.nn import functional as F
 
-from pipeline.config import MIN_DELTA, EnvConfig, ppo_config, world_diff
+from pipeline.config import MIN_DELTA, EnvConfig, check_number, ppo_config, world_diff
 from pipeline.dataset import Dataset, DatasetError
 from pipeline.env import ACTION_NAMES, DroneEnv
-from pipeline.policies import check_temperature, logits_and_value, sharpen
+from pipeline.policies import logits_and_value, sharpen
 from pipeline.runinfo import machine, start_run, write_json
 from pipeline.views import stack_index
 
@@ -247,7 +247,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     (a collection and its relabel rounds) train together; the summary sums their steps and seconds.
     """
     task = SENSORS[check_sensor(sensor)]
-    check_temperature(temperature)
+    check_number("temperature", temperature)
     t0 = time.perf_counter()
     dm = TransferDataModule(dataset, sensor, batch_size=batch_size, seed=seed, frame_stack=frame_stack)
     cfg = dm.env_config

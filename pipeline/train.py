@@ -17,9 +17,9 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
-from pipeline.config import EnvConfig, PPOConfig, env_config
+from pipeline.config import EnvConfig, PPOConfig, check_number, env_config
 from pipeline.env import TASKS, DroneEnv, check_task
-from pipeline.policies import check_temperature, policy_spec
+from pipeline.policies import policy_spec
 from pipeline.runinfo import SEED_BASE, cpu_jiffies, machine, read_json, start_run, steal_fraction, write_json
 from pipeline.views import observation_space
 
@@ -246,7 +246,7 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
              temperature: float = 1.0) -> dict[str, Any]:
     """Fly `episodes` episodes on fresh worlds (the evaluation seed range). A `temperature` below 1
     samples a sharper policy: the one `pretrain --temperature T` saves (`policies.sharpen`)."""
-    check_temperature(temperature)
+    check_number("temperature", temperature)
     cfg = env_cfg or env_config(meta["env_config"])
     env = DroneEnv(task=meta["task"], config=cfg)
     successes, returns, lengths, outcomes = [], [], [], []
