@@ -110,8 +110,8 @@ def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, m
         s = train(task, seed, out, env, ppo).summary
     result = {"task": task, "method": "baseline", "seed": seed, "converged": s["converged"],
               "timesteps": s["timesteps"], "wall_seconds": s["wall_seconds"], "iterations": s["iterations"],
-              "config": config, "env": _world(out), "curve": _curve(out), "machine": s["machine"],
-              "git_revision": _revision(out)}
+              "config": config, "env": _world(out), "curve": _curve(out), "cpu_steal": s.get("cpu_steal"),
+              "machine": s["machine"], "git_revision": _revision(out)}
     write_json(result_path(results, "baseline", task, seed), result)
     return result
 
@@ -147,7 +147,7 @@ def run_proposed(sensor: str, seed: int, runs: Path, results: Path, config: str,
             "dataset_success_rate", "finetune_timesteps", "iterations"]
     result = {"task": f"search-{sensor}", "method": "proposed", "seed": seed, **{k: s[k] for k in keys},
               "timesteps": s["total_timesteps"], "wall_seconds": s["total_seconds"], "config": config,
-              "env": _world(fine), "curve": _curve(fine), "machine": s["machine"],
+              "env": _world(fine), "curve": _curve(fine), "cpu_steal": s.get("cpu_steal"), "machine": s["machine"],
               "git_revision": _revision(fine), "pretrain_git_revision": _revision(pre), "source_sha256": source_sha256}
     write_json(result_path(results, "proposed", f"search-{sensor}", seed), result)
     return result

@@ -33,7 +33,7 @@ def test_report_means_spreads_reductions_and_missing_cells(tmp_path):
     results = tmp_path / "results"
     _write(results, [
         _result("baseline", "search-rgb", 0, seconds=1000, steps=100_000),
-        _result("baseline", "search-rgb", 1, seconds=3000, steps=300_000),
+        _result("baseline", "search-rgb", 1, seconds=3000, steps=300_000, cpu_steal=0.25),
         _result("baseline", "search-rgb", 2, converged=False, seconds=9999, steps=600_000),
         _result("proposed", "search-rgb", 0, seconds=100, steps=10_000),
         _result("proposed", "search-rgb", 1, seconds=300, steps=30_000),
@@ -49,6 +49,7 @@ def test_report_means_spreads_reductions_and_missing_cells(tmp_path):
     depth = next(line for line in text.splitlines() if line.startswith("| depth |") and "reduction" not in line)
     assert "missing" in depth
     assert "| TS RGB | 0, 1, 2* |" in text
+    assert "| s0: 1,000 (-), s1: 3,000 (25 %), s2: 9,999 (-) |" in text  # per seed, with the hypervisor's share
     assert (tmp_path / "fig2_baseline.png").is_file() and (tmp_path / "fig3_finetune.png").is_file()
     assert "test cpu (2 cores)" in text
     phase2 = next(line for line in text.splitlines() if line.startswith("| rgb |") and "s0: 0.5 (" in line)
@@ -103,6 +104,7 @@ def test_runner_skips_finished_runs_and_redoes_half_finished_ones(tmp_path):
     assert "left by a killed run" not in (half / "progress.csv").read_text()
     path = results / "baseline-navigation-s0.json"
     assert json.loads(path.read_text())["env"]["room_size"] == env_config("tiny").room_size
+    assert 0 <= done[0]["cpu_steal"] < 1  # the hypervisor's share of the CPU while it trained (Linux)
     stamp = path.stat().st_mtime_ns
     lines = []
     assert run_grid(1, ("navigation",), runs=runs, results=results, config="tiny", log=lines.append) == []

@@ -84,6 +84,10 @@ def cell(runs: list[dict], key: str, digits: int = 0, pct: bool = False) -> str:
     return f"{text} (n={len(conv)})" if conv else text
 
 
+def steal(r: dict) -> str:
+    return "-" if r.get("cpu_steal") is None else f"{100 * r['cpu_steal']:.0f} %"
+
+
 def reduction(base: list[dict], prop: list[dict], key: str) -> str:
     b = stats([r[key] for r in base if r["converged"]])
     p = stats([r[key] for r in prop if r["converged"]])
@@ -129,13 +133,17 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
 
     lines += ["## Table 1: training from scratch (baseline)", "",
               "Reproduce: `dronekt benchmark run --tasks navigation search-depth search-rgbd search-rgb`.", "",
-              "| task | seeds | wall seconds | env steps | paper (s, RTX 8000, 6 workers) |", "|---|---|---|---|---|"]
+              "| task | seeds | wall seconds | env steps | per seed: s (CPU steal) | paper (s, RTX 8000, 6 workers) |",
+              "|---|---|---|---|---|---|"]
     for task, name in TASK_NAMES.items():
         b = runs("baseline", task)
         seeds = ", ".join(f"{r['seed']}{'' if r['converged'] else '*'}" for r in b) or "-"
-        lines.append(f"| {name} | {seeds} | {cell(b, 'wall_seconds')} | {cell(b, 'timesteps')} | "
+        per_seed = ", ".join(f"s{r['seed']}: {r['wall_seconds']:,.0f} ({steal(r)})" for r in b) or "-"
+        lines.append(f"| {name} | {seeds} | {cell(b, 'wall_seconds')} | {cell(b, 'timesteps')} | {per_seed} | "
                      f"{PAPER['baseline_seconds'][task]:,} |")
-    lines += ["", "(* not converged within its step budget.)", ""]
+    lines += ["", "(* not converged within its step budget.) CPU steal: the share of the VM's CPU that the "
+              "hypervisor gave to other guests while the run trained (- where not recorded); it slows "
+              "a run and leaves its steps as they are, so compare seconds with it in mind.", ""]
 
     lines += ["## Table 2: baseline against the proposed method (Phase 1 + 2 + 3)", "",
               "Reproduce: `dronekt benchmark run` (all cells).", "",
@@ -211,10 +219,11 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
     lines += [""]
 
     lines += ["## Table 6: Phase 3 fine-tuning", "",
-              "| sensor | per seed (s) | mean s | mean env steps | paper mean s |", "|---|---|---|---|---|"]
+              "| sensor | per seed: s (CPU steal) | mean s | mean env steps | paper mean s |", "|---|---|---|---|---|"]
     for sensor in SENSORS:
         p = runs("proposed", f"search-{sensor}")
-        per = ", ".join(f"s{r['seed']}: {r['finetune_seconds']:,.0f}{'' if r['converged'] else '*'}" for r in p)
+        per = ", ".join(f"s{r['seed']}: {r['finetune_seconds']:,.0f}{'' if r['converged'] else '*'} ({steal(r)})"
+                        for r in p)
         lines.append(f"| {sensor} | {per or 'missing'} | {cell(p, 'finetune_seconds')} | "
                      f"{cell(p, 'finetune_timesteps')} | {PAPER['finetune_seconds'][sensor]:,} |")
     lines += [""]
