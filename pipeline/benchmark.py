@@ -53,9 +53,9 @@ def _fresh(path: Path) -> Path:
 
 
 def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """{"ppo": {"max_steps": 5}} -> {"ppo.max_steps": 5}, through JSON so that tuples compare as lists."""
+    """{"ppo": {"max_steps": 5}} -> {"ppo.max_steps": 5}."""
     out = {}
-    for k, v in json.loads(json.dumps(d)).items():
+    for k, v in d.items():
         out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
     return out
 
@@ -64,6 +64,7 @@ def check_settings(run_dir: Path, expected: dict[str, Any]) -> None:
     """A finished run folder is reused only if its config.json has the settings this grid asks for:
     a default changed since (e.g. Phase 2's min_delta) would otherwise mix two settings in one table."""
     recorded = _flat(read_json(run_dir / "config.json"))
+    expected = json.loads(json.dumps(expected))  # as config.json holds it: tuples become lists
     diff = [f"{k} {recorded.get(k, 'not recorded')!r} (grid: {v!r})" for k, v in _flat(expected).items()
             if k not in recorded or recorded[k] != v]
     if diff:
