@@ -84,9 +84,8 @@ def _evaluate(args: argparse.Namespace) -> None:
 
     from pipeline.train import evaluate, load_agent
 
-    if args.temperature != 1.0 and (args.log or args.deterministic):
-        raise ValueError("evaluate --temperature samples actions: it goes with neither --deterministic "
-                         "nor --log (which flies the policy as collect does)")
+    if args.temperature != 1.0 and args.log:  # evaluate() refuses it with --deterministic
+        raise ValueError("evaluate --temperature does not go with --log, which flies the policy as collect does")
     model, meta = load_agent(args.checkpoint, args.task)
     if args.log:  # the same flights, logged as a dataset
         from pipeline.collect import collect

@@ -231,8 +231,17 @@ def load_agent(path: str | Path, task: str | None = None) -> tuple[PPO, dict[str
     return model, meta
 
 
+def check_sampling(deterministic: bool, temperature: float) -> None:
+    """A temperature changes sampled actions only: with argmax it would be recorded but never used."""
+    check_number("temperature", temperature)
+    if deterministic and temperature != 1.0:
+        raise ValueError(f"temperature {temperature}: a temperature samples actions, so it does not go "
+                         "with deterministic (argmax) actions")
+
+
 def act(model: PPO, obs: np.ndarray, deterministic: bool = False, temperature: float = 1.0) -> int:
     """The policy's action: argmax, or sampled from softmax(logits / temperature)."""
+    check_sampling(deterministic, temperature)
     if deterministic or temperature == 1.0:
         return int(model.predict(obs, deterministic=deterministic)[0])
     with torch.no_grad():
@@ -246,7 +255,7 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
              temperature: float = 1.0) -> dict[str, Any]:
     """Fly `episodes` episodes on fresh worlds (the evaluation seed range). A `temperature` below 1
     samples a sharper policy: the one `pretrain --temperature T` saves (`policies.sharpen`)."""
-    check_number("temperature", temperature)
+    check_sampling(deterministic, temperature)
     cfg = env_cfg or env_config(meta["env_config"])
     env = DroneEnv(task=meta["task"], config=cfg)
     successes, returns, lengths, outcomes = [], [], [], []

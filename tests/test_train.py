@@ -75,7 +75,7 @@ def test_run_loads_with_plain_ppo_and_evaluates(tiny_run):
     assert result["outcomes"].get("success", 0) == round(3 * result["success_rate"])
 
 
-def test_a_temperature_near_zero_flies_the_argmax_policy(tiny_run):
+def test_a_temperature_near_zero_flies_the_argmax_policy(tiny_run, tmp_path):
     agent, meta = load_agent(tiny_run.run_dir, task="navigation")
     env = DroneEnv(task="navigation", config=env_config("tiny"))
     try:
@@ -88,7 +88,11 @@ def test_a_temperature_near_zero_flies_the_argmax_policy(tiny_run):
     assert evaluate(agent, meta, episodes=1, temperature=0.5)["temperature"] == 0.5
     with pytest.raises(ValueError, match="temperature must be a positive number, got 0"):
         evaluate(agent, meta, episodes=1, temperature=0)
+    with pytest.raises(ValueError, match="temperature 0.5: .* does not go with deterministic"):
+        evaluate(agent, meta, episodes=1, deterministic=True, temperature=0.5)
     assert main(["evaluate", str(tiny_run.run_dir), "--deterministic", "--temperature", "0.5"]) == 2
+    assert main(["evaluate", str(tiny_run.run_dir), "--log", str(tmp_path / "log"), "--temperature", "0.5"]) == 2
+    assert not (tmp_path / "log").exists()
 
 
 def test_evaluate_cli_json(tiny_run, capsys):
