@@ -164,6 +164,34 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20) -> di
     return results
 
 
+def bench_ppo(task: str = "search-rgb", config: str = "default", repeats: int = 2) -> dict:
+    """Seconds of one PPO rollout + update, then of the update alone over that rollout, in float32
+    and under bfloat16 autocast (alternated, `repeats` each): what a bf16 update would save."""
+    import torch
+
+    from pipeline.config import env_config, ppo_config
+    from pipeline.train import build_model, make_vec_env
+
+    cfg, ppo = env_config(config), ppo_config(config)
+    env = make_vec_env(task, cfg, ppo.n_envs, seed=0)
+    try:
+        model = build_model(task, env, ppo, seed=0, env_cfg=cfg)
+        t0 = time.perf_counter()
+        model.learn(total_timesteps=ppo.n_envs * ppo.n_steps)  # one iteration: fills the rollout buffer
+        results = {"iteration": {"seconds": round(time.perf_counter() - t0, 3), "env_steps": ppo.n_envs * ppo.n_steps}}
+        update: dict[str, list[float]] = {"float32": [], "bfloat16": []}
+        for _ in range(repeats):
+            for name in update:
+                t0 = time.perf_counter()
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=name == "bfloat16"):
+                    model.train()  # the update PPO.learn makes after each rollout, on the same buffer
+                update[name].append(round(time.perf_counter() - t0, 3))
+        results["update"] = {f"{name}_seconds": times for name, times in update.items()}
+    finally:
+        env.close()
+    return results
+
+
 def bench_viz(dataset: str, episode: int = 0) -> dict:
     """Recording speed for a dataset episode against its collection speed, and .rrd size per 100 steps."""
     import tempfile

@@ -18,6 +18,8 @@ def _bench(args: argparse.Namespace) -> None:
         results = bench.bench_collect(args.source or "runs/source/navigation-default-s0", args.episodes)
     elif args.what == "pretrain":
         results = bench.bench_pretrain(args.dataset or "datasets/navigation-default")
+    elif args.what == "ppo":
+        results = bench.bench_ppo(args.task, args.config)
     else:
         results = bench.bench_viz(args.dataset or "datasets/navigation-default")
     bench.print_table(results, args.json)
@@ -329,10 +331,11 @@ def build_parser() -> argparse.ArgumentParser:
     bm.set_defaults(func=_benchmark)
 
     b = sub.add_parser("bench", help="print speed figures")
-    b.add_argument("what", choices=["env", "collect", "pretrain", "viz"])
+    b.add_argument("what", choices=["env", "collect", "pretrain", "ppo", "viz"])
     b.add_argument("--source", help="collect: the source run (default: make source's)")
     b.add_argument("--dataset", help="pretrain, viz: the dataset (default: make collect's)")
     b.add_argument("--episodes", type=int, default=20, help="collect: episodes per measurement")
+    b.add_argument("--task", default="search-rgb", help="ppo: the task whose update is timed")
     b.add_argument("--config", default="default", help="env config preset")
     b.add_argument("--steps", type=int, default=2000)
     b.add_argument("--json", action="store_true", help="print one JSON object")

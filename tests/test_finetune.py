@@ -89,7 +89,10 @@ def test_finetune_cli_changes_ppo_fields_over_the_finetune_defaults(pretrained, 
 
 def test_make_smoke_runs_the_chain(tmp_path):
     venv = Path(sys.executable).parent.parent
-    proc = subprocess.run(["make", "-s", "smoke", f"VENV={venv}", f"SMOKE_DIR={tmp_path}", "WORKERS=2"], cwd=ROOT,
+    # -o: never reinstall into the venv running this test (a checkout's newer pyproject.toml would
+    # make `install` point the venv's editable install at that checkout).
+    proc = subprocess.run(["make", "-s", "-o", f"{venv}/.installed", "smoke", f"VENV={venv}", f"SMOKE_DIR={tmp_path}",
+                           "WORKERS=2"], cwd=ROOT,
                           capture_output=True, text=True, timeout=600,
                           env={**os.environ, "RERUN_ANALYTICS": "0"})
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
