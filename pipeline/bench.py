@@ -176,9 +176,10 @@ def bench_ppo(task: str = "search-rgb", config: str = "default", repeats: int = 
     env = make_vec_env(task, cfg, ppo.n_envs, seed=0)
     try:
         model = build_model(task, env, ppo, seed=0, env_cfg=cfg)
+        steps = ppo.n_envs * ppo.n_steps
         t0 = time.perf_counter()
-        model.learn(total_timesteps=ppo.n_envs * ppo.n_steps)  # one iteration: fills the rollout buffer
-        results = {"iteration": {"seconds": round(time.perf_counter() - t0, 3), "env_steps": ppo.n_envs * ppo.n_steps}}
+        model.learn(total_timesteps=steps)  # one iteration: fills the rollout buffer
+        results = {"iteration": {"seconds": round(time.perf_counter() - t0, 3), "env_steps": steps}}
         update: dict[str, list[float]] = {"float32": [], "bfloat16": []}
         for _ in range(repeats):
             for name in update:
