@@ -3,6 +3,7 @@
 import csv
 import json
 
+import numpy as np
 import pytest
 from stable_baselines3 import PPO
 
@@ -135,3 +136,37 @@ def test_train_cli_changes_the_world_with_set(tmp_path, capsys):
 def test_navigation_from_scratch_meets_the_rule(tmp_path):
     result = train("navigation", 0, tmp_path / "nav", env_config("default"), ppo_config("default"))
     assert result.summary["converged"], result.summary
+
+
+@pytest.mark.parametrize("task, arch", [("search-depth", None), ("search-rgbd", None), ("search-rgb", None),
+                                        ("search-rgb", "impala")])
+def test_target_policy_computes_what_sb3s_cnn_policy_does_bit_for_bit(task, arch):
+    """TargetCnnPolicy only preprocesses once: PPO's losses and gradients must not change at all."""
+    import torch
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from pipeline.policies import TargetCnnPolicy, policy_spec
+    from pipeline.train import build_model
+
+    cfg, ppo = env_config("tiny"), ppo_config("tiny")
+    env = DummyVecEnv([lambda: DroneEnv(task=task, config=cfg)])
+    ours = build_model(task, env, ppo, seed=0, arch=arch, env_cfg=cfg)
+    assert isinstance(ours.policy, TargetCnnPolicy)
+    _, kwargs = policy_spec(task, arch)
+    sb3 = PPO("CnnPolicy", env, policy_kwargs=kwargs, seed=0, device="cpu")
+    sb3.policy.load_state_dict(ours.policy.state_dict())
+    sb3.policy.to(memory_format=torch.channels_last)  # as build_model leaves ours
+    frames = [ours.env.reset()]
+    for step in range(7):
+        frames.append(ours.env.step([step % 4])[0])
+    obs = torch.as_tensor(np.concatenate(frames))  # 8 real observations, channels first, uint8
+    assert obs.dtype == torch.uint8 and obs.float().std() > 0
+    actions = torch.arange(8) % 4
+    grads = []
+    for policy in (ours.policy, sb3.policy):
+        values, log_prob, entropy = policy.evaluate_actions(obs, actions)
+        policy.zero_grad()
+        (values.sum() + log_prob.sum() + entropy.sum()).backward()
+        grads.append([values, log_prob, entropy] + [p.grad for p in policy.parameters()])
+    assert all(torch.equal(a, b) for a, b in zip(*grads))
+    env.close()
