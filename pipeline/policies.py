@@ -110,14 +110,15 @@ class TargetCnnPolicy(ActorCriticCnnPolicy):
 def logits_and_value(policy, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The raw action logits (before Softmax) and the value of a batch of observations.
 
-    `obs` is what `policy.obs_to_tensor` returns (channels first for images, not normalised).
+    `obs` is what `policy.obs_to_tensor` returns (channels first for images, not normalised); the
+    policy's own `extract_features` preprocesses it (once, for a TargetCnnPolicy).
     """
-    x = preprocess(policy, obs)
+    features = policy.extract_features(obs)
     if policy.share_features_extractor:
-        latent_pi, latent_vf = policy.mlp_extractor(policy.features_extractor(x))
+        latent_pi, latent_vf = policy.mlp_extractor(features)
     else:
-        latent_pi = policy.mlp_extractor.forward_actor(policy.pi_features_extractor(x))
-        latent_vf = policy.mlp_extractor.forward_critic(policy.vf_features_extractor(x))
+        latent_pi = policy.mlp_extractor.forward_actor(features[0])
+        latent_vf = policy.mlp_extractor.forward_critic(features[1])
     return policy.action_net(latent_pi), policy.value_net(latent_vf).squeeze(-1)
 
 
