@@ -15,7 +15,7 @@ PRETRAINED ?= $(RUNS)/pretrain/$(SENSOR)-$(ARCH)-$(CONFIG)-s$(SEED)
 FINETUNED ?= $(RUNS)/finetune/$(SENSOR)-$(ARCH)-$(CONFIG)-s$(SEED)
 DRONEKT := $(BIN)/dronekt
 
-.PHONY: install test test-slow lint bench smoke source baseline collect pretrain finetune viz benchmark report schemas
+.PHONY: install test test-slow lint bench bench-ppo smoke source baseline collect pretrain finetune viz benchmark report schemas
 
 install: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
@@ -37,6 +37,9 @@ lint: install
 
 bench: install
 	$(DRONEKT) bench env --config $(CONFIG)
+
+bench-ppo: install
+	$(DRONEKT) bench ppo --task search-$(SENSOR) --config $(CONFIG)
 
 source: install
 	$(DRONEKT) train --task navigation --seed $(SEED) --config $(CONFIG) --out $(SOURCE)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import json
 import time
 
@@ -165,11 +166,16 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20) -> di
 
 
 def bench_ppo(task: str = "search-rgb", config: str = "default", repeats: int = 2) -> dict:
-    """Seconds of one PPO rollout + update, then of the update alone over that rollout, in float32
-    and under bfloat16 autocast (alternated, `repeats` each): what a bf16 update would save."""
+    """Seconds of one PPO rollout + update, then of the update alone over that rollout, alternated
+    `repeats` times: our policy in float32, the same under bfloat16 autocast (what a bf16 update
+    would save), and, for image tasks, SB3's own CnnPolicy with the same weights (what
+    TargetCnnPolicy saves). Every timed update starts from the same weights, optimiser state and
+    minibatch order, so `identical_to_sb3` says whether ours and SB3's ended with equal weights."""
     import torch
+    from stable_baselines3.common.policies import ActorCriticCnnPolicy
 
     from pipeline.config import env_config, ppo_config
+    from pipeline.policies import TargetCnnPolicy
     from pipeline.train import build_model, make_vec_env
 
     cfg, ppo = env_config(config), ppo_config(config)
@@ -180,14 +186,32 @@ def bench_ppo(task: str = "search-rgb", config: str = "default", repeats: int = 
         t0 = time.perf_counter()
         model.learn(total_timesteps=steps)  # one iteration: fills the rollout buffer
         results = {"iteration": {"seconds": round(time.perf_counter() - t0, 3), "env_steps": steps}}
-        update: dict[str, list[float]] = {"float32": [], "bfloat16": []}
+        ours = model.policy
+        policies = {"float32": ours, "bfloat16": ours}
+        if isinstance(ours, TargetCnnPolicy):
+            sb3 = ActorCriticCnnPolicy(ours.observation_space, ours.action_space, model.lr_schedule,
+                                       **model.policy_kwargs)
+            sb3.to(memory_format=torch.channels_last)  # as build_model leaves ours
+            policies["sb3_cnn_policy"] = sb3
+        start = copy.deepcopy((ours.state_dict(), ours.optimizer.state_dict()))
+        update: dict[str, list[float]] = {name: [] for name in policies}
+        after: dict[str, dict] = {}
         for _ in range(repeats):
-            for name in update:
+            for name, policy in policies.items():
+                policy.load_state_dict(start[0])
+                policy.optimizer.load_state_dict(start[1])
+                model.policy = policy
+                np.random.seed(0)  # the rollout buffer's minibatch order
                 t0 = time.perf_counter()
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=name == "bfloat16"):
                     model.train()  # the update PPO.learn makes after each rollout, on the same buffer
                 update[name].append(round(time.perf_counter() - t0, 3))
+                after[name] = copy.deepcopy(policy.state_dict())
+        model.policy = ours
         results["update"] = {f"{name}_seconds": times for name, times in update.items()}
+        if "sb3_cnn_policy" in after:
+            results["update"]["identical_to_sb3"] = all(
+                torch.equal(a, after["sb3_cnn_policy"][k]) for k, a in after["float32"].items())
     finally:
         env.close()
     return results

@@ -62,8 +62,10 @@ class ImpalaCNN(BaseFeaturesExtractor):
         return self.linear(self.cnn(observations.contiguous(memory_format=torch.channels_last)))
 
 
-def policy_spec(task: str, arch: str | None = None, share_features: bool = False) -> tuple[str, dict[str, Any]]:
-    """(SB3 policy name, policy_kwargs) for a task. Navigation: the paper's FCN of 2x256."""
+def policy_spec(task: str, arch: str | None = None,
+                share_features: bool = False) -> tuple[str | type[ActorCriticCnnPolicy], dict[str, Any]]:
+    """(SB3 policy, policy_kwargs) for a task. Navigation: SB3's MlpPolicy as the paper's FCN of
+    2x256; target search: TargetCnnPolicy."""
     if task == "navigation":
         if arch not in (None, "mlp"):
             raise ValueError(f"the navigation task uses the 'mlp' architecture, got arch={arch!r}")

@@ -223,15 +223,17 @@ def test_200_envs_leave_no_client_connected():
     assert not any(p.isConnected(c) for c in set(clients))
 
 
-def test_bench_ppo_times_the_update_in_both_precisions(capsys):
+def test_bench_ppo_times_the_update_in_both_precisions_and_against_sb3s_policy(capsys):
     from pipeline.cli import main
 
     assert main(["bench", "ppo", "--task", "search-depth", "--config", "tiny", "--json"]) == 0
     results = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert results["iteration"]["env_steps"] == 128 and results["iteration"]["seconds"] > 0
     update = results["update"]
-    assert len(update["float32_seconds"]) == len(update["bfloat16_seconds"]) == 2
-    assert min(update["float32_seconds"] + update["bfloat16_seconds"]) > 0
+    times = [update[f"{name}_seconds"] for name in ("float32", "bfloat16", "sb3_cnn_policy")]
+    assert [len(t) for t in times] == [2, 2, 2] and min(sum(times, [])) > 0
+    # A whole PPO update (every minibatch, Adam step and clip) with SB3's CnnPolicy ends where ours does.
+    assert update["identical_to_sb3"] is True
 
 
 def test_bench_env_json(capsys):

@@ -150,23 +150,25 @@ def test_target_policy_computes_what_sb3s_cnn_policy_does_bit_for_bit(task, arch
 
     cfg, ppo = env_config("tiny"), ppo_config("tiny")
     env = DummyVecEnv([lambda: DroneEnv(task=task, config=cfg)])
-    ours = build_model(task, env, ppo, seed=0, arch=arch, env_cfg=cfg)
-    assert isinstance(ours.policy, TargetCnnPolicy)
-    _, kwargs = policy_spec(task, arch)
-    sb3 = PPO("CnnPolicy", env, policy_kwargs=kwargs, seed=0, device="cpu")
-    sb3.policy.load_state_dict(ours.policy.state_dict())
-    sb3.policy.to(memory_format=torch.channels_last)  # as build_model leaves ours
-    frames = [ours.env.reset()]
-    for step in range(7):
-        frames.append(ours.env.step([step % 4])[0])
-    obs = torch.as_tensor(np.concatenate(frames))  # 8 real observations, channels first, uint8
-    assert obs.dtype == torch.uint8 and obs.float().std() > 0
-    actions = torch.arange(8) % 4
-    grads = []
-    for policy in (ours.policy, sb3.policy):
-        values, log_prob, entropy = policy.evaluate_actions(obs, actions)
-        policy.zero_grad()
-        (values.sum() + log_prob.sum() + entropy.sum()).backward()
-        grads.append([values, log_prob, entropy] + [p.grad for p in policy.parameters()])
-    assert all(torch.equal(a, b) for a, b in zip(*grads))
-    env.close()
+    try:
+        ours = build_model(task, env, ppo, seed=0, arch=arch, env_cfg=cfg)
+        assert isinstance(ours.policy, TargetCnnPolicy)
+        _, kwargs = policy_spec(task, arch)
+        sb3 = PPO("CnnPolicy", env, policy_kwargs=kwargs, seed=0, device="cpu")
+        sb3.policy.load_state_dict(ours.policy.state_dict())
+        sb3.policy.to(memory_format=torch.channels_last)  # as build_model leaves ours
+        frames = [ours.env.reset()]
+        for step in range(7):
+            frames.append(ours.env.step([step % 4])[0])
+        obs = torch.as_tensor(np.concatenate(frames))  # 8 real observations, channels first, uint8
+        assert obs.dtype == torch.uint8 and obs.float().std() > 0
+        actions = torch.arange(8) % 4
+        grads = []
+        for policy in (ours.policy, sb3.policy):
+            values, log_prob, entropy = policy.evaluate_actions(obs, actions)
+            policy.zero_grad()
+            (values.sum() + log_prob.sum() + entropy.sum()).backward()
+            grads.append([values, log_prob, entropy] + [p.grad for p in policy.parameters()])
+        assert all(torch.equal(a, b) for a, b in zip(*grads))
+    finally:
+        env.close()
