@@ -199,7 +199,7 @@ def bench_ppo(task: str = "search-rgb", config: str = "default", repeats: int = 
         for _ in range(repeats):
             for name, policy in policies.items():
                 policy.load_state_dict(start[0])
-                policy.optimizer.load_state_dict(start[1])
+                policy.optimizer.load_state_dict(copy.deepcopy(start[1]))  # it adopts, then steps, the tensors
                 model.policy = policy
                 np.random.seed(0)  # the rollout buffer's minibatch order
                 t0 = time.perf_counter()
