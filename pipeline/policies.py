@@ -99,8 +99,9 @@ def preprocess(policy, obs: torch.Tensor) -> torch.Tensor:
 class TargetCnnPolicy(ActorCriticCnnPolicy):
     """SB3's CnnPolicy, but for the one `preprocess` shared by actor and critic. In a PPO update on
     3 stacked RGB frames, SB3's two float32 copies, their divisions and the channels-last copies of
-    float images took 35 % of the seconds (`torch.profiler`: aten::copy_ and aten::div); this
-    policy's update took 20.9 and 18.7 s against SB3's 27.1 and 29.3 s on the same rollout."""
+    float images took 35 % of the seconds (`torch.profiler`: aten::copy_ and aten::div). On the
+    same rollout this policy's update took 18.4 and 19.2 s against SB3's 27.3 and 27.7 s, and
+    ended with the same weights (`dronekt bench ppo --task search-rgb`)."""
 
     def extract_features(self, obs: torch.Tensor, features_extractor: BaseFeaturesExtractor | None = None):
         x = preprocess(self, obs)
