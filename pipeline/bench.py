@@ -121,46 +121,53 @@ def _step_only(source: str, steps: int, seed: int) -> None:
     env.close()
 
 
-def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20) -> dict:
-    """Seconds (and MB/s) to load a dataset into memory, and training samples/s per architecture."""
+def _gather_4d(dm, rows):
+    """TransferDataModule.batch as it was up to revision e08f03e: the frame stacks gathered by
+    indexing the (N, C, H, W) tensor with a (B, k) index; kept here as the "old" side of the A/B."""
+    obs = dm.frames[dm.stack[rows]].flatten(1, 2)
+    return obs.contiguous(memory_format=__import__("torch").channels_last), dm.logits[rows], dm.value[rows]
+
+
+def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs=None) -> dict:
+    """Seconds to load a dataset, then per sensor and architecture the training samples/s of whole
+    Phase 2 steps (batch gather, forward, backward, Adam), alternated: "old" (the 4-D gather, bf16),
+    "new" (TransferDataModule.batch, bf16) and the new gather in float32; and the seconds of one epoch
+    at the new rate. What an epoch costs, times the epochs early stopping runs, is Phase 2's seconds."""
     import torch
 
     from pipeline.policies import ARCHS
     from pipeline.pretrain import PretrainModule, TransferDataModule, build_policy
 
     torch.set_num_threads(max(1, __import__("os").cpu_count() or 1))
-    dm = TransferDataModule(dataset, "rgbd", batch_size=batch_size)
-    t0 = time.perf_counter()
-    dm.setup()
-    load = time.perf_counter() - t0
-    frames = dm.frame_bytes
-    results = {"load": {"seconds": round(load, 3), "frame_mb": round(frames / 1e6, 1),
-                        "mb_per_s": round(frames / 1e6 / load, 1), "samples": len(dm.train_rows)}}
-    stacked, logits, value = dm.batch(dm.train_rows[:batch_size])  # (B, k*4, H, W): rgbd frames, oldest first
+    results: dict = {}
     for sensor in ("depth", "rgbd", "rgb"):
-        for arch in ARCHS:
+        dm = TransferDataModule(dataset, sensor, batch_size=batch_size)
+        t0 = time.perf_counter()
+        dm.setup()
+        load = time.perf_counter() - t0
+        results[f"{sensor}/load"] = {"seconds": round(load, 3), "frame_mb": round(dm.frame_bytes / 1e6, 1),
+                                     "train_samples": len(dm.train_rows)}
+        order = dm.train_rows[torch.randperm(len(dm.train_rows), generator=torch.Generator().manual_seed(0))]
+        for arch in archs or ARCHS:
             module = PretrainModule(build_policy(f"search-{sensor}", dm.env_config, arch, 0).policy)
             opt = module.configure_optimizers()
-            c = {"depth": slice(3, 4), "rgb": slice(0, 3), "rgbd": slice(0, 4)}[sensor]
-            obs = stacked.unflatten(1, (dm.frame_stack, 4))[:, :, c].flatten(1, 2)
-            obs = obs.contiguous(memory_format=torch.channels_last)  # as TransferDataModule.batch gives it
-            row = {}
-            for precision, bf16 in (("32-true", False), ("bf16-mixed", True)):
-                timings = []
-                for k in range(batches + 2):
+            sides = {"old_bf16": (_gather_4d, True), "new_bf16": (TransferDataModule.batch, True),
+                     "new_float32": (TransferDataModule.batch, False)}
+            timings: dict[str, list[float]] = {k: [] for k in sides}
+            for k in range(batches + 2):
+                rows = order[(k * batch_size) % (len(order) - batch_size):][:batch_size]
+                for name, (gather, bf16) in sides.items():
                     t0 = time.perf_counter()
-                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):  # what Lightning's precision does
-                        policy_loss, value_loss = module._losses((obs, logits, value))
+                    batch = gather(dm, rows)
+                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):  # Lightning's precision
+                        policy_loss, value_loss = module._losses(batch)
                     opt.zero_grad()
                     (policy_loss + value_loss).backward()
                     opt.step()
                     if k >= 2:  # warm-up
-                        timings.append(time.perf_counter() - t0)
-                row[f"train_samples_per_s_{precision}"] = round(len(obs) / float(np.median(timings)), 1)
-            t0 = time.perf_counter()
-            for _ in dm.train_dataloader():
-                pass
-            row["data_ms_per_batch"] = round(1e3 * (time.perf_counter() - t0) / len(dm.train_dataloader()), 3)
+                        timings[name].append(time.perf_counter() - t0)
+            row = {f"samples_per_s_{name}": round(batch_size / float(np.median(t)), 1) for name, t in timings.items()}
+            row["epoch_seconds_new_bf16"] = round(len(dm.train_rows) / row["samples_per_s_new_bf16"], 2)
             results[f"{sensor}/{arch}"] = row
     return results
 

@@ -14,6 +14,7 @@ import csv
 import inspect
 import json
 import shutil
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -24,6 +25,12 @@ BASELINE_TASKS = ("navigation", "search-depth", "search-rgbd", "search-rgb")
 SENSORS = ("depth", "rgbd", "rgb")
 METHODS = ("baseline", "proposed")
 RESULTS = Path("reports/results")
+
+
+def finished_utc(run_dir: Path) -> str:
+    """When a run finished (its summary's time): the report says which runs were timed back to back."""
+    mtime = (run_dir / "summary.json").stat().st_mtime
+    return datetime.fromtimestamp(mtime, timezone.utc).isoformat(timespec="seconds")
 
 
 def result_path(results: Path, method: str, task: str, seed: int) -> Path:
@@ -74,7 +81,7 @@ def check_settings(run_dir: Path, expected: dict[str, Any]) -> None:
 
 # The Phase 2 settings a pre-training folder records in its config.json.
 PRETRAIN_SETTINGS = ("arch", "max_epochs", "patience", "min_delta", "learning_rate", "batch_size", "precision",
-                     "temperature")
+                     "temperature", "lr_schedule", "warmup_epochs", "schedule_epochs")
 
 
 def pretrain_settings(config: str) -> dict[str, Any]:
@@ -110,9 +117,10 @@ def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, m
     else:
         s = train(task, seed, out, env, ppo).summary
     result = {"task": task, "method": "baseline", "seed": seed, "converged": s["converged"],
-              "timesteps": s["timesteps"], "wall_seconds": s["wall_seconds"], "iterations": s["iterations"],
+              "timesteps": s["timesteps"], "wall_seconds": s["wall_seconds"], "cpu_seconds": s.get("cpu_seconds"),
+              "iterations": s["iterations"],
               "config": config, "env": _world(out), "curve": _curve(out), "cpu_steal": s.get("cpu_steal"),
-              "machine": s["machine"], "git_revision": _revision(out)}
+              "machine": s["machine"], "git_revision": _revision(out), "finished_utc": finished_utc(out)}
     write_json(result_path(results, "baseline", task, seed), result)
     return result
 
@@ -136,6 +144,7 @@ def run_proposed(sensor: str, seed: int, runs: Path, results: Path, config: str,
         check_settings(pre, {"sensor": sensor, "seed": seed, **pretrain_settings(config)})
     else:
         pretrain(dataset, sensor, pre, seed=seed, **pretrain_config(config))
+    pre_summary, pre_config = read_json(pre / "summary.json"), read_json(pre / "config.json")
     fine = _fresh(runs / "finetune" / sensor / f"s{seed}")
     ppo = ppo_config(config, **FINETUNE_OVERRIDES, max_steps=max_steps)
     if (fine / "summary.json").exists():
@@ -146,10 +155,15 @@ def run_proposed(sensor: str, seed: int, runs: Path, results: Path, config: str,
     keys = ["converged", "collect_seconds", "pretrain_seconds", "finetune_seconds", "pretrain_epochs",
             "pretrain_policy_loss", "pretrain_value_loss", "pretrain_success_rate", "dataset_steps",
             "dataset_success_rate", "finetune_timesteps", "iterations"]
+    cpu_keys = ["collect_cpu_seconds", "pretrain_cpu_seconds", "finetune_cpu_seconds"]  # None in older runs
     result = {"task": f"search-{sensor}", "method": "proposed", "seed": seed, **{k: s[k] for k in keys},
-              "timesteps": s["total_timesteps"], "wall_seconds": s["total_seconds"], "config": config,
+              **{k: s.get(k) for k in cpu_keys}, "timesteps": s["total_timesteps"], "wall_seconds": s["total_seconds"],
+              "cpu_seconds": s.get("total_cpu_seconds"), "pretrain_best_epoch": pre_summary["best_epoch"],
+              "pretrain_seconds_per_epoch": pre_summary.get("seconds_per_epoch"),
+              "pretrain_lr_schedule": pre_config.get("lr_schedule", "constant"), "config": config,
               "env": _world(fine), "curve": _curve(fine), "cpu_steal": s.get("cpu_steal"), "machine": s["machine"],
-              "git_revision": _revision(fine), "pretrain_git_revision": _revision(pre), "source_sha256": source_sha256}
+              "git_revision": _revision(fine), "pretrain_git_revision": _revision(pre), "source_sha256": source_sha256,
+              "finished_utc": finished_utc(fine)}
     write_json(result_path(results, "proposed", f"search-{sensor}", seed), result)
     return result
 

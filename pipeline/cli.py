@@ -74,7 +74,7 @@ def _train(args: argparse.Namespace) -> None:
     out = args.out or f"runs/{kind}/{args.task}-{args.config}-s{args.seed}"
     world = env_config(args.config, **_world_overrides(args.set))
     result = train(args.task, args.seed, out, world, ppo, arch=args.arch,
-                   progress_bar=not args.no_progress and sys.stdout.isatty())
+                   progress_bar=not args.no_progress and sys.stdout.isatty(), device=args.device)
     s = result.summary
     print(f"{args.task} seed {args.seed}: {'converged' if s['converged'] else 'NOT converged'} after "
           f"{s['timesteps']} steps, {s['iterations']} iterations, {s['wall_seconds']:.0f} s -> {result.run_dir}")
@@ -88,7 +88,7 @@ def _evaluate(args: argparse.Namespace) -> None:
 
     if args.temperature != 1.0 and args.log:  # evaluate() refuses it with --deterministic
         raise ValueError("evaluate --temperature does not go with --log, which flies the policy as collect does")
-    model, meta = load_agent(args.checkpoint, args.task)
+    model, meta = load_agent(args.checkpoint, args.task, device=args.device)
     if args.log:  # the same flights, logged as a dataset
         from pipeline.collect import collect
 
@@ -159,7 +159,8 @@ def _pretrain(args: argparse.Namespace) -> None:
                  patience=args.patience, min_delta=args.min_delta, learning_rate=args.lr, batch_size=args.batch_size,
                  eval_episodes=args.eval_episodes, env_cfg=env_config(args.config) if args.config else None,
                  progress=not args.no_progress and sys.stderr.isatty(), precision=args.precision,
-                 frame_stack=args.frame_stack, temperature=args.temperature)
+                 frame_stack=args.frame_stack, temperature=args.temperature, lr_schedule=args.lr_schedule,
+                 warmup_epochs=args.warmup_epochs, schedule_epochs=args.schedule_epochs, accelerator=args.accelerator)
     rate = f", pre-trained success rate {s['success_rate']:.1%}" if "success_rate" in s else ""
     print(f"{args.sensor}/{args.arch}: {s['epochs']} epochs in {s['wall_seconds']:.0f} s, val policy loss "
           f"{s['val_policy_loss']:.4f}, value loss {s['val_value_loss']:.4f}{rate} -> {out}")
@@ -174,7 +175,7 @@ def _finetune(args: argparse.Namespace) -> None:
     ppo = dataclasses.replace(ppo_config(preset, **overrides), **_ppo_overrides(args.ppo))
     out = args.out or f"runs/finetune/{Path(args.pretrained).name}"
     s = finetune(args.pretrained, args.seed, out, ppo, sensor=args.sensor,
-                 progress_bar=not args.no_progress and sys.stdout.isatty()).summary
+                 progress_bar=not args.no_progress and sys.stdout.isatty(), device=args.device).summary
     print(f"{s['task']}: {'converged' if s['converged'] else 'NOT converged'}; "
           f"phase 1 {s['collect_seconds']:.0f} s ({s['dataset_steps']} steps), phase 2 {s['pretrain_seconds']:.0f} s "
           f"({s['pretrain_epochs']} epochs), phase 3 {s['finetune_seconds']:.0f} s ({s['finetune_timesteps']} steps); "
@@ -214,11 +215,14 @@ def _benchmark(args: argparse.Namespace) -> None:
         print(f"wrote {path}")
 
 
+DEVICE_HELP = "auto (a CUDA GPU for the CNNs where there is one, else the CPU), cpu or cuda[:N]"
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dronekt", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    from pipeline.config import MIN_DELTA
+    from pipeline.config import LEARNING_RATE, LR_SCHEDULE, LR_SCHEDULES, MIN_DELTA, SCHEDULE_EPOCHS, WARMUP_EPOCHS
     from pipeline.env import TASKS
     from pipeline.policies import ARCHS
 
@@ -234,6 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="change the world's EnvConfig fields (calibration), e.g. --set room_size=8 n_pillars=4")
     t.add_argument("--ppo", nargs="+", default=[], metavar="FIELD=VALUE",
                    help="change PPOConfig fields, e.g. --ppo learning_rate=1e-4 (baselines keep the defaults)")
+    t.add_argument("--device", default="auto", help=DEVICE_HELP)
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
 
@@ -246,6 +251,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--task", choices=list(TASKS), help="refuse a checkpoint of another task")
     e.add_argument("--json", action="store_true", help="one JSON line")
     e.add_argument("--log", metavar="DIR", help="also write the flights as a dataset (same format as collect)")
+    e.add_argument("--device", default="auto", help=DEVICE_HELP)
     e.set_defaults(func=_evaluate)
 
     c = sub.add_parser("collect", help="Phase 1: the source agent flies, every step is logged to MCAP")
@@ -272,7 +278,15 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--min-delta", type=float, default=MIN_DELTA,
                     help=f"least fall of the validation loss that resets the patience (default {MIN_DELTA}; "
                          "0 is the paper's rule)")
-    pt.add_argument("--lr", type=float, default=5e-4, help="Adam learning rate (the paper's alpha)")
+    pt.add_argument("--lr", type=float, default=LEARNING_RATE,
+                    help=f"Adam learning rate, the schedule's peak (default {LEARNING_RATE}; the paper's alpha 5e-4)")
+    pt.add_argument("--lr-schedule", default=LR_SCHEDULE, choices=list(LR_SCHEDULES),
+                    help="cosine: warm-up, then annealing to lr/100 at --schedule-epochs; constant: the paper's")
+    pt.add_argument("--warmup-epochs", type=int, default=WARMUP_EPOCHS, help="cosine: epochs of linear warm-up")
+    pt.add_argument("--schedule-epochs", type=int, default=SCHEDULE_EPOCHS,
+                    help="cosine: the epoch where the rate reaches lr/100 (early stopping still decides the end)")
+    pt.add_argument("--accelerator", default="auto", choices=["auto", "cpu", "gpu", "cuda"],
+                    help="Lightning's accelerator: auto takes a GPU where there is one")
     pt.add_argument("--batch-size", type=int, default=256)
     pt.add_argument("--precision", default="bf16-mixed", choices=["bf16-mixed", "32-true"],
                     help="bfloat16 autocast (2.4x faster on a CPU with AMX or AVX512-BF16) or float32")
@@ -294,6 +308,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--workers", type=int, help="envs in subprocesses")
     f.add_argument("--ppo", nargs="+", default=[], metavar="FIELD=VALUE",
                    help="change PPOConfig fields over FINETUNE_OVERRIDES, e.g. --ppo learning_rate=3e-4 target_kl=none")
+    f.add_argument("--device", default="auto", help=DEVICE_HELP)
     f.add_argument("--no-progress", action="store_true")
     f.set_defaults(func=_finetune)
 

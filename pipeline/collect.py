@@ -21,7 +21,7 @@ from pipeline.config import EnvConfig, env_config, world_diff
 from pipeline.dataset import MANIFEST, ShardWriter, write_manifest
 from pipeline.env import ACTION_NAMES, DroneEnv
 from pipeline.policies import logits_and_value
-from pipeline.runinfo import SEED_BASE, git_revision, read_json, sha256
+from pipeline.runinfo import SEED_BASE, cpu_seconds, git_revision, read_json, sha256
 from pipeline.train import load_agent, model_path
 from pipeline.views import IMAGE_VIEWS, NAV_DIM
 from schemas.dronekt_pb2 import Step
@@ -185,7 +185,7 @@ def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1
         name = f"shard-{k:05d}.mcap"
         if name not in done_files:
             jobs.append(ShardJob(name, tuple(range(first, min(first + episodes_per_shard, episodes))), seed_base))
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), cpu_seconds()
     shards, eps = list(done_shards), list(done_episodes)
     bar = None
     if progress:
@@ -204,10 +204,14 @@ def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1
                 bar.update(len(new))
                 steps = sum(e["length"] for e in eps)
                 bar.set_postfix(steps=steps, success=f"{np.mean([e['success'] for e in eps]):.0%}")
+        cpu = cpu_seconds() - cpu0  # while the workers are alive
     if bar is not None:
         bar.close()
-    seconds = time.perf_counter() - t0 + (old.get("collect_seconds") or 0.0 if resume and done_shards else 0.0)
-    manifest = write_manifest(root, {**description, "collect_seconds": round(seconds, 3), "workers": workers},
+    resumed = resume and done_shards
+    seconds = time.perf_counter() - t0 + (old.get("collect_seconds") or 0.0 if resumed else 0.0)
+    cpu += old.get("collect_cpu_seconds") or 0.0 if resumed else 0.0
+    manifest = write_manifest(root, {**description, "collect_seconds": round(seconds, 3),
+                                     "collect_cpu_seconds": round(cpu, 3), "workers": workers},
                               shards, eps, complete=True)
     return manifest
 

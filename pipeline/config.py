@@ -202,6 +202,12 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 # each kept resetting the paper's rule, which counts any fall), zero-shot 68 % against 66 %.
 MIN_DELTA = 0.02
 
+# Phase 2's learning rate (pretrain.PretrainModule): "cosine" warms up to LEARNING_RATE over
+# WARMUP_EPOCHS and anneals it to 1 % at SCHEDULE_EPOCHS; "constant" is the paper's Adam at 5e-4.
+# Measured in docs/calibration.md, "Phase 2 schedule".
+LR_SCHEDULES = ("cosine", "constant")
+LR_SCHEDULE, LEARNING_RATE, WARMUP_EPOCHS, SCHEDULE_EPOCHS = "cosine", 2e-3, 1, 15
+
 
 # Phase 2 settings per preset (pretrain's keyword arguments): "tiny" keeps a grid of the tiny world tiny.
 PRETRAIN_PRESETS: dict[str, dict[str, Any]] = {
@@ -229,5 +235,6 @@ def pretrain_config(preset: str = "default") -> dict[str, Any]:
     return dict(PRETRAIN_PRESETS[preset])
 
 
-__all__ = ["EnvConfig", "PPOConfig", "MIN_DELTA", "PRESETS", "PRETRAIN_PRESETS", "check_number", "env_config",
+__all__ = ["EnvConfig", "PPOConfig", "MIN_DELTA", "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
+           "SCHEDULE_EPOCHS", "PRESETS", "PRETRAIN_PRESETS", "check_number", "env_config",
            "ppo_config", "pretrain_config"]

@@ -32,15 +32,20 @@ def pretrained_run(path: str | Path, sensor: str | None = None) -> tuple[Any, di
     return model, meta, summary
 
 
+def _sum(*values: float | None) -> float | None:
+    return None if None in values else round(sum(values), 3)
+
+
 def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig | None = None,
-             sensor: str | None = None, progress_bar: bool = False, callbacks=None) -> RunResult:
+             sensor: str | None = None, progress_bar: bool = False, callbacks=None, device: str = "auto") -> RunResult:
     model, meta, pre = pretrained_run(pretrained, sensor)
     if sensor is not None and SENSORS[sensor] != meta["task"]:
         raise ValueError(f"{pretrained}: a checkpoint of task {meta['task']}, not {SENSORS[sensor]}")
     cfg = env_config(meta["env_config"])
     ppo = ppo or ppo_config("default", **FINETUNE_OVERRIDES)
     result = train(meta["task"], seed, out, cfg, ppo, arch=meta["arch"], init_from=model, progress_bar=progress_bar,
-                   extra_config={"phase": "finetune", "pretrained": str(pretrained)}, callbacks=callbacks)
+                   extra_config={"phase": "finetune", "pretrained": str(pretrained)}, callbacks=callbacks,
+                   device=device)
     s = result.summary
     collect_s = pre.get("collect_seconds") or 0.0
     s.update({
@@ -49,6 +54,10 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
         "total_seconds": round(collect_s + pre["wall_seconds"] + s["wall_seconds"], 3),
         "dataset_steps": pre["dataset_steps"], "finetune_timesteps": s["timesteps"],
         "total_timesteps": pre["dataset_steps"] + s["timesteps"],
+        # CPU seconds of each phase (None where an input predates their recording): a noisy host moves them less.
+        "collect_cpu_seconds": pre.get("collect_cpu_seconds"), "pretrain_cpu_seconds": pre.get("cpu_seconds"),
+        "finetune_cpu_seconds": s["cpu_seconds"],
+        "total_cpu_seconds": _sum(pre.get("collect_cpu_seconds"), pre.get("cpu_seconds"), s["cpu_seconds"]),
         "pretrain_epochs": pre["epochs"], "pretrain_policy_loss": pre["val_policy_loss"],
         "pretrain_value_loss": pre["val_value_loss"], "pretrain_success_rate": pre.get("success_rate"),
         "dataset_success_rate": pre.get("dataset_success_rate"),

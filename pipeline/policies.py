@@ -89,7 +89,8 @@ def preprocess(policy, obs: torch.Tensor) -> torch.Tensor:
     its division and autocast's cast back cost more than the convolutions (RGB-D: 75 % of the
     forward pass, `torch.profiler`)."""
     if is_image_space(policy.observation_space) and policy.normalize_images:
-        bf16 = torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
+        kind = obs.device.type  # autocast is per device type: the CPU's here, CUDA's on a GPU
+        bf16 = torch.is_autocast_enabled(kind) and torch.get_autocast_dtype(kind) == torch.bfloat16
         if obs.dim() == 4:
             obs = obs.contiguous(memory_format=torch.channels_last)
         return obs.to(torch.bfloat16 if bf16 else torch.float32, copy=True).div_(255.0)

@@ -18,15 +18,26 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
-from lightning.pytorch.callbacks import EarlyStopping, ModelCheckpoint
+from lightning.pytorch.callbacks import EarlyStopping, LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torch.nn import functional as F
 
-from pipeline.config import MIN_DELTA, EnvConfig, check_number, ppo_config, world_diff
+from pipeline.config import (
+    LEARNING_RATE,
+    LR_SCHEDULE,
+    LR_SCHEDULES,
+    MIN_DELTA,
+    SCHEDULE_EPOCHS,
+    WARMUP_EPOCHS,
+    EnvConfig,
+    check_number,
+    ppo_config,
+    world_diff,
+)
 from pipeline.dataset import Dataset, DatasetError
 from pipeline.env import ACTION_NAMES, DroneEnv
 from pipeline.policies import logits_and_value, sharpen
-from pipeline.runinfo import machine, start_run, write_json
+from pipeline.runinfo import cpu_seconds, machine, start_run, write_json
 from pipeline.views import stack_index
 
 SENSORS = {"depth": "search-depth", "rgbd": "search-rgbd", "rgb": "search-rgb"}
@@ -131,13 +142,14 @@ class TransferDataModule(L.LightningDataModule):
             if f.logits.shape[1] != len(ACTION_NAMES):
                 raise DatasetError(f"{ds.root}: logits of {f.logits.shape[1]} actions, the task has "
                                    f"{len(ACTION_NAMES)}")
-            frames.append(f.view(self.sensor).transpose(0, 3, 1, 2))  # NCHW
+            frames.append(f.view(self.sensor))  # NHWC
             stacks.append(stack_index(f.episode, self.frame_stack) + offset)
             logits.append(f.logits)
             values.append(f.value)
             is_val.append(np.isin(f.episode, val_episodes))
             offset += len(f.episode)
-        self.frames = torch.from_numpy(np.concatenate(frames))  # a fresh C-contiguous copy
+        # NCHW, C-contiguous: batch() gathers whole frames as rows of (N, C*H*W).
+        self.frames = torch.from_numpy(np.ascontiguousarray(np.concatenate(frames).transpose(0, 3, 1, 2)))
         self.stack = torch.from_numpy(np.concatenate(stacks))
         self.logits, self.value = torch.from_numpy(np.concatenate(logits)), torch.from_numpy(np.concatenate(values))
         val = np.concatenate(is_val)
@@ -149,7 +161,11 @@ class TransferDataModule(L.LightningDataModule):
 
     def batch(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(observations as the env shows them, channels first; logits; value) of these samples."""
-        obs = self.frames[self.stack[rows]].flatten(1, 2)  # (B, k, C, H, W) -> (B, k*C, H, W), oldest first
+        # index_select on (N, C*H*W) rows copies whole frames: 2x faster than indexing the 4-D tensor
+        # with a 2-D index (RGB-D batch of 256: 5.9 against 12.4 ms, 17-19 % of a training step before).
+        n, c, h, w = self.frames.shape
+        obs = torch.index_select(self.frames.view(n, -1), 0, self.stack[rows].flatten())
+        obs = obs.view(len(rows), self.frame_stack * c, h, w)  # (B, k*C, H, W), oldest frame first
         return obs.contiguous(memory_format=torch.channels_last), self.logits[rows], self.value[rows]
 
     def train_dataloader(self):
@@ -171,13 +187,35 @@ def build_policy(task: str, cfg: EnvConfig, arch: str, seed: int, share_features
     return model
 
 
-class PretrainModule(L.LightningModule):
-    """Eq. (2) + eq. (3): MSE of the raw logits and of the value against the source's."""
+def lr_factor(step: int, warmup_steps: int, schedule_steps: int, final: float = 0.01) -> float:
+    """The learning rate's multiple of alpha at an optimiser step: a linear warm-up to 1 over
+    `warmup_steps`, then a cosine down to `final` at `schedule_steps`, and `final` after that."""
+    if step < warmup_steps:
+        return (step + 1) / warmup_steps
+    if step >= schedule_steps:
+        return final
+    progress = (step - warmup_steps) / max(1, schedule_steps - warmup_steps)
+    return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * progress))
 
-    def __init__(self, policy, learning_rate: float = 5e-4) -> None:
+
+class PretrainModule(L.LightningModule):
+    """Eq. (2) + eq. (3): MSE of the raw logits and of the value against the source's.
+
+    `lr_schedule` "constant" is the paper's Adam at alpha; "cosine" warms up to alpha over
+    `warmup_epochs` and anneals to alpha / 100 at `schedule_epochs` (steps per epoch from the
+    DataModule): the fit gets to its best within the schedule, and early stopping (patience 30)
+    ends the run 30 epochs later, instead of chasing falls of a few per cent for a hundred epochs."""
+
+    def __init__(self, policy, learning_rate: float = 5e-4, lr_schedule: str = "constant", warmup_epochs: int = 1,
+                 schedule_epochs: int = 20, steps_per_epoch: int = 1) -> None:
         super().__init__()
+        if lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"unknown lr_schedule {lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
         self.policy = policy
         self.learning_rate = learning_rate
+        self.lr_schedule = lr_schedule
+        self.warmup_steps = warmup_epochs * steps_per_epoch
+        self.schedule_steps = schedule_epochs * steps_per_epoch
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return logits_and_value(self.policy, obs)
@@ -204,7 +242,12 @@ class PretrainModule(L.LightningModule):
         self.log("val/loss", policy_loss + value_loss, prog_bar=True, batch_size=n)
 
     def configure_optimizers(self):
-        return torch.optim.Adam(self.policy.parameters(), lr=self.learning_rate)
+        optimizer = torch.optim.Adam(self.policy.parameters(), lr=self.learning_rate)
+        if self.lr_schedule == "constant":
+            return optimizer
+        schedule = torch.optim.lr_scheduler.LambdaLR(
+            optimizer, lambda step: lr_factor(step, self.warmup_steps, self.schedule_steps))
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}
 
 
 def dataset_totals(datasets: list[Dataset]) -> dict[str, Any]:
@@ -212,8 +255,10 @@ def dataset_totals(datasets: list[Dataset]) -> dict[str, Any]:
     (a relabel round's actor, pre-trained beforehand, is not counted here)."""
     steps = [len(ds) for ds in datasets]
     seconds = [ds.manifest.get("collect_seconds") for ds in datasets]
+    cpu = [ds.manifest.get("collect_cpu_seconds") for ds in datasets]  # None: a dataset written before it was recorded
     episodes = [e for ds in datasets for e in ds.episodes]
-    return {"collect_seconds": None if None in seconds else round(sum(seconds), 3), "dataset_steps": sum(steps),
+    return {"collect_seconds": None if None in seconds else round(sum(seconds), 3),
+            "collect_cpu_seconds": None if None in cpu else round(sum(cpu), 3), "dataset_steps": sum(steps),
             "dataset_success_rate": sum(e.success for e in episodes) / len(episodes)}
 
 
@@ -231,9 +276,11 @@ def val_losses(module: PretrainModule, dm: TransferDataModule) -> tuple[float, f
 
 def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str | Path, arch: str = "nature_cnn",
              seed: int = 0, max_epochs: int = 1000, patience: int = 30, min_delta: float = MIN_DELTA,
-             learning_rate: float = 5e-4, batch_size: int = 256, eval_episodes: int = 100,
+             learning_rate: float = LEARNING_RATE, batch_size: int = 256, eval_episodes: int = 100,
              env_cfg: EnvConfig | None = None, progress: bool = False, precision: str = "bf16-mixed",
-             frame_stack: int | None = None, temperature: float = 1.0) -> dict[str, Any]:
+             frame_stack: int | None = None, temperature: float = 1.0, lr_schedule: str = LR_SCHEDULE,
+             warmup_epochs: int = WARMUP_EPOCHS, schedule_epochs: int = SCHEDULE_EPOCHS,
+             accelerator: str = "auto") -> dict[str, Any]:
     """Phase 2 into a run folder: Lightning checkpoint, model.zip (SB3 PPO), metrics CSV, summary.json.
 
     `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on
@@ -245,10 +292,22 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     `frame_stack` (default: the dataset's env config) sets the target task's observation: a
     dataset holds single frames, so one serves any stack depth. Several datasets of one world
     (a collection and its relabel rounds) train together; the summary sums their steps and seconds.
+    `lr_schedule`, `warmup_epochs`, `schedule_epochs`: see PretrainModule ("constant" is the paper's).
+    `accelerator` "auto" trains on a GPU where there is one (Lightning's choice), else the CPU;
+    model.zip is saved from the CPU either way.
     """
     task = SENSORS[check_sensor(sensor)]
     check_number("temperature", temperature)
-    t0 = time.perf_counter()
+    for name, value in (("max_epochs", max_epochs), ("batch_size", batch_size), ("patience", patience),
+                        ("schedule_epochs", schedule_epochs)):
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"pretrain {name} must be a positive integer, got {value!r}")
+    if not isinstance(warmup_epochs, int) or not 0 <= warmup_epochs < schedule_epochs:
+        raise ValueError(f"pretrain warmup_epochs must be an integer in [0, schedule_epochs={schedule_epochs}), "
+                         f"got {warmup_epochs!r}")
+    if lr_schedule not in LR_SCHEDULES:
+        raise ValueError(f"unknown lr_schedule {lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
+    t0, cpu0 = time.perf_counter(), cpu_seconds()
     dm = TransferDataModule(dataset, sensor, batch_size=batch_size, seed=seed, frame_stack=frame_stack)
     cfg = dm.env_config
     diff = world_diff(env_cfg, cfg) if env_cfg else {}
@@ -260,13 +319,15 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     out = start_run(out, {"phase": "pretrain", "dataset": data, "sensor": sensor, "task": task, "arch": arch,
                           "seed": seed, "max_epochs": max_epochs, "patience": patience, "min_delta": min_delta,
                           "learning_rate": learning_rate, "batch_size": batch_size, "precision": precision,
-                          "temperature": temperature,
+                          "temperature": temperature, "lr_schedule": lr_schedule, "warmup_epochs": warmup_epochs,
+                          "schedule_epochs": schedule_epochs, "accelerator": accelerator,
                           "env": cfg.to_dict(),
                           "train_episodes": dm.train_episodes, "val_episodes": dm.val_episodes})
     L.seed_everything(seed, verbose=False)
     model = build_policy(task, cfg, arch, seed)
-    module = PretrainModule(model.policy, learning_rate)
     dm.setup()
+    module = PretrainModule(model.policy, learning_rate, lr_schedule, warmup_epochs, schedule_epochs,
+                            steps_per_epoch=len(dm.train_dataloader()))
     untrained = val_losses(module, dm)
     module.train()  # val_losses (and SB3) leave the policy in eval mode
     # Lightning's INFO lines (accelerator summary, a litlogger advert) and a torch deprecation it
@@ -276,24 +337,30 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     checkpoint = ModelCheckpoint(dirpath=out / "checkpoints", filename="best", monitor="val/loss", mode="min",
                                  save_top_k=1)
     trainer = L.Trainer(
-        max_epochs=max_epochs, accelerator="cpu", devices=1, precision=precision,
+        max_epochs=max_epochs, accelerator=accelerator, devices=1, precision=precision,
         logger=CSVLogger(out, name="", version="logs"),
-        callbacks=[EarlyStopping(monitor="val/loss", patience=patience, min_delta=min_delta, mode="min"), checkpoint],
+        callbacks=[EarlyStopping(monitor="val/loss", patience=patience, min_delta=min_delta, mode="min"), checkpoint,
+                   LearningRateMonitor("epoch")],
         enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0,
         log_every_n_steps=1, deterministic=False)
+    t_fit = time.perf_counter()
     trainer.fit(module, datamodule=dm)
+    fit_seconds = time.perf_counter() - t_fit
     # EarlyStopping stops; it does not restore: the best checkpoint is the one kept.
     best = torch.load(checkpoint.best_model_path, map_location="cpu", weights_only=True)
+    module.cpu()  # where fit ran on a GPU: model.zip, the validation losses and evaluation are the CPU's
     module.load_state_dict(best["state_dict"])
     policy_loss, value_loss = val_losses(module, dm)
     model.policy.load_state_dict(module.policy.state_dict())
     sharpen(model.policy, temperature)
     model.dronekt["pretrained_from"] = data
     model.save(out / "model.zip")
-    train_seconds = time.perf_counter() - t0
+    train_seconds, train_cpu_seconds = time.perf_counter() - t0, cpu_seconds() - cpu0
     summary: dict[str, Any] = {
         "phase": "pretrain", "task": task, "sensor": sensor, "arch": arch, "seed": seed, "dataset": data,
         "epochs": trainer.current_epoch, "best_epoch": int(best["epoch"]) + 1, "wall_seconds": round(train_seconds, 3),
+        "cpu_seconds": round(train_cpu_seconds, 3), "device": str(trainer.strategy.root_device),
+        "seconds_per_epoch": round(fit_seconds / max(1, trainer.current_epoch), 3),
         "load_seconds": round(dm.load_seconds, 3),
         "samples": {"train": len(dm.train_rows), "val": len(dm.val_rows)}, "frame_stack": dm.frame_stack,
         "val_policy_loss": policy_loss, "val_value_loss": value_loss, "temperature": temperature,

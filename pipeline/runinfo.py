@@ -67,6 +67,25 @@ def steal_fraction(start: tuple[int, int] | None, end: tuple[int, int] | None) -
     return round((end[0] - start[0]) / (end[1] - start[1]), 4)
 
 
+def cpu_seconds() -> float:
+    """User + system CPU seconds so far of this process and every process below it: the live ones
+    (env subprocesses, collection workers, which start from multiprocessing's fork server and so
+    are not this process's own children) and the ended ones their parents reaped. Take the
+    difference of two readings made while the workers are alive. Unlike wall seconds, a slower or
+    shared host leaves these nearly as they are, so runs measured hours apart still compare."""
+    import psutil
+
+    total = 0.0
+    me = psutil.Process()
+    for proc in [me, *me.children(recursive=True)]:
+        try:
+            t = proc.cpu_times()
+        except psutil.Error:  # ended between the listing and the reading
+            continue
+        total += t.user + t.system + t.children_user + t.children_system
+    return total
+
+
 def sha256(path: str | Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:

@@ -20,7 +20,16 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMoni
 from pipeline.config import EnvConfig, PPOConfig, check_number, env_config
 from pipeline.env import TASKS, DroneEnv, check_task
 from pipeline.policies import policy_spec
-from pipeline.runinfo import SEED_BASE, cpu_jiffies, machine, read_json, start_run, steal_fraction, write_json
+from pipeline.runinfo import (
+    SEED_BASE,
+    cpu_jiffies,
+    cpu_seconds,
+    machine,
+    read_json,
+    start_run,
+    steal_fraction,
+    write_json,
+)
 from pipeline.views import observation_space
 
 PROGRESS_COLUMNS = [
@@ -136,13 +145,26 @@ def make_vec_env(task: str, cfg: EnvConfig, n_envs: int, seed: int, subprocess: 
     return VecMonitor(vec)
 
 
+def resolve_device(device: str, task: str) -> str:
+    """"auto": CUDA for the target-search CNNs where a GPU is present, else the CPU. The navigation
+    MLP stays on the CPU, where SB3 itself says an MLP policy runs best."""
+    if device == "auto":
+        return "cuda" if task != "navigation" and torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"device {device!r}: no CUDA GPU on this machine (use auto or cpu)")
+    if not (device == "cpu" or device.startswith("cuda")):
+        raise ValueError(f"device {device!r}: choose auto, cpu or cuda[:N]")
+    return device
+
+
 def build_model(task: str, env, ppo: PPOConfig, seed: int, arch: str | None = None,
-                tensorboard_log: str | None = None, env_cfg: EnvConfig | None = None) -> PPO:
+                tensorboard_log: str | None = None, env_cfg: EnvConfig | None = None, device: str = "cpu") -> PPO:
     policy, kwargs = policy_spec(task, arch, ppo.share_features)
     model = PPO(policy, env, n_steps=ppo.n_steps, batch_size=ppo.batch_size, n_epochs=ppo.n_epochs,
                 learning_rate=ppo.learning_rate, gamma=ppo.gamma, gae_lambda=ppo.gae_lambda,
                 clip_range=ppo.clip_range, ent_coef=ppo.ent_coef, vf_coef=ppo.vf_coef,
-                max_grad_norm=ppo.max_grad_norm, target_kl=ppo.target_kl, policy_kwargs=kwargs, seed=seed, device="cpu",
+                max_grad_norm=ppo.max_grad_norm, target_kl=ppo.target_kl, policy_kwargs=kwargs, seed=seed,
+                device=resolve_device(device, task),
                 tensorboard_log=tensorboard_log, verbose=0)
     model.policy.to(memory_format=torch.channels_last)  # conv weights: oneDNN's fast layout (see policies.py)
     # Saved inside model.zip, so that a lone checkpoint still says what it is.
@@ -161,16 +183,19 @@ class RunResult:
 
 def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOConfig, arch: str | None = None,
           init_from: PPO | None = None, progress_bar: bool = False, extra_config: dict | None = None,
-          callbacks: list[BaseCallback] | None = None) -> RunResult:
-    """PPO until the stopping rule is met or ppo.max_steps env steps; writes a complete run folder."""
+          callbacks: list[BaseCallback] | None = None, device: str = "auto") -> RunResult:
+    """PPO until the stopping rule is met or ppo.max_steps env steps; writes a complete run folder.
+    `device` "auto" trains a CNN on CUDA where there is a GPU (model.zip still loads on a CPU)."""
     check_task(task)
+    device = resolve_device(device, task)
     out = start_run(out, {"task": task, "seed": seed, "arch": arch, "env": env_cfg.to_dict(),
-                          "ppo": ppo.to_dict(), **(extra_config or {})})
+                          "ppo": ppo.to_dict(), "device": device, **(extra_config or {})})
     torch.set_num_threads(max(1, os.cpu_count() or 1))
-    t_start = time.perf_counter()
+    t_start, cpu_start = time.perf_counter(), cpu_seconds()
     env = make_vec_env(task, env_cfg, ppo.n_envs, seed)
     try:
-        model = build_model(task, env, ppo, seed, arch, tensorboard_log=str(out / "tb"), env_cfg=env_cfg)
+        model = build_model(task, env, ppo, seed, arch, tensorboard_log=str(out / "tb"), env_cfg=env_cfg,
+                            device=device)
         if init_from is not None:
             model.policy.load_state_dict(init_from.policy.state_dict())
         rule = StoppingRule(ppo.success_threshold, ppo.patience)
@@ -178,6 +203,7 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
         model.learn(total_timesteps=ppo.max_steps, callback=[*(callbacks or []), callback], progress_bar=progress_bar,
                     tb_log_name="ppo")
     finally:
+        run_cpu_seconds = cpu_seconds() - cpu_start  # before close: the env subprocesses still count
         env.close()
     model.save(out / "model.zip")
     end = callback.converged_row or (callback.rows[-1] if callback.rows else
@@ -186,6 +212,8 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
         "task": task, "seed": seed, "arch": model.dronekt["arch"], "converged": callback.converged_row is not None,
         "wall_seconds": end["wall_seconds"], "timesteps": int(end["timesteps"]), "iterations": end["iteration"],
         "total_wall_seconds": round(time.perf_counter() - t_start, 3),
+        # The whole run's CPU, env subprocesses included: on a noisy host it moves far less than wall seconds.
+        "cpu_seconds": round(run_cpu_seconds, 3), "device": device,
         "final_success_rate": callback.rows[-1]["success_rate"] if callback.rows else None,
         "cpu_steal": steal_fraction(callback.jiffies0, cpu_jiffies()),
         "machine": machine(),
@@ -204,8 +232,9 @@ def model_path(path: str | Path) -> Path:
     return zip_path
 
 
-def load_agent(path: str | Path, task: str | None = None) -> tuple[PPO, dict[str, Any]]:
-    """Load a checkpoint and its description; refuse one whose observation space is not the task's."""
+def load_agent(path: str | Path, task: str | None = None, device: str = "cpu") -> tuple[PPO, dict[str, Any]]:
+    """Load a checkpoint and its description; refuse one whose observation space is not the task's.
+    It loads on the CPU (a zip saved on a GPU too) and then moves to `device` ("auto": see resolve_device)."""
     zip_path = model_path(path)
     try:
         model = PPO.load(zip_path, device="cpu")
@@ -228,6 +257,10 @@ def load_agent(path: str | Path, task: str | None = None) -> tuple[PPO, dict[str
                              f"task {task} needs {expected}")
         if meta["task"] != task:
             raise ValueError(f"{zip_path}: a checkpoint of task {meta['task']}, not {task}")
+    device = resolve_device(device, meta["task"])
+    if device != "cpu":
+        model.policy.to(device)
+        model.device = torch.device(device)
     return model, meta
 
 

@@ -161,6 +161,10 @@ def test_a_proposed_run_records_every_phase_and_is_skipped_after(tiny_dataset, t
     assert r["wall_seconds"] == pytest.approx(r["collect_seconds"] + r["pretrain_seconds"] + r["finetune_seconds"],
                                               rel=1e-6)
     assert 0 <= r["pretrain_success_rate"] <= 1 and r["curve"][0][0] == 1
+    # CPU seconds per phase: the fixture's dataset predates nothing, so every phase has them.
+    assert r["cpu_seconds"] == pytest.approx(r["collect_cpu_seconds"] + r["pretrain_cpu_seconds"]
+                                             + r["finetune_cpu_seconds"], rel=1e-6)
+    assert r["finetune_cpu_seconds"] > 0 and r["pretrain_lr_schedule"] == "cosine"
     assert json.loads((results / "proposed-search-depth-s0.json").read_text()) == r
     lines = []
     assert run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),

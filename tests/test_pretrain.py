@@ -1,5 +1,6 @@
 """Phase 2: Lightning pre-training of SB3 policies from one dataset, for every sensor and architecture."""
 
+import csv
 import json
 import shutil
 
@@ -269,3 +270,38 @@ def test_logits_and_value_are_sb3s_and_bf16_stays_close_to_float32():
             logits16, value16 = logits_and_value(policy, obs)
     assert logits16.dtype == torch.bfloat16
     assert torch.allclose(logits16.float(), logits, atol=0.02) and torch.allclose(value16.float(), value, atol=0.02)
+
+
+def test_lr_factor_warms_up_then_anneals_to_one_percent():
+    from pipeline.pretrain import lr_factor
+
+    f = [lr_factor(step, warmup_steps=4, schedule_steps=20) for step in range(30)]
+    assert f[:4] == [0.25, 0.5, 0.75, 1.0]
+    assert all(a >= b for a, b in zip(f[4:21], f[5:21]))  # the cosine only falls
+    assert f[12] == pytest.approx(0.505)  # half way down: (1 + 0.01) / 2
+    assert f[20:] == [0.01] * 10
+
+
+@pytest.mark.parametrize("schedule", ["cosine", "constant"])
+def test_the_schedule_sets_adams_rate_at_every_step(tiny_dataset, tmp_path, schedule):
+    from pipeline.pretrain import lr_factor
+
+    s = pretrain(tiny_dataset, "depth", tmp_path / "r", max_epochs=4, eval_episodes=0, batch_size=32,
+                 learning_rate=2e-3, lr_schedule=schedule, warmup_epochs=1, schedule_epochs=3, patience=10)
+    rows = [r for r in csv.DictReader(open(tmp_path / "r" / "logs" / "metrics.csv")) if r.get("lr-Adam")]
+    steps = -(-s["samples"]["train"] // 32)  # batches per epoch
+    expected = [2e-3 * (lr_factor(e * steps, steps, 3 * steps) if schedule == "cosine" else 1) for e in range(4)]
+    assert [float(r["lr-Adam"]) for r in rows] == pytest.approx(expected)  # the rate each epoch starts at
+    config = json.loads((tmp_path / "r" / "config.json").read_text())
+    assert (config["lr_schedule"], config["warmup_epochs"], config["schedule_epochs"]) == (schedule, 1, 3)
+    assert s["device"] == "cpu" and 0 < s["cpu_seconds"] and s["seconds_per_epoch"] > 0
+
+
+def test_bad_phase2_settings_are_refused_before_the_run_folder(tiny_dataset, tmp_path):
+    for kwargs, message in [({"lr_schedule": "step"}, "unknown lr_schedule 'step'"),
+                            ({"batch_size": 0}, "batch_size must be a positive integer, got 0"),
+                            ({"max_epochs": 0}, "max_epochs must be a positive integer, got 0"),
+                            ({"warmup_epochs": 20, "schedule_epochs": 20}, "warmup_epochs must be an integer in")]:
+        with pytest.raises(ValueError, match=message):
+            pretrain(tiny_dataset, "depth", tmp_path / "bad", **kwargs)
+        assert not (tmp_path / "bad").exists()

@@ -2,6 +2,8 @@
 
 import csv
 import json
+import multiprocessing
+import time
 
 import numpy as np
 import pytest
@@ -10,8 +12,8 @@ from stable_baselines3 import PPO
 from pipeline.cli import main
 from pipeline.config import env_config, ppo_config
 from pipeline.env import DroneEnv
-from pipeline.runinfo import steal_fraction
-from pipeline.train import PROGRESS_COLUMNS, StoppingRule, act, evaluate, load_agent, train
+from pipeline.runinfo import cpu_seconds, steal_fraction
+from pipeline.train import PROGRESS_COLUMNS, StoppingRule, act, evaluate, load_agent, resolve_device, train
 
 
 @pytest.mark.parametrize("rates, met_at", [
@@ -41,6 +43,44 @@ def test_steal_fraction():
     assert steal_fraction(None, (30, 1200)) is None and steal_fraction((10, 1000), (10, 1000)) is None
 
 
+def _burn(seconds: float) -> None:
+    end = time.process_time() + seconds
+    while time.process_time() < end:
+        pass
+
+
+def test_cpu_seconds_count_workers_started_from_the_fork_server():
+    # SB3's env subprocesses and collect's pool start from multiprocessing's fork server, so they
+    # are not this process's children: os.times() alone would miss them.
+    ctx = multiprocessing.get_context("forkserver")
+    done = ctx.Event()
+    worker = ctx.Process(target=_burn_then_wait, args=(0.6, done))
+    worker.start()
+    before = cpu_seconds()
+    done.wait(30)
+    after = cpu_seconds()
+    worker.join()
+    assert after - before >= 0.4  # the worker's burn, read while it is alive
+
+
+def _burn_then_wait(seconds: float, done) -> None:
+    _burn(seconds)
+    done.set()
+    time.sleep(0.5)  # alive while the parent reads
+
+
+def test_device_auto_is_the_cpu_without_a_gpu_and_nonsense_is_refused():
+    import torch
+
+    if not torch.cuda.is_available():
+        assert resolve_device("auto", "search-rgb") == "cpu"
+        with pytest.raises(ValueError, match="no CUDA GPU on this machine"):
+            resolve_device("cuda", "search-rgb")
+    assert resolve_device("auto", "navigation") == "cpu"  # the MLP stays on the CPU
+    with pytest.raises(ValueError, match="device 'tpu': choose auto, cpu or cuda"):
+        resolve_device("tpu", "search-rgb")
+
+
 def test_tiny_run_writes_every_file(tiny_run):
     out = tiny_run.run_dir
     for name in ["config.json", "command.txt", "git_revision.txt", "model.zip", "progress.csv", "summary.json"]:
@@ -55,6 +95,7 @@ def test_tiny_run_writes_every_file(tiny_run):
     summary = json.loads((out / "summary.json").read_text())
     for key in ["task", "seed", "converged", "wall_seconds", "timesteps", "iterations", "cpu_steal", "machine"]:
         assert key in summary
+    assert summary["cpu_seconds"] > 0 and summary["device"] == "cpu"
     assert summary["converged"] is True and summary["iterations"] == 5 and summary["timesteps"] == 5 * 128
     config = json.loads((out / "config.json").read_text())
     assert config["env"]["room_size"] == env_config("tiny").room_size

@@ -89,14 +89,32 @@ def steal(r: dict) -> str:
 
 
 def reduction(base: list[dict], prop: list[dict], key: str) -> str:
-    b = stats([r[key] for r in base if r["converged"]])
-    p = stats([r[key] for r in prop if r["converged"]])
+    b = stats([r.get(key) for r in base if r["converged"]])
+    p = stats([r.get(key) for r in prop if r["converged"]])
     if b is None or p is None:
-        return "missing" if not base or not prop else "n/a (a method did not converge)"
+        if not base or not prop:
+            return "missing"
+        if any(r.get(key) is None for r in base + prop if r["converged"]):
+            return "not recorded"  # e.g. CPU seconds, in result files written before they were
+        return "n/a (a method did not converge)"
     text = f"{100 * (1 - p[0] / b[0]):.2f} %"
     if any(not r["converged"] for r in base + prop):
         text += " (converged runs only)"
     return text
+
+
+def when(rs: list[dict]) -> str:
+    """When each method's runs finished, so that a reader sees whether times were measured back to back."""
+    parts = []
+    for method in ("baseline", "proposed"):
+        dates = sorted(r["finished_utc"][:10] for r in rs if r["method"] == method and r.get("finished_utc"))
+        missing = sum(1 for r in rs if r["method"] == method and not r.get("finished_utc"))
+        if dates or missing:
+            span = f"{dates[0]} to {dates[-1]}" if dates else ""
+            parts.append(f"{method} runs finished {span}" + (f"{', ' if span else ''}{missing} undated" if missing
+                                                            else ""))
+    return ("Dates (UTC): " + "; ".join(parts) + ". Seconds compare best between runs made back to back on one "
+            "machine.") if parts else ""
 
 
 def build_report(results: str | Path = "reports/results", out: str | Path = "reports/REPORT.md") -> Path:
@@ -148,16 +166,19 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
     lines += ["## Table 2: baseline against the proposed method (Phase 1 + 2 + 3)", "",
               "Reproduce: `dronekt benchmark run` (all cells).", "",
               "| sensor | baseline s | Phase 1 s | Phase 2 s | Phase 3 s | total s | reduction (time) | "
-              "baseline steps | proposed steps (dataset + Phase 3) | reduction (steps) | paper reduction |",
-              "|---|---|---|---|---|---|---|---|---|---|---|"]
+              "reduction (CPU s) | baseline steps | proposed steps (dataset + Phase 3) | reduction (steps) | "
+              "paper reduction |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for sensor in SENSORS:
         task = f"search-{sensor}"
         b, p = runs("baseline", task), runs("proposed", task)
         lines.append(f"| {sensor} | {cell(b, 'wall_seconds')} | {cell(p, 'collect_seconds', 1)} | "
                      f"{cell(p, 'pretrain_seconds')} | {cell(p, 'finetune_seconds')} | {cell(p, 'wall_seconds')} | "
-                     f"{reduction(b, p, 'wall_seconds')} | {cell(b, 'timesteps')} | {cell(p, 'timesteps')} | "
-                     f"{reduction(b, p, 'timesteps')} | {PAPER['reduction'][sensor]} % |")
-    lines += [""]
+                     f"{reduction(b, p, 'wall_seconds')} | {reduction(b, p, 'cpu_seconds')} | {cell(b, 'timesteps')} | "
+                     f"{cell(p, 'timesteps')} | {reduction(b, p, 'timesteps')} | {PAPER['reduction'][sensor]} % |")
+    lines += ["", "Reduction (CPU s): the same over CPU seconds (user + system, every process of the run), which "
+              "a slower or shared host changes far less than wall seconds; \"not recorded\" where a result "
+              "file predates them. " + when(rs), ""]
 
     # The stopping rule needs RULE_ITERATIONS of fine-tuning even from a perfect pre-trained agent,
     # so the proposed method can never cost fewer steps than its dataset plus those rollouts.
