@@ -281,10 +281,10 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--lr", type=float, default=LEARNING_RATE,
                     help=f"Adam learning rate, the schedule's peak (default {LEARNING_RATE}; the paper's alpha 5e-4)")
     pt.add_argument("--lr-schedule", default=LR_SCHEDULE, choices=list(LR_SCHEDULES),
-                    help="cosine: warm-up, then annealing to lr/100 at --schedule-epochs; constant: the paper's")
+                    help="cosine: warm-up, then annealing to 0 at --schedule-epochs; constant: the paper's")
     pt.add_argument("--warmup-epochs", type=int, default=WARMUP_EPOCHS, help="cosine: epochs of linear warm-up")
     pt.add_argument("--schedule-epochs", type=int, default=SCHEDULE_EPOCHS,
-                    help="cosine: the epoch where the rate reaches lr/100 (early stopping still decides the end)")
+                    help="cosine: the epoch where the rate reaches 0 (early stopping still decides the end)")
     pt.add_argument("--accelerator", default="auto", choices=["auto", "cpu", "gpu", "cuda"],
                     help="Lightning's accelerator: auto takes a GPU where there is one")
     pt.add_argument("--batch-size", type=int, default=256)

@@ -203,7 +203,7 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 MIN_DELTA = 0.02
 
 # Phase 2's learning rate (pretrain.PretrainModule): "cosine" warms up to LEARNING_RATE over
-# WARMUP_EPOCHS and anneals it to 1 % at SCHEDULE_EPOCHS; "constant" is the paper's Adam at 5e-4.
+# WARMUP_EPOCHS and anneals it to 0 at SCHEDULE_EPOCHS; "constant" is the paper's Adam at 5e-4.
 # Measured in docs/calibration.md, "Phase 2 schedule".
 LR_SCHEDULES = ("cosine", "constant")
 LR_SCHEDULE, LEARNING_RATE, WARMUP_EPOCHS, SCHEDULE_EPOCHS = "cosine", 2e-3, 1, 15

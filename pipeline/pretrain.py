@@ -187,9 +187,13 @@ def build_policy(task: str, cfg: EnvConfig, arch: str, seed: int, share_features
     return model
 
 
-def lr_factor(step: int, warmup_steps: int, schedule_steps: int, final: float = 0.01) -> float:
+def lr_factor(step: int, warmup_steps: int, schedule_steps: int, final: float = 0.0) -> float:
     """The learning rate's multiple of alpha at an optimiser step: a linear warm-up to 1 over
-    `warmup_steps`, then a cosine down to `final` at `schedule_steps`, and `final` after that."""
+    `warmup_steps`, then a cosine down to `final` at `schedule_steps`, and `final` after that.
+
+    `final` 0 stops the fit at the schedule's end. With 1 % of alpha left, the validation loss of
+    depth seed 0 kept creeping down by the 0.02 of min_delta every 20-30 epochs, each time
+    resetting the patience: 133 epochs and counting, against 71 at the paper's constant rate."""
     if step < warmup_steps:
         return (step + 1) / warmup_steps
     if step >= schedule_steps:
@@ -202,9 +206,9 @@ class PretrainModule(L.LightningModule):
     """Eq. (2) + eq. (3): MSE of the raw logits and of the value against the source's.
 
     `lr_schedule` "constant" is the paper's Adam at alpha; "cosine" warms up to alpha over
-    `warmup_epochs` and anneals to alpha / 100 at `schedule_epochs` (steps per epoch from the
-    DataModule): the fit gets to its best within the schedule, and early stopping (patience 30)
-    ends the run 30 epochs later, instead of chasing falls of a few per cent for a hundred epochs."""
+    `warmup_epochs` and anneals to 0 at `schedule_epochs` (steps per epoch from the DataModule):
+    the fit gets to its best within the schedule, and early stopping (patience 30) ends the run
+    at the latest 30 epochs after it, instead of chasing falls of a few per cent for a hundred."""
 
     def __init__(self, policy, learning_rate: float = 5e-4, lr_schedule: str = "constant", warmup_epochs: int = 1,
                  schedule_epochs: int = 20, steps_per_epoch: int = 1) -> None:

@@ -272,14 +272,14 @@ def test_logits_and_value_are_sb3s_and_bf16_stays_close_to_float32():
     assert torch.allclose(logits16.float(), logits, atol=0.02) and torch.allclose(value16.float(), value, atol=0.02)
 
 
-def test_lr_factor_warms_up_then_anneals_to_one_percent():
+def test_lr_factor_warms_up_then_anneals_to_zero():
     from pipeline.pretrain import lr_factor
 
     f = [lr_factor(step, warmup_steps=4, schedule_steps=20) for step in range(30)]
     assert f[:4] == [0.25, 0.5, 0.75, 1.0]
-    assert all(a >= b for a, b in zip(f[4:21], f[5:21]))  # the cosine only falls
-    assert f[12] == pytest.approx(0.505)  # half way down: (1 + 0.01) / 2
-    assert f[20:] == [0.01] * 10
+    assert all(a > b for a, b in zip(f[4:20], f[5:20]))  # the cosine only falls
+    assert f[12] == pytest.approx(0.5)  # half way down
+    assert f[20:] == [0.0] * 10  # the fit stops: nothing is left to reset the patience
 
 
 @pytest.mark.parametrize("schedule", ["cosine", "constant"])
