@@ -206,7 +206,7 @@ MIN_DELTA = 0.02
 # WARMUP_EPOCHS and anneals it to 0 at SCHEDULE_EPOCHS; "constant" is the paper's Adam at 5e-4.
 # Measured in docs/calibration.md, "Phase 2 schedule".
 LR_SCHEDULES = ("cosine", "constant")
-LR_SCHEDULE, LEARNING_RATE, WARMUP_EPOCHS, SCHEDULE_EPOCHS = "cosine", 2e-3, 1, 15
+LR_SCHEDULE, LEARNING_RATE, WARMUP_EPOCHS, SCHEDULE_EPOCHS = "cosine", 2e-3, 1, 30
 
 
 # Phase 2 settings per preset (pretrain's keyword arguments): "tiny" keeps a grid of the tiny world tiny.
