@@ -74,7 +74,8 @@ def _train(args: argparse.Namespace) -> None:
     out = args.out or f"runs/{kind}/{args.task}-{args.config}-s{args.seed}"
     world = env_config(args.config, **_world_overrides(args.set))
     result = train(args.task, args.seed, out, world, ppo, arch=args.arch,
-                   progress_bar=not args.no_progress and sys.stdout.isatty(), device=args.device)
+                   progress_bar=not args.no_progress and sys.stdout.isatty(), device=args.device,
+                   overwrite=args.overwrite)
     s = result.summary
     print(f"{args.task} seed {args.seed}: {'converged' if s['converged'] else 'NOT converged'} after "
           f"{s['timesteps']} steps, {s['iterations']} iterations, {s['wall_seconds']:.0f} s -> {result.run_dir}")
@@ -127,8 +128,10 @@ def _dataset(args: argparse.Namespace) -> None:
     m = ds.manifest
     if args.action == "info":
         lengths = [e.length for e in ds.episodes]
-        print(f"dataset {ds.root} (format {m['format_version']}, {m.get('kind', 'collect')}, "
-              f"{'complete' if m.get('complete') else 'INCOMPLETE'})")
+        damaged = ds.size_problems()
+        state = ("complete" if m.get("complete") else "INCOMPLETE") + (
+            f", DAMAGED: {'; '.join(damaged)}" if damaged else "; shard sizes match (checksums: `dataset validate`)")
+        print(f"dataset {ds.root} (format {m['format_version']}, {m.get('kind', 'collect')}, {state})")
         print(f"  episodes {len(ds.episodes)}, steps {len(ds)}, shards {len(ds.shards)}, "
               f"{m['bytes'] / 1e6:.1f} MB, success rate {m['success_rate']:.1%}")
         if lengths:
@@ -160,7 +163,8 @@ def _pretrain(args: argparse.Namespace) -> None:
                  eval_episodes=args.eval_episodes, env_cfg=env_config(args.config) if args.config else None,
                  progress=not args.no_progress and sys.stderr.isatty(), precision=args.precision,
                  frame_stack=args.frame_stack, temperature=args.temperature, lr_schedule=args.lr_schedule,
-                 warmup_epochs=args.warmup_epochs, schedule_epochs=args.schedule_epochs, accelerator=args.accelerator)
+                 warmup_epochs=args.warmup_epochs, schedule_epochs=args.schedule_epochs, accelerator=args.accelerator,
+                 overwrite=args.overwrite)
     rate = f", pre-trained success rate {s['success_rate']:.1%}" if "success_rate" in s else ""
     print(f"{args.sensor}/{args.arch}: {s['epochs']} epochs in {s['wall_seconds']:.0f} s, val policy loss "
           f"{s['val_policy_loss']:.4f}, value loss {s['val_value_loss']:.4f}{rate} -> {out}")
@@ -175,7 +179,8 @@ def _finetune(args: argparse.Namespace) -> None:
     ppo = dataclasses.replace(ppo_config(preset, **overrides), **_ppo_overrides(args.ppo))
     out = args.out or f"runs/finetune/{Path(args.pretrained).name}"
     s = finetune(args.pretrained, args.seed, out, ppo, sensor=args.sensor,
-                 progress_bar=not args.no_progress and sys.stdout.isatty(), device=args.device).summary
+                 progress_bar=not args.no_progress and sys.stdout.isatty(), device=args.device,
+                 overwrite=args.overwrite).summary
     print(f"{s['task']}: {'converged' if s['converged'] else 'NOT converged'}; "
           f"phase 1 {s['collect_seconds']:.0f} s ({s['dataset_steps']} steps), phase 2 {s['pretrain_seconds']:.0f} s "
           f"({s['pretrain_epochs']} epochs), phase 3 {s['finetune_seconds']:.0f} s ({s['finetune_timesteps']} steps); "
@@ -215,6 +220,7 @@ def _benchmark(args: argparse.Namespace) -> None:
         print(f"wrote {path}")
 
 
+OVERWRITE_HELP = "replace the run already in --out (its folder is cleared first); without it, it is refused"
 DEVICE_HELP = "auto (a CUDA GPU for the CNNs where there is one, else the CPU), cpu or cuda[:N]"
 
 
@@ -239,6 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--ppo", nargs="+", default=[], metavar="FIELD=VALUE",
                    help="change PPOConfig fields, e.g. --ppo learning_rate=1e-4 (baselines keep the defaults)")
     t.add_argument("--device", default="auto", help=DEVICE_HELP)
+    t.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
 
@@ -295,6 +302,7 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--frame-stack", type=int, help="frames per observation (default: the dataset's env config)")
     pt.add_argument("--eval-episodes", type=int, default=100, help="episodes for the success rate (Table 5)")
     pt.add_argument("--config", help="the target task's env preset; must match the dataset's")
+    pt.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     pt.add_argument("--no-progress", action="store_true")
     pt.set_defaults(func=_pretrain)
 
@@ -309,6 +317,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--ppo", nargs="+", default=[], metavar="FIELD=VALUE",
                    help="change PPOConfig fields over FINETUNE_OVERRIDES, e.g. --ppo learning_rate=3e-4 target_kl=none")
     f.add_argument("--device", default="auto", help=DEVICE_HELP)
+    f.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     f.add_argument("--no-progress", action="store_true")
     f.set_defaults(func=_finetune)
 
@@ -362,7 +371,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (ValueError, FileNotFoundError, KeyError) as err:  # bad input: one clear line, no traceback
+    except (ValueError, FileNotFoundError, KeyError, PermissionError, IsADirectoryError, NotADirectoryError) as err:
+        # bad input (a value, a file, a folder that cannot be written): one clear line, no traceback
         print(f"dronekt {args.command}: error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -16,9 +16,10 @@ from typing import Any
 
 import numpy as np
 import torch
+from filelock import FileLock, Timeout
 
 from pipeline.config import EnvConfig, env_config, world_diff
-from pipeline.dataset import MANIFEST, ShardWriter, write_manifest
+from pipeline.dataset import FORMAT_VERSION, LOCK, MANIFEST, DatasetError, ShardWriter, write_manifest
 from pipeline.env import ACTION_NAMES, DroneEnv
 from pipeline.policies import logits_and_value
 from pipeline.runinfo import SEED_BASE, cpu_seconds, git_revision, read_json, sha256
@@ -120,14 +121,51 @@ def _collect_shard(args: tuple) -> tuple[dict, list[dict]]:
 
 
 def describe(source_zip: Path, meta: dict, cfg: EnvConfig, seed_base: int, kind: str,
-             actor: tuple[Path, dict] | None = None) -> dict[str, Any]:
+             actor: tuple[Path, dict] | None = None, deterministic: bool = False, episodes: int | None = None
+             ) -> dict[str, Any]:
     extra = {} if actor is None else {"actor": {"path": str(actor[0]), "sha256": sha256(actor[0]),
                                                  "task": actor[1]["task"], "arch": actor[1].get("arch")}}
     return {"kind": kind, "env_config": cfg.to_dict(), "source": {"path": str(source_zip), "sha256": sha256(source_zip),
             "task": meta["task"], "arch": meta.get("arch")}, **extra,
             "seed_base": seed_base, "n_actions": len(ACTION_NAMES), "action_names": list(ACTION_NAMES),
             "views": list(IMAGE_VIEWS), "source_obs_dim": NAV_DIM, "agent_hz": cfg.agent_hz,
-            "code_revision": git_revision()}
+            "deterministic": deterministic, "target_episodes": episodes, "code_revision": git_revision()}
+
+
+def _identity(d: dict[str, Any]) -> dict[str, Any]:
+    """What makes two collections one dataset; None where an older manifest did not record it."""
+    return {"format_version": d.get("format_version", FORMAT_VERSION), "kind": d.get("kind"),
+            "env_config": d.get("env_config"), "seed_base": d.get("seed_base"),
+            "source sha256": (d.get("source") or {}).get("sha256"),
+            "actor sha256": (d.get("actor") or {}).get("sha256"),
+            "deterministic": d.get("deterministic"), "episodes": d.get("target_episodes")}
+
+
+def _check_resume(root: Path, old: dict[str, Any], description: dict[str, Any]) -> None:
+    """--resume finishes the very collection that started: anything of its identity that differs is refused."""
+    was, now = _identity(old), _identity(description)
+    unrecorded_ok = ("deterministic", "episodes")  # absent from manifests written before they were recorded
+    diff = [f"{k}: {was[k]!r} there, {now[k]!r} now" for k in now
+            if was[k] != now[k] and not (was[k] is None and k in unrecorded_ok)]
+    if diff:
+        raise DatasetError(f"{root / MANIFEST}: --resume would mix two collections; "
+                           f"{'; '.join(d if len(d) < 200 else d[:200] + '...' for d in diff)}")
+
+
+def _kept_shards(root: Path, old: dict[str, Any]) -> tuple[list[dict], list[dict]]:
+    """The shards (and their episodes) of an interrupted collection that are whole: the manifest's size
+    and sha256. Everything else in the folder is removed here and collected again."""
+    for stale in root.glob("*.tmp"):  # a killed collection's half shard
+        stale.unlink()
+    kept = {}
+    for entry in old.get("shards", []):
+        path = root / entry["file"]
+        if path.is_file() and path.stat().st_size == entry["bytes"] and sha256(path) == entry["sha256"]:
+            kept[entry["file"]] = entry
+    for path in root.glob("*.mcap"):
+        if path.name not in kept:  # damaged, or complete on disk but never entered in the manifest
+            path.unlink()
+    return list(kept.values()), [e for e in old.get("episodes", []) if e["shard"] in kept]
 
 
 def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1, seed: int = 0,
@@ -139,15 +177,15 @@ def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1
     With `actor` (a target-task run), that agent flies and the source only labels what it sees
     (kind "relabel": a DAgger round, Ross et al. 2011): the dataset then holds the states the
     pre-trained target agent really reaches, with the source's logits and value for each.
+    The folder is locked while it is written (a second writer is refused; a killed one lets go).
     """
-    if episodes < 1:
-        raise ValueError(f"--episodes must be at least 1, got {episodes}")
-    if workers < 1:
-        raise ValueError(f"--workers must be at least 1, got {workers}")
+    for name, value in (("episodes", episodes), ("workers", workers)):
+        if not isinstance(value, int) or value < 1:
+            raise ValueError(f"--{name} must be at least 1, got {value!r}")
     source_zip = model_path(source)
     model, meta = load_agent(source_zip)
     cfg = env_cfg or env_config(meta["env_config"])
-    actor_zip = None
+    actor_zip, actor_meta = None, None
     if actor is not None:
         actor_zip = model_path(actor)
         _, actor_meta = load_agent(actor_zip)
@@ -159,27 +197,38 @@ def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1
         cfg = actor_cfg  # the world is the same; the env must show the actor the frame stacks it expects
         kind = "relabel"
     seed_base = SEED_BASE[kind if kind in SEED_BASE else "collect"] + seed * 100_000
-    description = describe(source_zip, meta, cfg, seed_base, kind,
-                           None if actor is None else (actor_zip, actor_meta))
+    description = describe(source_zip, meta, cfg, seed_base, kind, None if actor is None else (actor_zip, actor_meta),
+                           deterministic=deterministic, episodes=episodes)
     root = Path(out)
-    done_shards: list[dict] = []
-    done_episodes: list[dict] = []
+    if root.exists() and not root.is_dir():
+        raise ValueError(f"{root}: a file, not a dataset folder; choose another --out")
+    root.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(root / LOCK)
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        raise DatasetError(f"{root}: another collection is writing this dataset (it holds {root / LOCK}); "
+                           "wait for it to end or choose another --out") from None
+    try:
+        return _collect_locked(root, resume, description, cfg, source_zip, actor_zip, seed_base, episodes,
+                               episodes_per_shard, workers, progress, deterministic)
+    finally:
+        lock.release()
+
+
+def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig, source_zip: Path,
+                    actor_zip: Path | None, seed_base: int, episodes: int, episodes_per_shard: int, workers: int,
+                    progress: bool, deterministic: bool) -> dict[str, Any]:
     old: dict[str, Any] = {}
     if (root / MANIFEST).exists() or any(root.glob("*.mcap")):
         if not resume:
             raise ValueError(f"{root}: a dataset is already there; use --resume to finish it or choose another --out")
         old = read_json(root / MANIFEST) if (root / MANIFEST).exists() else {"shards": [], "episodes": []}
-        if old.get("env_config") not in (None, cfg.to_dict()) or old.get("seed_base") not in (None, seed_base):
-            raise ValueError(f"{root / MANIFEST}: was collected with another env config or seed; cannot resume")
-        done_shards, done_episodes = old["shards"], old["episodes"]
-    root.mkdir(parents=True, exist_ok=True)
-    for stale in root.glob("*.tmp"):  # a killed collection's half shard: redone below
-        stale.unlink()
-    done_files = {s["file"] for s in done_shards if (root / s["file"]).is_file()}
-    done_shards = [s for s in done_shards if s["file"] in done_files]
-    done_episodes = [e for e in done_episodes if e["shard"] in done_files]
-    for orphan in sorted({p.name for p in root.glob("*.mcap")} - done_files):
-        (root / orphan).unlink()  # complete on disk but never entered in the manifest: redo it
+        if not isinstance(old, dict):
+            raise DatasetError(f"{root / MANIFEST}: not a dataset manifest (a JSON {type(old).__name__})")
+        _check_resume(root, old, description)
+    done_shards, done_episodes = _kept_shards(root, old)
+    done_files = {s["file"] for s in done_shards}
     jobs = []
     for k, first in enumerate(range(0, episodes, episodes_per_shard)):
         name = f"shard-{k:05d}.mcap"
@@ -207,13 +256,12 @@ def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1
         cpu = cpu_seconds() - cpu0  # while the workers are alive
     if bar is not None:
         bar.close()
-    resumed = resume and done_shards
-    seconds = time.perf_counter() - t0 + (old.get("collect_seconds") or 0.0 if resumed else 0.0)
-    cpu += old.get("collect_cpu_seconds") or 0.0 if resumed else 0.0
-    manifest = write_manifest(root, {**description, "collect_seconds": round(seconds, 3),
-                                     "collect_cpu_seconds": round(cpu, 3), "workers": workers},
-                              shards, eps, complete=True)
-    return manifest
+    resumed = bool(done_shards)
+    seconds = time.perf_counter() - t0 + ((old.get("collect_seconds") or 0.0) if resumed else 0.0)
+    cpu += (old.get("collect_cpu_seconds") or 0.0) if resumed else 0.0
+    return write_manifest(root, {**description, "collect_seconds": round(seconds, 3),
+                                 "collect_cpu_seconds": round(cpu, 3), "workers": workers},
+                          shards, eps, complete=True)
 
 
 class _Serial:

@@ -186,6 +186,21 @@ class PPOConfig:
     max_steps: int = 1_000_000
     share_features: bool = False  # separate actor and critic networks, as the paper's psi and phi
 
+    def __post_init__(self) -> None:
+        for name in ("n_envs", "n_steps", "batch_size", "n_epochs", "patience", "max_steps"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+                raise ValueError(f"PPOConfig.{name} must be a positive integer, got {value!r}")
+        for name in ("learning_rate", "clip_range", "max_grad_norm"):
+            check_number(f"PPOConfig.{name}", getattr(self, name))
+        for name in ("ent_coef", "vf_coef"):
+            check_number(f"PPOConfig.{name}", getattr(self, name), zero=True)
+        for name in ("gamma", "gae_lambda", "success_threshold"):  # a threshold of 0: every iteration counts
+            if not (check_number(f"PPOConfig.{name}", getattr(self, name), zero=name == "success_threshold") <= 1):
+                raise ValueError(f"PPOConfig.{name} must be at most 1, got {getattr(self, name)!r}")
+        if self.target_kl is not None:
+            check_number("PPOConfig.target_kl", self.target_kl)
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 

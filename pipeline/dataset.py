@@ -29,6 +29,9 @@ from schemas.dronekt_pb2 import Step
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+LOCK = ".lock"  # held (an OS file lock) while a collection writes the folder
+SHARD_KEYS = ("file", "sha256", "bytes", "messages", "episodes")
+EPISODE_KEYS = ("index", "shard", "seed", "length", "return", "success", "start_ns", "end_ns")
 # Topics (one place for every name).
 TOPIC_STEP = "/step"
 TOPIC_RGB = "/camera/rgb"
@@ -204,6 +207,9 @@ class Dataset:
             self.manifest = read_json(self.manifest_path)
         except ValueError as err:
             raise DatasetError(str(err)) from None
+        if not isinstance(self.manifest, dict):
+            raise DatasetError(f"{self.manifest_path}: a JSON {type(self.manifest).__name__}, not the manifest's "
+                               "object (datasets/README.md)")
         version = self.manifest.get("format_version")
         if version != FORMAT_VERSION:
             raise DatasetError(f"{self.manifest_path}: format_version {version!r} is not supported "
@@ -214,9 +220,10 @@ class Dataset:
         self.env_config = env_config(self.manifest["env_config"])
         self.verify = verify
         self._verified: set[str] = set()
-        self.shards = {s["file"]: s for s in self.manifest["shards"]}
+        self.shards = {s["file"]: s for s in self._entries("shards", SHARD_KEYS)}
         self.episodes = [Episode(e["index"], e["shard"], e["seed"], e["length"], e["return"], e["success"],
-                                 e["start_ns"], e["end_ns"], e.get("outcome", "")) for e in self.manifest["episodes"]]
+                                 e["start_ns"], e["end_ns"], e.get("outcome", ""))
+                         for e in self._entries("episodes", EPISODE_KEYS)]
         for e in self.episodes:
             if e.shard not in self.shards:
                 raise DatasetError(f"{self.manifest_path}: episode {e.index} is in shard {e.shard!r}, "
@@ -224,7 +231,22 @@ class Dataset:
         for name in self.shards:
             if not (self.root / name).is_file():
                 raise DatasetError(f"{self.root / name}: shard listed in the manifest is missing")
-        self.n_actions = self.manifest.get("n_actions")
+
+    def _entries(self, key: str, required: tuple[str, ...]) -> list[dict]:
+        """The manifest's list under `key`, each entry with every `required` field, or an error naming it."""
+        entries = self.manifest[key]
+        if not isinstance(entries, list):
+            raise DatasetError(f"{self.manifest_path}: {key!r} is not a list")
+        for k, entry in enumerate(entries):
+            missing = [f for f in required if not isinstance(entry, dict) or f not in entry]
+            if missing:
+                raise DatasetError(f"{self.manifest_path}: {key} entry {k} has no {', '.join(map(repr, missing))}")
+        return entries
+
+    def size_problems(self) -> list[str]:
+        """Shards whose size is not the manifest's (a cheap look, no checksums: see validate)."""
+        return [f"{name}: {(self.root / name).stat().st_size} bytes, the manifest says {entry['bytes']}"
+                for name, entry in sorted(self.shards.items()) if (self.root / name).stat().st_size != entry["bytes"]]
 
     def __len__(self) -> int:
         return sum(e.length for e in self.episodes)
@@ -240,9 +262,6 @@ class Dataset:
         raise KeyError(f"{self.root}: no episode {index} (the dataset has {len(self.episodes)} episodes, "
                        f"indices {self.episodes[0].index if self.episodes else '-'}.."
                        f"{self.episodes[-1].index if self.episodes else '-'})")
-
-    def filter(self, success: bool | None = None) -> list[Episode]:
-        return [e for e in self.episodes if success is None or e.success == success]
 
     def _check_shard(self, name: str) -> Path:
         path = self.root / name
@@ -340,7 +359,13 @@ class Dataset:
         return frames
 
     def validate(self) -> list[str]:
-        """Check everything; return what was checked. Raises DatasetError on the first problem."""
+        """Check everything; return what was checked. Raises DatasetError on the first problem:
+        an unfinished collection, a shard that is missing, damaged or not the manifest's, and any
+        NaN or infinite label (logits, value), named by shard, episode and step."""
+        if not self.manifest.get("complete"):
+            target = self.manifest.get("target_episodes", "?")
+            raise DatasetError(f"{self.manifest_path}: INCOMPLETE: its collection did not finish ({len(self.episodes)} "
+                               f"of {target} episodes); finish it with `dronekt collect ... --resume`")
         checked = []
         on_disk = {p.name for p in self.root.glob("*.mcap")}
         extra = sorted(on_disk - set(self.shards))
@@ -356,11 +381,15 @@ class Dataset:
             try:
                 with open(path, "rb") as f:
                     reader = make_reader(f, validate_crcs=True)
-                    for _, channel, _ in reader.iter_messages():
+                    for _, channel, message in reader.iter_messages():
                         counts[channel.topic] = counts.get(channel.topic, 0) + 1
+                        if channel.topic == TOPIC_STEP:
+                            _check_finite(path, Step.FromString(message.data))
                     for m in reader.iter_metadata():
                         if m.name == METADATA_NAME:
                             meta = m.metadata
+            except DatasetError:
+                raise
             except Exception as err:
                 raise DatasetError(f"{path}: unreadable MCAP ({type(err).__name__}: {err})") from None
             if counts != entry["messages"]:
@@ -378,7 +407,18 @@ class Dataset:
         return checked
 
 
+def _check_finite(path: Path, step: Step) -> None:
+    if not (np.isfinite(step.logits).all() and math.isfinite(step.value)):
+        raise DatasetError(f"{path}: episode {step.episode}, step {step.step}: NaN or infinite labels "
+                           f"(logits {list(step.logits)}, value {step.value})")
+
+
 def export_npz(dataset: Dataset, out: str | Path) -> dict[str, tuple]:
+    """Every array of the dataset in one .npz, after a full validate (nothing is written before)."""
+    out = Path(out)
+    if out.is_dir():
+        raise DatasetError(f"{out}: a folder; export writes one .npz file (e.g. {out / 'dataset.npz'})")
+    dataset.validate()
     frames = dataset.load()
     arrays = {
         "obs_rgb": frames.view("rgb"), "obs_depth": frames.view("depth"), "obs_rgbd": frames.view("rgbd"),
@@ -387,8 +427,10 @@ def export_npz(dataset: Dataset, out: str | Path) -> dict[str, tuple]:
         "terminated": frames.terminated, "truncated": frames.truncated, "episode": frames.episode,
         "step": frames.step,
     }
-    out = Path(out)
     tmp = out.with_name(out.name + ".tmp.npz")
-    np.savez_compressed(tmp, **arrays)
-    os.replace(tmp, out)
+    try:
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)  # after a failure: no half file is left
     return {k: (v.shape, str(v.dtype)) for k, v in arrays.items()}

@@ -24,7 +24,7 @@ def pretrained_run(path: str | Path, sensor: str | None = None) -> tuple[Any, di
     summary = read_json(summary_path)
     if summary.get("phase") != "pretrain":
         raise ValueError(f"{path}: not a pre-training run (its summary says task {summary.get('task')!r}, "
-                         "phase {summary.get('phase')!r}); fine-tuning starts from `dronekt pretrain` output")
+                         f"phase {summary.get('phase')!r}); fine-tuning starts from `dronekt pretrain` output")
     if sensor is not None and summary["sensor"] != sensor:
         raise ValueError(f"{path}: pre-trained for sensor {summary['sensor']!r} (task {summary['task']}), "
                          f"not {sensor!r}")
@@ -37,7 +37,8 @@ def _sum(*values: float | None) -> float | None:
 
 
 def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig | None = None,
-             sensor: str | None = None, progress_bar: bool = False, callbacks=None, device: str = "auto") -> RunResult:
+             sensor: str | None = None, progress_bar: bool = False, callbacks=None, device: str = "auto",
+             overwrite: bool = False) -> RunResult:
     model, meta, pre = pretrained_run(pretrained, sensor)
     if sensor is not None and SENSORS[sensor] != meta["task"]:
         raise ValueError(f"{pretrained}: a checkpoint of task {meta['task']}, not {SENSORS[sensor]}")
@@ -45,7 +46,7 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
     ppo = ppo or ppo_config("default", **FINETUNE_OVERRIDES)
     result = train(meta["task"], seed, out, cfg, ppo, arch=meta["arch"], init_from=model, progress_bar=progress_bar,
                    extra_config={"phase": "finetune", "pretrained": str(pretrained)}, callbacks=callbacks,
-                   device=device)
+                   device=device, overwrite=overwrite)
     s = result.summary
     collect_s = pre.get("collect_seconds") or 0.0
     s.update({

@@ -86,6 +86,10 @@ class TransferDataModule(L.LightningDataModule):
         self.paths = [Path(datasets)] if isinstance(datasets, (str, Path)) else [Path(d) for d in datasets]
         if not self.paths:
             raise ValueError("no dataset given")
+        resolved = [p.resolve() for p in self.paths]
+        twice = sorted({str(p) for p in self.paths if resolved.count(p.resolve()) > 1})
+        if twice:  # its episodes would be in training and validation at once
+            raise ValueError(f"dataset {', '.join(twice)} given twice")
         self.sensor = check_sensor(sensor)
         self.batch_size = batch_size
         self.val_fraction = val_fraction
@@ -284,7 +288,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
              env_cfg: EnvConfig | None = None, progress: bool = False, precision: str = "bf16-mixed",
              frame_stack: int | None = None, temperature: float = 1.0, lr_schedule: str = LR_SCHEDULE,
              warmup_epochs: int = WARMUP_EPOCHS, schedule_epochs: int = SCHEDULE_EPOCHS,
-             accelerator: str = "auto") -> dict[str, Any]:
+             accelerator: str = "auto", overwrite: bool = False) -> dict[str, Any]:
     """Phase 2 into a run folder: Lightning checkpoint, model.zip (SB3 PPO), metrics CSV, summary.json.
 
     `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on
@@ -326,7 +330,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
                           "temperature": temperature, "lr_schedule": lr_schedule, "warmup_epochs": warmup_epochs,
                           "schedule_epochs": schedule_epochs, "accelerator": accelerator,
                           "env": cfg.to_dict(),
-                          "train_episodes": dm.train_episodes, "val_episodes": dm.val_episodes})
+                          "train_episodes": dm.train_episodes, "val_episodes": dm.val_episodes}, overwrite=overwrite)
     L.seed_everything(seed, verbose=False)
     model = build_policy(task, cfg, arch, seed)
     dm.setup()

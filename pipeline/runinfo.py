@@ -6,6 +6,7 @@ import hashlib
 import json
 import os
 import platform
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -112,9 +113,22 @@ def read_json(path: str | Path) -> Any:
         raise ValueError(f"{path}: not valid JSON ({err})") from None
 
 
-def start_run(out: str | Path, config: dict[str, Any]) -> Path:
-    """Create a run folder with config.json, command.txt and the code revision."""
+RUN_FILES = ("config.json", "command.txt", "git_revision.txt")  # what marks a folder as a run's
+
+
+def start_run(out: str | Path, config: dict[str, Any], overwrite: bool = False) -> Path:
+    """Create a run folder with config.json, command.txt and the code revision. A folder that
+    already holds something is refused, unless `overwrite` and it is a run folder: then it is
+    cleared first, so that no file of the old run (a checkpoint, its logs) stays beside the new."""
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"{out}: a file, not a run folder; choose another --out")
+    if out.is_dir() and any(out.iterdir()):
+        if not any((out / name).is_file() for name in RUN_FILES):
+            raise ValueError(f"{out}: not empty and not a run folder; choose another --out (nothing was changed)")
+        if not overwrite:
+            raise ValueError(f"{out}: holds another run; give --overwrite to replace it or choose another --out")
+        shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "config.json", config)
     (out / "command.txt").write_text(" ".join([Path(sys.argv[0]).name, *sys.argv[1:]]) + "\n")

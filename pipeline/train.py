@@ -183,13 +183,13 @@ class RunResult:
 
 def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOConfig, arch: str | None = None,
           init_from: PPO | None = None, progress_bar: bool = False, extra_config: dict | None = None,
-          callbacks: list[BaseCallback] | None = None, device: str = "auto") -> RunResult:
+          callbacks: list[BaseCallback] | None = None, device: str = "auto", overwrite: bool = False) -> RunResult:
     """PPO until the stopping rule is met or ppo.max_steps env steps; writes a complete run folder.
     `device` "auto" trains a CNN on CUDA where there is a GPU (model.zip still loads on a CPU)."""
     check_task(task)
     device = resolve_device(device, task)
     out = start_run(out, {"task": task, "seed": seed, "arch": arch, "env": env_cfg.to_dict(),
-                          "ppo": ppo.to_dict(), "device": device, **(extra_config or {})})
+                          "ppo": ppo.to_dict(), "device": device, **(extra_config or {})}, overwrite=overwrite)
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     t_start, cpu_start = time.perf_counter(), cpu_seconds()
     env = make_vec_env(task, env_cfg, ppo.n_envs, seed)
@@ -289,6 +289,8 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
     """Fly `episodes` episodes on fresh worlds (the evaluation seed range). A `temperature` below 1
     samples a sharper policy: the one `pretrain --temperature T` saves (`policies.sharpen`)."""
     check_sampling(deterministic, temperature)
+    if not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"evaluate: episodes must be at least 1, got {episodes!r}")
     cfg = env_cfg or env_config(meta["env_config"])
     env = DroneEnv(task=meta["task"], config=cfg)
     successes, returns, lengths, outcomes = [], [], [], []
