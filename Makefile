@@ -15,7 +15,8 @@ PRETRAINED ?= $(RUNS)/pretrain/$(SENSOR)-$(ARCH)-$(CONFIG)-s$(SEED)
 FINETUNED ?= $(RUNS)/finetune/$(SENSOR)-$(ARCH)-$(CONFIG)-s$(SEED)
 DRONEKT := $(BIN)/dronekt
 
-.PHONY: install test test-slow lint bench bench-ppo smoke source baseline collect pretrain finetune viz benchmark report schemas
+.PHONY: install test test-slow lint bench bench-ppo smoke source baseline collect pretrain finetune viz figures benchmark \
+	report schemas
 
 install: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
@@ -71,17 +72,18 @@ $(PRETRAINED)/model.zip:
 finetune: install $(PRETRAINED)/model.zip
 	$(DRONEKT) finetune --pretrained $(PRETRAINED) --seed $(SEED) --out $(FINETUNED) --config $(CONFIG)
 
-# The whole chain on the tiny config in a temporary folder (part of the test suite).
-SMOKE_DIR ?= $(shell mktemp -d -t dronekt-smoke-XXXXXX)
+# The whole chain on the tiny config, in SMOKE_DIR or else one new temporary folder (part of the test
+# suite). One shell runs the recipe, so every phase sees the same folder.
 smoke: install
-	$(DRONEKT) train --task navigation --config tiny --max-steps 512 --out $(SMOKE_DIR)/source --no-progress
-	$(DRONEKT) collect --source $(SMOKE_DIR)/source --episodes 8 --workers $(WORKERS) --out $(SMOKE_DIR)/dataset --no-progress
-	$(DRONEKT) dataset validate $(SMOKE_DIR)/dataset
-	$(DRONEKT) pretrain --dataset $(SMOKE_DIR)/dataset --sensor $(SENSOR) --max-epochs 3 --eval-episodes 5 \
-		--out $(SMOKE_DIR)/pretrain --no-progress
-	$(DRONEKT) finetune --pretrained $(SMOKE_DIR)/pretrain --config tiny --max-steps 256 --out $(SMOKE_DIR)/finetune --no-progress
-	$(DRONEKT) evaluate $(SMOKE_DIR)/finetune --episodes 5
-	@echo "smoke: every phase ran; outputs in $(SMOKE_DIR)"
+	@set -e; dir="$(SMOKE_DIR)"; [ -n "$$dir" ] || dir="$$(mktemp -d -t dronekt-smoke-XXXXXX)"; \
+	$(DRONEKT) train --task navigation --config tiny --max-steps 512 --out $$dir/source --no-progress; \
+	$(DRONEKT) collect --source $$dir/source --episodes 8 --workers $(WORKERS) --out $$dir/dataset --no-progress; \
+	$(DRONEKT) dataset validate $$dir/dataset; \
+	$(DRONEKT) pretrain --dataset $$dir/dataset --sensor $(SENSOR) --max-epochs 3 --eval-episodes 5 \
+		--out $$dir/pretrain --no-progress; \
+	$(DRONEKT) finetune --pretrained $$dir/pretrain --config tiny --max-steps 256 --out $$dir/finetune --no-progress; \
+	$(DRONEKT) evaluate $$dir/finetune --episodes 5; \
+	echo "smoke: every phase ran; outputs in $$dir"
 
 viz: install
 	mkdir -p recordings
@@ -91,6 +93,12 @@ viz: install
 		$(DRONEKT) viz rollout $(FINETUNED) --episodes 3 --out recordings/finetuned-$(SENSOR)-rollouts.rrd; fi
 	@if [ -f $(FINETUNED)/progress.csv ]; then \
 		$(DRONEKT) viz curves $(FINETUNED) --title "Phase 3, $(SENSOR)" --out recordings/finetune-curves.png; fi
+
+# The pictures in docs/, from the current code: the world, and the curves of the navigation source.
+figures: install $(SOURCE)/model.zip
+	$(DRONEKT) viz world --out docs/world.png
+	$(DRONEKT) viz curves $(SOURCE) --title "navigation from scratch (the source), seed $(SEED)" \
+		--out docs/curves-navigation.png
 
 SEEDS ?= 3
 benchmark: install

@@ -191,17 +191,26 @@ def _viz(args: argparse.Namespace) -> None:
     if args.what == "curves":
         from viz.curves import plot_curves
 
+        if not args.inputs:
+            raise ValueError("viz curves takes one or more run folders of train or finetune")
         plot_curves(args.inputs, args.out, title=args.title)
         print(f"wrote {args.out} ({len(args.inputs)} runs)")
+        return
+    if args.what == "world":
+        from viz.world_figure import world_figure
+
+        world_figure(args.out, config=args.inputs[0] if args.inputs else "default")
+        print(f"wrote {args.out}")
         return
     from viz.rerun_viz import record_episodes, record_rollouts
 
     if len(args.inputs) != 1:
         raise ValueError(f"viz {args.what} takes one dataset or checkpoint, got {len(args.inputs)}")
     if args.what == "episode":
-        result = record_episodes(args.inputs[0], args.episode, args.out)
+        result = record_episodes(args.inputs[0], args.episode, args.out, recording_id=args.recording_id)
     else:
-        result = record_rollouts(args.inputs[0], args.episodes, args.out, deterministic=args.deterministic)
+        result = record_rollouts(args.inputs[0], args.episodes, args.out, deterministic=args.deterministic,
+                                 recording_id=args.recording_id)
     print(f"wrote {result['file']}: episodes {result['episodes']}, {result['steps']} steps, "
           f"{result['bytes'] / 1e6:.1f} MB; open it with `rerun {result['file']}`")
 
@@ -328,12 +337,15 @@ def build_parser() -> argparse.ArgumentParser:
     d.set_defaults(func=_dataset)
 
     v = sub.add_parser("viz", help="Rerun recordings (.rrd) and training curves (.png), headless")
-    v.add_argument("what", choices=["episode", "rollout", "curves"])
-    v.add_argument("inputs", nargs="+", help="episode: a dataset; rollout: a run or model.zip; curves: run folders")
+    v.add_argument("what", choices=["episode", "rollout", "curves", "world"])
+    v.add_argument("inputs", nargs="*", help="episode: a dataset; rollout: a run or model.zip; curves: run folders; "
+                                             "world: an env preset (default: default)")
     v.add_argument("--episode", type=int, nargs="+", default=[0], help="episode: dataset episode indices")
     v.add_argument("--episodes", type=int, default=3, help="rollout: episodes to fly (one recording, in sequence)")
     v.add_argument("--deterministic", action="store_true")
     v.add_argument("--title", default="", help="curves: figure title")
+    v.add_argument("--recording-id", help="episode, rollout: the Rerun recording id (default: a new UUID per file; "
+                                          "the same id merges files opened together)")
     v.add_argument("--out", required=True, help="the .rrd or .png to write")
     v.set_defaults(func=_viz)
 

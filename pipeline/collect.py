@@ -59,6 +59,7 @@ def fly_episode(env: DroneEnv, writer: ShardWriter, index: int, seed: int, actor
     while not done:
         views = {env.view: obs, **info["views"]}
         position, quaternion = env.pose()
+        camera = env.camera_pose()  # where the frames in `views` were taken, before the step
         ns = t0 + int(round(env.sim_time * 1e9))
         start_ns = ns if start_ns is None else start_ns
         y, v = policy_outputs(labeller, views[label_view])
@@ -74,7 +75,7 @@ def fly_episode(env: DroneEnv, writer: ShardWriter, index: int, seed: int, actor
                     logits=y.tolist(), value=v, action=action, reward=reward, terminated=terminated,
                     truncated=truncated, outcome=info.get("outcome", ""), actor=actor_name,
                     actor_logits=[] if labeller is actor else act_logits.tolist(), target_position=target)
-        writer.write_step(ns, step, views["rgb8"], views["depth_mm"], position, quaternion)
+        writer.write_step(ns, step, views["rgb8"], views["depth_mm"], position, quaternion, camera=camera)
         t += 1
     entry = {"index": index, "shard": writer.path.name, "seed": seed, "length": t, "return": round(total, 6),
              "success": bool(info["is_success"]), "outcome": info["outcome"], "start_ns": start_ns,

@@ -57,6 +57,14 @@ def _stamp(msg, ns: int) -> None:
 
 
 # ---- writing --------------------------------------------------------------------------------
+def _transform(child: str, position: np.ndarray, quaternion: np.ndarray, ns: int) -> FrameTransform:
+    tf = FrameTransform(parent_frame_id=FRAME_WORLD, child_frame_id=child)
+    _stamp(tf, ns)
+    tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in position)
+    tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = (float(v) for v in quaternion)
+    return tf
+
+
 class ShardWriter:
     """Writes one shard under `<name>.tmp`; `close()` renames it and returns its manifest entry."""
 
@@ -80,7 +88,10 @@ class ShardWriter:
         return 0 if self.last_ns < 0 else self.last_ns + _ns(1.0 / self.cfg.agent_hz)
 
     def write_step(self, ns: int, step: Step, rgb: np.ndarray, depth_mm: np.ndarray,
-                   position: np.ndarray, quaternion: np.ndarray) -> None:
+                   position: np.ndarray, quaternion: np.ndarray,
+                   camera: tuple[np.ndarray, np.ndarray] | None = None) -> None:
+        """One step: the Step message, the two frames, the world->camera transform (where `camera`,
+        its position and quaternion, is given) and last the world->drone transform."""
         if ns <= self.last_ns:
             raise ValueError(f"{self.tmp}: log time {ns} ns is not after {self.last_ns} ns")
         n = self.cfg.image_size
@@ -99,11 +110,9 @@ class ShardWriter:
                            data=np.ascontiguousarray(data).astype(data.dtype.newbyteorder("<")).tobytes())
             _stamp(msg, ns)
             self._write(topic, msg, ns)
-        tf = FrameTransform(parent_frame_id=FRAME_WORLD, child_frame_id=FRAME_DRONE)
-        _stamp(tf, ns)
-        tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in position)
-        tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = (float(v) for v in quaternion)
-        self._write(TOPIC_TF, tf, ns)
+        if camera is not None:  # so that the images sit on the drone in Foxglove and Rerun
+            self._write(TOPIC_TF, _transform(FRAME_CAMERA, *camera, ns), ns)
+        self._write(TOPIC_TF, _transform(FRAME_DRONE, position, quaternion, ns), ns)  # a step's last message
         self.last_ns = ns
 
     def _calibration(self, ns: int) -> CameraCalibration:
@@ -305,6 +314,8 @@ class Dataset:
                 record["rgb" if topic == TOPIC_RGB else "depth_mm"] = np.frombuffer(img.data, dtype).reshape(shape)
             elif topic == TOPIC_TF:
                 tf = FrameTransform.FromString(message.data)
+                if tf.child_frame_id != FRAME_DRONE:  # the camera's: derived from the drone's pose
+                    continue
                 record["position"] = np.array([tf.translation.x, tf.translation.y, tf.translation.z])
                 record["quaternion"] = np.array([tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w])
                 yield record  # the transform is the last message of a step

@@ -11,7 +11,7 @@ import pybullet as p
 
 from pipeline.config import EnvConfig, env_config
 from pipeline.quadrotor import Quadrotor, QuadrotorParams
-from pipeline.views import NAV_GRID, check_view, image_view, nav_view, observation_space
+from pipeline.views import NAV_GRID, camera_pose, check_view, image_view, nav_view, observation_space, quaternion_of
 from pipeline.world import Camera, Layout, World
 
 # The paper's tasks: target navigation (the source) and target search with three cameras.
@@ -127,6 +127,12 @@ class DroneEnv(gym.Env):
         """Drone position (m) and orientation quaternion (x, y, z, w), world frame."""
         pos, quat = p.getBasePositionAndOrientation(self.drone.body, physicsClientId=self.client)
         return np.array(pos), np.array(quat)
+
+    def camera_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        """The camera's position and orientation quaternion (x, y, z, w) in the world, in the
+        optical frame (x right, y down, z forward) that Foxglove and Rerun expect."""
+        position, rotation = camera_pose(*self.pose(), CAMERA_OFFSET)
+        return position, quaternion_of(rotation)
 
     def yaw(self) -> float:
         _, quat = self.pose()

@@ -7,6 +7,7 @@ dataset equals the env's bit for bit, by construction.
 from __future__ import annotations
 
 import functools
+import math
 
 import numpy as np
 from gymnasium import spaces
@@ -78,3 +79,29 @@ def nav_view(depth_mm_grid: np.ndarray, far_mm: int, distance: float, bearing: f
     depths = np.minimum(depth_mm_grid, far_mm).astype(np.float32).ravel() / np.float32(far_mm)
     extra = np.array([min(distance / max_distance, 1.0), bearing / np.pi], dtype=np.float32)
     return np.concatenate([depths, np.clip(extra, -1.0, 1.0)])
+
+
+def camera_pose(position: np.ndarray, quaternion: np.ndarray, offset: float) -> tuple[np.ndarray, np.ndarray]:
+    """The gimbal-levelled camera in the world, `offset` ahead of the drone along its heading: its
+    position and rotation matrix, whose columns are the camera's right, down and forward axes (the
+    optical frame that ROS, Foxglove and Rerun share)."""
+    x, y, z, w = quaternion
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    forward = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    right = np.array([math.sin(yaw), -math.cos(yaw), 0.0])
+    return np.asarray(position) + offset * forward, np.column_stack([right, [0.0, 0.0, -1.0], forward])
+
+
+def quaternion_of(m: np.ndarray) -> np.ndarray:
+    """(x, y, z, w) of a rotation matrix (Shepperd's method: the largest of the four first)."""
+    t = np.trace(m)
+    if t > 0:
+        s = 2 * math.sqrt(1 + t)
+        q = [(m[2, 1] - m[1, 2]) / s, (m[0, 2] - m[2, 0]) / s, (m[1, 0] - m[0, 1]) / s, s / 4]
+    else:
+        i = int(np.argmax(np.diag(m)))
+        j, k = (i + 1) % 3, (i + 2) % 3
+        s = 2 * math.sqrt(1 + m[i, i] - m[j, j] - m[k, k])
+        q = [0.0] * 4
+        q[i], q[j], q[k], q[3] = s / 4, (m[j, i] + m[i, j]) / s, (m[k, i] + m[i, k]) / s, (m[k, j] - m[j, k]) / s
+    return np.array(q)

@@ -48,12 +48,25 @@ def test_report_means_spreads_reductions_and_missing_cells(tmp_path):
     assert "90.00 % (converged runs only)" in rgb  # 1 - 200 / 2000, and the same in steps
     depth = next(line for line in text.splitlines() if line.startswith("| depth |") and "reduction" not in line)
     assert "missing" in depth
-    assert "| TS RGB | 0, 1, 2* |" in text
+    assert "| target search, RGB | 0, 1, 2* |" in text
     assert "| s0: 1,000 (-), s1: 3,000 (25 %), s2: 9,999 (-) |" in text  # per seed, with the hypervisor's share
     assert (tmp_path / "fig2_baseline.png").is_file() and (tmp_path / "fig3_finetune.png").is_file()
     assert "test cpu (2 cores)" in text
-    phase2 = next(line for line in text.splitlines() if line.startswith("| rgb |") and "s0: 0.5 (" in line)
-    assert "s0: 0.5 (abc), s1: 0.5 (abc)" in phase2  # 20 s over 40 epochs, per seed, with its Phase 2 code
+    phase2 = next(line for line in text.splitlines() if line.startswith("| rgb |") and "s0: 0.5, " in line)
+    assert "s0: 0.5, constant (abc), s1: 0.5, constant (abc)" in phase2  # 20 s / 40 epochs, the rate, the code
+    assert "| not recorded |" in rgb  # no CPU seconds in these result files
+
+
+def test_report_gives_the_reduction_in_cpu_seconds_and_when_runs_finished(tmp_path):
+    results = tmp_path / "results"
+    _write(results, [
+        _result("baseline", "search-rgb", 0, seconds=1000, cpu_seconds=4000.0, finished_utc="2026-12-01T10:00"),
+        _result("proposed", "search-rgb", 0, seconds=500, cpu_seconds=1000.0, finished_utc="2026-12-15T10:00"),
+    ])
+    text = build_report(results, tmp_path / "REPORT.md").read_text()
+    rgb = next(line for line in text.splitlines() if line.startswith("| rgb |") and "50.00 %" in line)
+    assert "| 50.00 % | 75.00 % |" in rgb  # 1 - 500 / 1000 in wall seconds, 1 - 1000 / 4000 in CPU seconds
+    assert "baseline runs finished 2026-12-01 to 2026-12-01; proposed runs finished 2026-12-15 to 2026-12-15" in text
 
 
 def test_report_gives_the_stopping_rules_floor(tmp_path):

@@ -207,3 +207,28 @@ def test_writer_refuses_frames_of_the_wrong_shape(tiny_dataset, tmp_path):
         writer.write_step(0, Step(), stacked, np.zeros((84, 84), np.uint16), np.zeros(3), np.r_[0, 0, 0, 1.0])
     writer.abort()
     assert not any(tmp_path.iterdir())
+
+
+def test_each_step_places_the_camera_on_the_drone_for_foxglove_and_rerun(tiny_dataset):
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+
+    from pipeline.env import CAMERA_OFFSET
+
+    shard = tiny_dataset / "shard-00000.mcap"
+    with open(shard, "rb") as f:
+        tfs = [FrameTransform.FromString(m.data) for _, ch, m in make_reader(f).iter_messages() if ch.topic == "/tf"]
+    pairs = list(zip(tfs[::2], tfs[1::2]))
+    steps = sum(e.length for e in Dataset(tiny_dataset).episodes if e.shard == shard.name)
+    assert len(tfs) == 2 * steps and all(
+        (c.parent_frame_id, c.child_frame_id, d.child_frame_id) == ("world", "camera", "drone") for c, d in pairs)
+    for cam, drone in pairs:
+        x, y, z, w = cam.rotation.x, cam.rotation.y, cam.rotation.z, cam.rotation.w
+        forward = np.array([2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y)])  # R @ (0, 0, 1)
+        down = np.array([2 * (x * y - w * z), 1 - 2 * (x * x + z * z), 2 * (y * z + w * x)])  # R @ (0, 1, 0)
+        dx, dy, dz, dw = drone.rotation.x, drone.rotation.y, drone.rotation.z, drone.rotation.w
+        yaw = np.arctan2(2 * (dw * dz + dx * dy), 1 - 2 * (dy * dy + dz * dz))
+        np.testing.assert_allclose(forward, [np.cos(yaw), np.sin(yaw), 0], atol=1e-6)  # levelled, along the heading
+        np.testing.assert_allclose(down, [0, 0, -1], atol=1e-6)
+        offset = np.array([cam.translation.x - drone.translation.x, cam.translation.y - drone.translation.y,
+                           cam.translation.z - drone.translation.z])
+        np.testing.assert_allclose(offset, CAMERA_OFFSET * forward, atol=1e-6)

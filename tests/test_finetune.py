@@ -87,15 +87,18 @@ def test_finetune_cli_changes_ppo_fields_over_the_finetune_defaults(pretrained, 
     assert not (tmp_path / "bad").exists()
 
 
-def test_make_smoke_runs_the_chain(tmp_path):
+def test_make_smoke_runs_the_chain_in_one_folder(tmp_path):
     venv = Path(sys.executable).parent.parent
     # -o: never reinstall into the venv running this test (a checkout's newer pyproject.toml would
-    # make `install` point the venv's editable install at that checkout).
-    proc = subprocess.run(["make", "-s", "-o", f"{venv}/.installed", "smoke", f"VENV={venv}", f"SMOKE_DIR={tmp_path}",
-                           "WORKERS=2"], cwd=ROOT,
+    # make `install` point the venv's editable install at that checkout). No SMOKE_DIR: the recipe
+    # makes one temporary folder, and every phase must find the one before it there.
+    proc = subprocess.run(["make", "-s", "-o", f"{venv}/.installed", "smoke", f"VENV={venv}", "WORKERS=2"], cwd=ROOT,
                           capture_output=True, text=True, timeout=600,
-                          env={**os.environ, "RERUN_ANALYTICS": "0"})
+                          env={**os.environ, "RERUN_ANALYTICS": "0", "TMPDIR": str(tmp_path)})
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    [folder] = [Path(line.rsplit(" ", 1)[1]) for line in proc.stdout.splitlines() if "outputs in" in line]
+    assert folder.parent == tmp_path
+    tmp_path = folder
     for phase, files in {
         "source": ["model.zip", "summary.json", "progress.csv", "config.json", "command.txt"],
         "dataset": ["manifest.json", "shard-00000.mcap"],

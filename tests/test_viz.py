@@ -5,13 +5,14 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
 from pipeline.cli import main
 from pipeline.dataset import Dataset, DatasetError
 from viz.curves import plot_curves
-from viz.rerun_viz import record_episodes, record_rollouts
+from viz.rerun_viz import layout_of, record_episodes, record_rollouts
 
 
 def _read(rrd):
@@ -74,3 +75,48 @@ def test_bad_episode_dataset_and_output(tiny_dataset, tmp_path, capsys):
         record_episodes(broken, [0], tmp_path / "y.rrd")
     assert main(["viz", "episode", str(tiny_dataset), "--out", str(tmp_path / "no" / "such" / "dir.rrd")]) == 2
     assert "no such folder" in capsys.readouterr().err
+
+
+def _series(rrd, entity, component):
+    """(frame, value) of every logged row of one component of an entity, in frame order."""
+    rows = []
+    for chunk in RrdReader(rrd).stream():
+        if chunk.entity_path == entity and not chunk.is_static:
+            batch = chunk.to_record_batch()
+            rows += zip(batch.column("frame").to_pylist(), batch.column(component).to_pylist())
+    return sorted(rows, key=lambda r: r[0])
+
+
+def test_a_recording_of_two_episodes_shows_each_its_own_world_and_values(tiny_dataset, tmp_path):
+    ds = Dataset(tiny_dataset)
+    episodes = ds.episodes[:2]
+    layouts = [layout_of(ds, e.seed) for e in episodes]
+    assert not np.allclose(layouts[0].target, layouts[1].target)  # two worlds to tell apart
+    out = tmp_path / "two.rrd"
+    record_episodes(ds, [e.index for e in episodes], out)
+    targets = _series(out, "/world/target", "Boxes3D:centers")
+    values = _series(out, "/plots/value", "Scalars:scalars")
+    assert [f for f, _ in targets] == [0, episodes[0].length]  # each world at its episode's first frame
+    first = 0
+    for e, layout, (_, centers) in zip(episodes, layouts, targets):
+        np.testing.assert_allclose(centers[0][:2], layout.target, atol=1e-6)
+        logged = [v[0] for f, v in values if first <= f < first + e.length]
+        np.testing.assert_allclose(logged, ds.load([e.index]).value, rtol=1e-6)
+        first += e.length
+    assert all("step" not in chunk.timeline_names for chunk in RrdReader(out).stream())
+
+
+def test_the_blueprint_opens_on_frame_above_the_room_and_ids_are_unique(tiny_dataset, tmp_path):
+    a, b = tmp_path / "a.rrd", tmp_path / "b.rrd"
+    ids = [record_episodes(tiny_dataset, [0], f)["recording_id"] for f in (a, b)]
+    assert ids[0] != ids[1] and [r.recording_id for r in RrdReader(a).recordings()] == [ids[0]]
+    assert record_episodes(tiny_dataset, [0], tmp_path / "c.rrd", recording_id="mine")["recording_id"] == "mine"
+    reader = RrdReader(a)
+    fields = {}
+    for chunk in reader.stream(store=reader.blueprints()[0]):
+        batch = chunk.to_record_batch()
+        fields.update({name: batch.column(name).to_pylist()[-1] for name in batch.schema.names})
+    assert np.ravel(fields["TimePanelBlueprint:timeline"]).tolist() == ["frame"]
+    eye = np.ravel(fields["EyeControls3D:position"])
+    room = Dataset(tiny_dataset).env_config
+    assert eye[2] > room.wall_height and np.allclose(np.ravel(fields["EyeControls3D:look_target"]), 0)

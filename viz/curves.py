@@ -10,6 +10,7 @@ import matplotlib
 
 matplotlib.use("Agg")  # headless
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 
 def ema(values: list[float], alpha: float = 0.3) -> list[float]:
@@ -48,9 +49,11 @@ def plot_curves(runs: list[str | Path], out: str | Path, title: str = "", thresh
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
     for name, iterations, rates in curves:
         ax.plot(iterations, [100 * v for v in ema(rates, alpha)], label=name, linewidth=1.5)
-    ax.axhline(100 * threshold, color="grey", linestyle="--", linewidth=1, label=f"{threshold:.0%} threshold")
-    ax.set_xlabel("training iteration")
-    ax.set_ylabel("success rate (%)")
+    ax.axhline(100 * threshold, color="grey", linestyle="--", linewidth=1,
+               label=f"stopping rule: {threshold:.0%} in 5 consecutive iterations")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("PPO iteration (4,096 env steps each by default)")
+    ax.set_ylabel(f"success rate per iteration (%), EMA alpha {alpha}")
     ax.set_ylim(-2, 102)
     ax.set_title(title)
     ax.grid(alpha=0.3)

@@ -16,13 +16,15 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from pipeline.config import PPOConfig  # noqa: E402
 from viz.curves import ema  # noqa: E402
 
 SENSORS = ("depth", "rgbd", "rgb")
 RULE_ITERATIONS = PPOConfig().patience  # the stopping rule: success >= 90 % in 5 consecutive iterations
-TASK_NAMES = {"navigation": "TN depth", "search-depth": "TS depth", "search-rgbd": "TS RGB-D", "search-rgb": "TS RGB"}
+TASK_NAMES = {"navigation": "navigation (the source: depth grid + target)", "search-depth": "target search, depth",
+              "search-rgbd": "target search, RGB-D", "search-rgb": "target search, RGB"}
 # The paper's numbers (Jang & Kim), for the columns beside ours.
 PAPER = {
     "baseline_seconds": {"navigation": 3528, "search-depth": 108177, "search-rgbd": 68448, "search-rgb": 40766},
@@ -115,6 +117,68 @@ def when(rs: list[dict]) -> str:
                                                             else ""))
     return ("Dates (UTC): " + "; ".join(parts) + ". Seconds compare best between runs made back to back on one "
             "machine.") if parts else ""
+
+
+def _rule_line(ax) -> None:
+    ax.axhline(90, color="grey", linestyle="--", linewidth=1, label="90 %: the stopping rule's threshold")
+    ax.set_ylim(-2, 102)
+
+
+def fig2_baseline(runs, folder: Path) -> list[str]:
+    """Fig. 2: PPO from scratch, success rate per iteration, one line per seed."""
+    title = "Fig. 2: PPO from scratch (baseline)"
+    present = [t for t in TASK_NAMES if runs("baseline", t)]
+    if not present:
+        return [f"## {title}", "", "missing: no result files yet", ""]
+    fig, axes = plt.subplots(1, len(present), figsize=(3.6 * len(present), 3.3), dpi=110, squeeze=False)
+    for ax, task in zip(axes[0], present):
+        for r in runs("baseline", task):
+            curve = r.get("curve") or []
+            ax.plot([c[0] for c in curve], [100 * v for v in ema([c[2] for c in curve])], label=f"seed {r['seed']}")
+        _rule_line(ax)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_title(TASK_NAMES[task], fontsize=9)
+        ax.set_xlabel("PPO iteration (4,096 env steps)")
+        ax.legend(fontsize=6)
+    axes[0][0].set_ylabel("success rate per iteration (%), EMA 0.3")
+    fig.tight_layout()
+    fig.savefig(folder / "fig2_baseline.png")
+    plt.close(fig)
+    return [f"## {title}", "", f"![{title}](fig2_baseline.png)", ""]
+
+
+def fig3_transfer(runs, folder: Path) -> list[str]:
+    """Fig. 3: baseline and proposed method on one axis of env steps, the proposed runs' fine-tuning
+    shifted right by their Phase 1 dataset, so that the gap between the curves is the saving."""
+    title = "Fig. 3: from scratch against the transfer, in env steps"
+    present = [s for s in SENSORS if runs("proposed", f"search-{s}")]
+    if not present:
+        return [f"## {title}", "", "missing: no result files yet", ""]
+    fig, axes = plt.subplots(1, len(present), figsize=(4.2 * len(present), 3.4), dpi=110, squeeze=False)
+    colors = {"baseline": "tab:grey", "proposed": "tab:blue"}
+    for ax, sensor in zip(axes[0], present):
+        task = f"search-{sensor}"
+        for method in ("baseline", "proposed"):
+            for k, r in enumerate(runs(method, task)):
+                curve = r.get("curve") or []
+                offset = r.get("dataset_steps", 0) if method == "proposed" else 0
+                label = None if k else ("PPO from scratch" if method == "baseline" else
+                                        "transfer: Phase 1 dataset, then Phase 3 (Phase 2 takes no env steps)")
+                ax.plot([(offset + c[1]) / 1000 for c in curve], [100 * v for v in ema([c[2] for c in curve])],
+                        color=colors[method], linewidth=1.2, label=label)
+                if method == "proposed":
+                    ax.plot([0, offset / 1000], [0, 0], color=colors[method], linewidth=4, solid_capstyle="butt")
+        _rule_line(ax)
+        ax.set_title(TASK_NAMES[task], fontsize=9)
+        ax.set_xlabel("env steps (thousands)")
+        ax.legend(fontsize=6, loc="lower right")
+    axes[0][0].set_ylabel("success rate per iteration (%), EMA 0.3")
+    fig.tight_layout()
+    fig.savefig(folder / "fig3_finetune.png")
+    plt.close(fig)
+    return [f"## {title}", "", "One line per seed. The transfer's curve starts after its dataset (the thick "
+            "segment on the axis: the env steps of Phase 1); what it saves is the distance between the curves "
+            "where each reaches the rule.", "", f"![{title}](fig3_finetune.png)", ""]
 
 
 def build_report(results: str | Path = "reports/results", out: str | Path = "reports/REPORT.md") -> Path:
@@ -212,23 +276,27 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
     lines += [""]
 
     lines += ["## Table 4: Phase 2 pre-training", "",
-              "| sensor | epochs | seconds | per seed: s per epoch (code revision) | policy loss (eq. 2) | "
-              "value loss (eq. 3) | paper epochs / s / L_pi / L_v |",
-              "|---|---|---|---|---|---|---|"]
+              "| sensor | epochs | seconds | CPU seconds | per seed: s per epoch, learning rate (code revision) | "
+              "policy loss (eq. 2) | value loss (eq. 3) | paper epochs / s / L_pi / L_v |",
+              "|---|---|---|---|---|---|---|---|"]
     for sensor in SENSORS:
         p = runs("proposed", f"search-{sensor}")
         # Seconds per epoch compare Phase 2's speed across runs that stopped at different epochs;
         # the revision shows which code pre-trained (a resumed grid mixes them).
-        per = ", ".join(f"s{r['seed']}: {r['pretrain_seconds'] / r['pretrain_epochs']:.1f} "
+        per = ", ".join(f"s{r['seed']}: {r['pretrain_seconds'] / r['pretrain_epochs']:.1f}, "
+                        f"{r.get('pretrain_lr_schedule', 'constant')} "
                         f"({r.get('pretrain_git_revision', '?')[:7]})" for r in p) or "missing"
         lines.append(f"| {sensor} | {fmt(stats([r['pretrain_epochs'] for r in p]))} | "
-                     f"{fmt(stats([r['pretrain_seconds'] for r in p]))} | {per} | "
+                     f"{fmt(stats([r['pretrain_seconds'] for r in p]))} | "
+                     f"{fmt(stats([r.get('pretrain_cpu_seconds') for r in p]))} | {per} | "
                      f"{fmt(stats([r['pretrain_policy_loss'] for r in p]), 3)} | "
                      f"{fmt(stats([r['pretrain_value_loss'] for r in p]), 3)} | {PAPER['epochs'][sensor]} / "
                      f"{PAPER['pretrain_seconds'][sensor]} / {PAPER['policy_loss'][sensor]} / "
                      f"{PAPER['value_loss'][sensor]} |")
     lines += ["", "Losses are on the validation episodes; our policy loss sums the squared error over the 5 "
-              "logits (eq. 2's squared norm).", ""]
+              "logits (eq. 2's squared norm). Learning rate: constant is the paper's Adam at 5e-4; cosine warms "
+              "up and anneals to 0 (`dronekt pretrain --lr-schedule`). Seconds exclude the 100 evaluation "
+              "episodes.", ""]
 
     lines += ["## Table 5: success rate of the pre-trained agent (100 episodes, before any RL)", "",
               "| sensor | per seed | mean ± sd | paper mean |", "|---|---|---|---|"]
@@ -249,30 +317,6 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
                      f"{cell(p, 'finetune_timesteps')} | {PAPER['finetune_seconds'][sensor]:,} |")
     lines += [""]
 
-    for fig_name, method, tasks, title in [
-        ("fig2_baseline.png", "baseline", list(TASK_NAMES), "Fig. 2: baseline"),
-        ("fig3_finetune.png", "proposed", [f"search-{s}" for s in SENSORS], "Fig. 3: Phase 3"),
-    ]:
-        present = [t for t in tasks if runs(method, t)]
-        if not present:
-            lines += [f"## {title}", "", "missing: no result files yet", ""]
-            continue
-        fig, axes = plt.subplots(1, len(present), figsize=(3.6 * len(present), 3.2), dpi=110, squeeze=False)
-        for ax, task in zip(axes[0], present):
-            for r in runs(method, task):
-                curve = r.get("curve") or []
-                ax.plot([c[0] for c in curve], [100 * v for v in ema([c[2] for c in curve])],
-                        label=f"seed {r['seed']}")
-            ax.axhline(90, color="grey", linestyle="--", linewidth=1)
-            ax.set_title(TASK_NAMES[task], fontsize=9)
-            ax.set_xlabel("training iteration")
-            ax.set_ylim(-2, 102)
-            ax.legend(fontsize=7)
-        axes[0][0].set_ylabel("success rate (%), EMA")
-        fig.tight_layout()
-        fig.savefig(out.parent / fig_name)
-        plt.close(fig)
-        lines += [f"## {title}", "", f"![{title}]({fig_name})", ""]
-
+    lines += fig2_baseline(runs, out.parent) + fig3_transfer(runs, out.parent)
     out.write_text("\n".join(lines) + "\n")
     return out

@@ -1,16 +1,19 @@
 """Rerun recordings (.rrd), written headlessly: no viewer is started; open them with `rerun FILE.rrd`.
 
-A recording holds one or more logged episodes of a dataset: the 3D world (walls, pillars,
-boxes, the red target), the drone's pose and trajectory, the camera as a pinhole with the RGB
-and depth streams, and time series of reward, value, action probabilities and the action.
-Timelines: `step` (the step within its episode), `frame` (steps counted through the recording)
-and `sim_time` (the dataset's log time: episodes are consecutive time ranges).
+A recording holds one or more logged episodes of a dataset: the 3D world (floor, outlined walls,
+pillars, boxes, the red target), the drone's pose and trajectory, the camera as a pinhole with the
+RGB and depth streams, and time series of reward, value, action probabilities and the action.
+Timelines: `frame` (steps counted through the recording, the one the viewer opens on), `sim_time`
+(the dataset's log time: episodes are consecutive time ranges) and `episode`. Episodes follow one
+another on every timeline, each with its own world, logged at its first step; there is no
+per-episode step timeline, where several episodes would share each step and their plots mix.
 """
 
 from __future__ import annotations
 
 import math
 import tempfile
+import uuid
 from pathlib import Path
 
 import numpy as np
@@ -19,8 +22,10 @@ import rerun.blueprint as rrb
 
 from pipeline.dataset import Dataset
 from pipeline.env import ACTION_NAMES, CAMERA_OFFSET, DroneEnv
+from pipeline.views import camera_pose
 from pipeline.world import (
     DISTRACTOR_RGBA,
+    FLOOR_RGBA,
     PARTITION_RGBA,
     PARTITION_THICKNESS,
     PILLAR_RGBA,
@@ -47,34 +52,57 @@ def layout_of(ds: Dataset, seed: int) -> Layout:
         env.close()
 
 
-def blueprint() -> rrb.Blueprint:
+# One hue per action (matplotlib's tab10), so that five lines are five colours.
+ACTION_COLORS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [148, 103, 189]]
+ACTION_LABEL = "action taken: " + ", ".join(f"{i} {name}" for i, name in enumerate(ACTION_NAMES))
+
+
+def blueprint(room_size: float) -> rrb.Blueprint:
+    """The 3D view opens above a corner of the room looking at its centre; the time panel on `frame`."""
+    eye = rrb.EyeControls3D(position=[-0.9 * room_size, -1.1 * room_size, 1.3 * room_size], look_target=[0, 0, 0],
+                            eye_up=[0, 0, 1])
     return rrb.Blueprint(
         rrb.Horizontal(
-            rrb.Spatial3DView(name="world", origin="world"),
+            rrb.Spatial3DView(name="world", origin="world", eye_controls=eye),
             rrb.Vertical(
                 rrb.Spatial2DView(name="rgb", origin="world/camera/rgb"),
                 rrb.Spatial2DView(name="depth", origin="world/camera/depth"),
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(name="action probabilities", origin="plots/action_prob"),
-                rrb.TimeSeriesView(name="value and reward", contents=["plots/value", "plots/reward"]),
-                rrb.TimeSeriesView(name="action", origin="plots/action"),
+                rrb.TimeSeriesView(name="action probabilities", origin="plots/action_prob",
+                                   plot_legend=rrb.PlotLegend("LeftTop")),
+                rrb.TimeSeriesView(name="value and reward", contents=["plots/value", "plots/reward"],
+                                   plot_legend=rrb.PlotLegend("LeftTop")),
+                rrb.TimeSeriesView(name="action", origin="plots/action", plot_legend=rrb.PlotLegend("LeftTop")),
             ),
             column_shares=[3, 1, 2],
         ),
+        rrb.TimePanel(timeline="frame", state="expanded"),
         collapse_panels=True,
     )
+
+
+def _log_series_styles(rec: rr.RecordingStream) -> None:
+    for name, color in zip(ACTION_NAMES, ACTION_COLORS):
+        rec.log(f"plots/action_prob/{name}", rr.SeriesLines(colors=[color], names=[f"P({name})"]), static=True)
+    rec.log("plots/value", rr.SeriesLines(colors=[[0, 0, 0]], names=["value v_t (source)"]), static=True)
+    rec.log("plots/reward", rr.SeriesLines(colors=[[230, 159, 0]], names=["reward r_t"]), static=True)
+    rec.log("plots/action", rr.SeriesPoints(colors=[[0, 114, 178]], names=[ACTION_LABEL], markers=["circle"],
+                                            marker_sizes=[3.0]), static=True)
 
 
 def _log_world(rec: rr.RecordingStream, ds: Dataset, layout: Layout) -> None:
     cfg = ds.env_config
     half, h, t = cfg.room_size / 2, cfg.wall_height, WALL_THICKNESS
+    rec.log("world/floor", rr.Boxes3D(centers=[[0, 0, -0.005]], half_sizes=[[half, half, 0.005]],
+                                      colors=_rgb(FLOOR_RGBA), fill_mode="solid"))
     walls = [([half + t / 2, 0, h / 2], [t / 2, half + t, h / 2]),
              ([-half - t / 2, 0, h / 2], [t / 2, half + t, h / 2]),
              ([0, half + t / 2, h / 2], [half + t, t / 2, h / 2]),
              ([0, -half - t / 2, h / 2], [half + t, t / 2, h / 2])]
+    # Outlined, not solid: solid walls hide the drone, its trajectory and the room from every eye outside.
     rec.log("world/walls", rr.Boxes3D(centers=[c for c, _ in walls], half_sizes=[s for _, s in walls],
-                                      colors=_rgb(WALL_RGBA), fill_mode="solid"))
+                                      colors=_rgb(WALL_RGBA), fill_mode="majorwireframe"))
     s, bh = cfg.target_size / 2, cfg.box_height / 2
     rec.log("world/target", rr.Boxes3D(centers=[[*layout.target, bh]], half_sizes=[[s, s, bh]],
                                        colors=_rgb(TARGET_RGBA), fill_mode="solid", labels=["target"]))
@@ -93,20 +121,11 @@ def _log_world(rec: rr.RecordingStream, ds: Dataset, layout: Layout) -> None:
         colors=_rgb(PARTITION_RGBA), fill_mode="solid"))
 
 
-def _camera_pose(position: np.ndarray, quaternion: np.ndarray, offset: float) -> tuple[np.ndarray, np.ndarray]:
-    """The gimbal-levelled camera: at `offset` ahead of the drone, looking along its heading.
-
-    Columns: the camera's right, down and forward axes (Rerun's RDF convention) in the world.
-    """
-    x, y, z, w = quaternion
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    forward = np.array([math.cos(yaw), math.sin(yaw), 0.0])
-    right = np.array([math.sin(yaw), -math.cos(yaw), 0.0])
-    return position + offset * forward, np.column_stack([right, [0.0, 0.0, -1.0], forward])
-
-
-def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str | Path) -> dict:
-    """Write the given dataset episodes into one .rrd file; returns counts for the caller."""
+def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str | Path,
+                    recording_id: str | None = None) -> dict:
+    """Write the given dataset episodes into one .rrd file; returns counts for the caller.
+    Each file gets its own recording id (a new UUID unless given), so that files opened together
+    stay apart in the viewer; give the same id on purpose to merge them."""
     ds = dataset if isinstance(dataset, Dataset) else Dataset(dataset)
     episodes = [ds.episode(k) for k in episodes]  # KeyError naming the episode before anything is written
     out = Path(out)
@@ -115,10 +134,13 @@ def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str
     cfg = ds.env_config
     n = cfg.image_size
     fy = (n / 2) / math.tan(math.radians(cfg.fov_deg) / 2)
-    rec = rr.RecordingStream(APP_ID, recording_id=f"{ds.root.name}-{'-'.join(str(e.index) for e in episodes)}")
+    recording_id = recording_id or str(uuid.uuid4())
+    rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
     tmp = out.with_name(out.name + ".tmp")
     rec.save(tmp)
-    rec.send_blueprint(blueprint())
+    rec.send_blueprint(blueprint(cfg.room_size))
+    rec.send_recording_name(f"{ds.root.name}: episodes {', '.join(str(e.index) for e in episodes)}")
+    _log_series_styles(rec)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     rec.log("world/drone/body", rr.Ellipsoids3D(half_sizes=[[0.15, 0.15, 0.05]], colors=[40, 40, 40],
                                                 fill_mode="solid"), static=True)
@@ -131,7 +153,6 @@ def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str
         trajectory = []
         for record in ds.steps(ep.index):
             step = record["step"]
-            rec.set_time("step", sequence=step.step)
             rec.set_time("frame", sequence=frame)
             rec.set_time("sim_time", duration=step.timestamp.seconds + step.timestamp.nanos * 1e-9)
             rec.set_time("episode", sequence=ep.index)
@@ -141,7 +162,7 @@ def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str
             rec.log("world/drone", rr.Transform3D(translation=pos, quaternion=rr.Quaternion(xyzw=quat)))
             trajectory.append(pos)
             rec.log("world/trajectory", rr.LineStrips3D([trajectory], colors=[255, 140, 0], radii=0.02))
-            eye, rotation = _camera_pose(pos, quat, CAMERA_OFFSET)
+            eye, rotation = camera_pose(pos, quat, CAMERA_OFFSET)
             rec.log("world/camera", rr.Transform3D(translation=eye, mat3x3=rotation))
             rec.log("world/camera/rgb", rr.Image(record["rgb"]))
             rec.log("world/camera/depth", rr.DepthImage(record["depth_mm"], meter=1000.0,
@@ -159,14 +180,16 @@ def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str
     rec.flush()
     rec.disconnect()
     tmp.replace(out)
-    return {"file": str(out), "episodes": [e.index for e in episodes], "steps": steps, "bytes": out.stat().st_size}
+    return {"file": str(out), "episodes": [e.index for e in episodes], "steps": steps, "bytes": out.stat().st_size,
+            "recording_id": recording_id}
 
 
-def record_rollouts(checkpoint: str | Path, episodes: int, out: str | Path, deterministic: bool = False) -> dict:
+def record_rollouts(checkpoint: str | Path, episodes: int, out: str | Path, deterministic: bool = False,
+                    recording_id: str | None = None) -> dict:
     """Fly a checkpoint (logged as a dataset first, the same format as Phase 1) and record every episode."""
     from pipeline.collect import collect
 
     with tempfile.TemporaryDirectory(prefix="dronekt-rollout-") as tmp:
         collect(checkpoint, episodes, Path(tmp) / "log", workers=1, deterministic=deterministic, kind="eval")
         ds = Dataset(Path(tmp) / "log")
-        return record_episodes(ds, [e.index for e in ds.episodes], out)
+        return record_episodes(ds, [e.index for e in ds.episodes], out, recording_id=recording_id)

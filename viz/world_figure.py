@@ -45,7 +45,9 @@ def world_figure(out: str | Path, config="default", seed: int = 13, steps: int =
     ax.set_xlim(-half - 0.3, half + 0.3)
     ax.set_ylim(-half - 0.3, half + 0.3)
     ax.set_aspect("equal")
-    ax.set_title(f"top view (seed {seed}): drone, field of view, red target")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(f"top view (world seed {seed}): drone, field of view, red target", fontsize=9)
     v = info["views"]
     panels = [("rgb (84x84x3)", v["rgb"], None), ("depth (84x84x1)", v["depth"][..., 0], "gray"),
               ("rgbd: its depth channel", v["rgbd"][..., 3], "gray"),
@@ -57,17 +59,16 @@ def world_figure(out: str | Path, config="default", seed: int = 13, steps: int =
         a.axis("off")
     a = fig.add_subplot(grid[:, 3])
     a.axis("off")
-    a.text(0, 0.5, f"nav view extras:\ndistance {obs[192]:.3f}\nbearing {obs[193]:.3f}\n\n"
-                   f"depth at centre\n{v['depth_mm'][42, 42] / 1000:.2f} m "
-                   f"(u8 {depth_u8(v['depth_mm'], cfg.far_mm)[42, 42, 0]})", fontsize=9)
+    diagonal = math.sqrt(2) * cfg.room_size
+    a.text(0, 0.5, "nav view, after the depth grid:\n"
+                   f"distance to the target\n{obs[192]:.3f} x room diagonal\n= {obs[192] * diagonal:.2f} m\n"
+                   f"bearing {obs[193]:.3f} x pi\n= {int(round(math.degrees(obs[193] * math.pi)))} deg (left +)\n\n"
+                   f"depth at the image centre\n{v['depth_mm'][42, 42] / 1000:.2f} m "
+                   f"(uint8 {depth_u8(v['depth_mm'], cfg.far_mm)[42, 42, 0]} of 255 = {cfg.depth_range:g} m)",
+           fontsize=8)
     fig.tight_layout()
     fig.savefig(out)
     plt.close(fig)
     env.close()
     return out
 
-
-if __name__ == "__main__":
-    import sys
-
-    world_figure(sys.argv[1] if len(sys.argv) > 1 else "docs/world.png")
