@@ -66,7 +66,7 @@ def test_report_gives_the_reduction_in_cpu_seconds_and_when_runs_finished(tmp_pa
     text = build_report(results, tmp_path / "REPORT.md").read_text()
     rgb = next(line for line in text.splitlines() if line.startswith("| rgb |") and "50.00 %" in line)
     assert "| 50.00 % | 75.00 % |" in rgb  # 1 - 500 / 1000 in wall seconds, 1 - 1000 / 4000 in CPU seconds
-    assert "baseline runs finished 2026-12-01 to 2026-12-01; proposed runs finished 2026-12-15 to 2026-12-15" in text
+    assert "Dates (UTC): baseline: 1 runs, 1 finished 2026-12-01; proposed: 1 runs, 1 finished 2026-12-15." in text
 
 
 def test_report_gives_the_stopping_rules_floor(tmp_path):

@@ -115,7 +115,8 @@ def test_the_blueprint_opens_on_frame_above_the_room_and_ids_are_unique(tiny_dat
     fields = {}
     for chunk in reader.stream(store=reader.blueprints()[0]):
         batch = chunk.to_record_batch()
-        fields.update({name: batch.column(name).to_pylist()[-1] for name in batch.schema.names})
+        fields.update({name: batch.column(name).to_pylist()[-1] for name in batch.schema.names
+                       if name.startswith(("TimePanelBlueprint:", "EyeControls3D:"))})
     assert np.ravel(fields["TimePanelBlueprint:timeline"]).tolist() == ["frame"]
     eye = np.ravel(fields["EyeControls3D:position"])
     room = Dataset(tiny_dataset).env_config

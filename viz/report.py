@@ -109,12 +109,17 @@ def when(rs: list[dict]) -> str:
     """When each method's runs finished, so that a reader sees whether times were measured back to back."""
     parts = []
     for method in ("baseline", "proposed"):
-        dates = sorted(r["finished_utc"][:10] for r in rs if r["method"] == method and r.get("finished_utc"))
-        missing = sum(1 for r in rs if r["method"] == method and not r.get("finished_utc"))
-        if dates or missing:
-            span = f"{dates[0]} to {dates[-1]}" if dates else ""
-            parts.append(f"{method} runs finished {span}" + (f"{', ' if span else ''}{missing} undated" if missing
-                                                            else ""))
+        mine = [r for r in rs if r["method"] == method]
+        dates = sorted(r["finished_utc"][:10] for r in mine if r.get("finished_utc"))
+        missing = len(mine) - len(dates)
+        if not mine:
+            continue
+        text = f"{method}: {len(mine)} runs"
+        if dates:
+            text += f", {len(dates)} finished {dates[0]}" + (f" to {dates[-1]}" if dates[-1] != dates[0] else "")
+        if missing:
+            text += f", {missing} from before dates were recorded"
+        parts.append(text)
     return ("Dates (UTC): " + "; ".join(parts) + ". Seconds compare best between runs made back to back on one "
             "machine.") if parts else ""
 
@@ -171,9 +176,9 @@ def fig3_transfer(runs, folder: Path) -> list[str]:
         _rule_line(ax)
         ax.set_title(TASK_NAMES[task], fontsize=9)
         ax.set_xlabel("env steps (thousands)")
-        ax.legend(fontsize=6, loc="lower right")
     axes[0][0].set_ylabel("success rate per iteration (%), EMA 0.3")
-    fig.tight_layout()
+    fig.legend(*axes[0][0].get_legend_handles_labels(), loc="lower center", ncol=3, fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))  # the legend below the panels, off the curves
     fig.savefig(folder / "fig3_finetune.png")
     plt.close(fig)
     return [f"## {title}", "", "One line per seed. The transfer's curve starts after its dataset (the thick "
