@@ -124,8 +124,10 @@ def _step_only(source: str, steps: int, seed: int) -> None:
 def _gather_4d(dm, rows):
     """TransferDataModule.batch as it was up to revision e08f03e: the frame stacks gathered by
     indexing the (N, C, H, W) tensor with a (B, k) index; kept here as the "old" side of the A/B."""
+    import torch
+
     obs = dm.frames[dm.stack[rows]].flatten(1, 2)
-    return obs.contiguous(memory_format=__import__("torch").channels_last), dm.logits[rows], dm.value[rows]
+    return obs.contiguous(memory_format=torch.channels_last), dm.logits[rows], dm.value[rows]
 
 
 def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs=None) -> dict:

@@ -15,6 +15,13 @@ def check_number(name: str, value: Any, zero: bool = False) -> Any:
     return value
 
 
+def check_count(name: str, value: Any) -> int:
+    """`value` if it is an integer of at least 1 (not a bool), else a ValueError naming it."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+    return value
+
+
 @dataclass(frozen=True)
 class EnvConfig:
     """Difficulty and physics of one world. Every length is in metres, every angle in degrees."""
@@ -87,8 +94,7 @@ class EnvConfig:
             )
         if self.depth_range * 1000 > 65535:
             raise ValueError(f"EnvConfig.depth_range must be at most 65.535 m (uint16 mm), got {self.depth_range}")
-        if not isinstance(self.frame_stack, int) or self.frame_stack < 1:
-            raise ValueError(f"EnvConfig.frame_stack must be a positive integer, got {self.frame_stack!r}")
+        check_count("EnvConfig.frame_stack", self.frame_stack)
         if self.image_size < 36:
             raise ValueError(f"EnvConfig.image_size must be at least 36 (NatureCNN), got {self.image_size}")
         # Every object claims a disc of its footprint plus half the clearance between neighbours
@@ -188,9 +194,7 @@ class PPOConfig:
 
     def __post_init__(self) -> None:
         for name in ("n_envs", "n_steps", "batch_size", "n_epochs", "patience", "max_steps"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-                raise ValueError(f"PPOConfig.{name} must be a positive integer, got {value!r}")
+            check_count(f"PPOConfig.{name}", getattr(self, name))
         for name in ("learning_rate", "clip_range", "max_grad_norm"):
             check_number(f"PPOConfig.{name}", getattr(self, name))
         for name in ("ent_coef", "vf_coef"):
@@ -219,7 +223,7 @@ MIN_DELTA = 0.02
 
 # Phase 2's learning rate (pretrain.PretrainModule): "cosine" warms up to LEARNING_RATE over
 # WARMUP_EPOCHS and anneals it to 0 at SCHEDULE_EPOCHS; "constant" is the paper's Adam at 5e-4.
-# Measured in docs/calibration.md, "Phase 2 schedule".
+# Measured in docs/phase2.md, "How many epochs".
 LR_SCHEDULES = ("cosine", "constant")
 LR_SCHEDULE, LEARNING_RATE, WARMUP_EPOCHS, SCHEDULE_EPOCHS = "cosine", 2e-3, 1, 30
 
@@ -251,5 +255,5 @@ def pretrain_config(preset: str = "default") -> dict[str, Any]:
 
 
 __all__ = ["EnvConfig", "PPOConfig", "MIN_DELTA", "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
-           "SCHEDULE_EPOCHS", "PRESETS", "PRETRAIN_PRESETS", "check_number", "env_config",
+           "SCHEDULE_EPOCHS", "PRESETS", "PRETRAIN_PRESETS", "check_count", "check_number", "env_config",
            "ppo_config", "pretrain_config"]

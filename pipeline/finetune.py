@@ -11,7 +11,7 @@ from typing import Any
 
 from pipeline.config import FINETUNE_OVERRIDES, PPOConfig, env_config, ppo_config
 from pipeline.pretrain import SENSORS
-from pipeline.runinfo import read_json, write_json
+from pipeline.runinfo import read_json, sum_or_none, write_json
 from pipeline.train import RunResult, load_agent, train
 
 
@@ -30,10 +30,6 @@ def pretrained_run(path: str | Path, sensor: str | None = None) -> tuple[Any, di
                          f"not {sensor!r}")
     model, meta = load_agent(path, task=summary["task"])
     return model, meta, summary
-
-
-def _sum(*values: float | None) -> float | None:
-    return None if None in values else round(sum(values), 3)
 
 
 def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig | None = None,
@@ -58,7 +54,7 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
         # CPU seconds of each phase (None where an input predates their recording): a noisy host moves them less.
         "collect_cpu_seconds": pre.get("collect_cpu_seconds"), "pretrain_cpu_seconds": pre.get("cpu_seconds"),
         "finetune_cpu_seconds": s["cpu_seconds"],
-        "total_cpu_seconds": _sum(pre.get("collect_cpu_seconds"), pre.get("cpu_seconds"), s["cpu_seconds"]),
+        "total_cpu_seconds": sum_or_none([pre.get("collect_cpu_seconds"), pre.get("cpu_seconds"), s["cpu_seconds"]]),
         "pretrain_epochs": pre["epochs"], "pretrain_policy_loss": pre["val_policy_loss"],
         "pretrain_value_loss": pre["val_value_loss"], "pretrain_success_rate": pre.get("success_rate"),
         "dataset_success_rate": pre.get("dataset_success_rate"),

@@ -30,6 +30,7 @@ from pipeline.config import (
     SCHEDULE_EPOCHS,
     WARMUP_EPOCHS,
     EnvConfig,
+    check_count,
     check_number,
     ppo_config,
     world_diff,
@@ -37,7 +38,7 @@ from pipeline.config import (
 from pipeline.dataset import Dataset, DatasetError
 from pipeline.env import ACTION_NAMES, DroneEnv
 from pipeline.policies import logits_and_value, sharpen
-from pipeline.runinfo import cpu_seconds, machine, start_run, write_json
+from pipeline.runinfo import cpu_seconds, machine, start_run, sum_or_none, write_json
 from pipeline.views import stack_index
 
 SENSORS = {"depth": "search-depth", "rgbd": "search-rgbd", "rgb": "search-rgb"}
@@ -214,8 +215,9 @@ class PretrainModule(L.LightningModule):
     the fit gets to its best within the schedule, and early stopping (patience 30) ends the run
     at the latest 30 epochs after it, instead of chasing falls of a few per cent for a hundred."""
 
-    def __init__(self, policy, learning_rate: float = 5e-4, lr_schedule: str = "constant", warmup_epochs: int = 1,
-                 schedule_epochs: int = 20, steps_per_epoch: int = 1) -> None:
+    def __init__(self, policy, learning_rate: float = 5e-4, lr_schedule: str = "constant",
+                 warmup_epochs: int = WARMUP_EPOCHS, schedule_epochs: int = SCHEDULE_EPOCHS,
+                 steps_per_epoch: int = 1) -> None:
         super().__init__()
         if lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"unknown lr_schedule {lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
@@ -265,8 +267,8 @@ def dataset_totals(datasets: list[Dataset]) -> dict[str, Any]:
     seconds = [ds.manifest.get("collect_seconds") for ds in datasets]
     cpu = [ds.manifest.get("collect_cpu_seconds") for ds in datasets]  # None: a dataset written before it was recorded
     episodes = [e for ds in datasets for e in ds.episodes]
-    return {"collect_seconds": None if None in seconds else round(sum(seconds), 3),
-            "collect_cpu_seconds": None if None in cpu else round(sum(cpu), 3), "dataset_steps": sum(steps),
+    return {"collect_seconds": sum_or_none(seconds), "collect_cpu_seconds": sum_or_none(cpu),
+            "dataset_steps": sum(steps),
             "dataset_success_rate": sum(e.success for e in episodes) / len(episodes)}
 
 
@@ -308,8 +310,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     check_number("temperature", temperature)
     for name, value in (("max_epochs", max_epochs), ("batch_size", batch_size), ("patience", patience),
                         ("schedule_epochs", schedule_epochs)):
-        if not isinstance(value, int) or value < 1:
-            raise ValueError(f"pretrain {name} must be a positive integer, got {value!r}")
+        check_count(f"pretrain {name}", value)
     if not isinstance(warmup_epochs, int) or not 0 <= warmup_epochs < schedule_epochs:
         raise ValueError(f"pretrain warmup_epochs must be an integer in [0, schedule_epochs={schedule_epochs}), "
                          f"got {warmup_epochs!r}")

@@ -87,6 +87,11 @@ def cpu_seconds() -> float:
     return total
 
 
+def sum_or_none(values: list[float | None]) -> float | None:
+    """The sum, to the millisecond, or None if any value is unknown (e.g. not recorded by older runs)."""
+    return None if None in values else round(sum(values), 3)
+
+
 def sha256(path: str | Path) -> str:
     h = hashlib.sha256()
     with open(path, "rb") as f:
