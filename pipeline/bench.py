@@ -127,7 +127,7 @@ def _gather_4d(dm, rows):
     import torch
 
     obs = dm.frames[dm.stack[rows]].flatten(1, 2)
-    return obs.contiguous(memory_format=torch.channels_last), dm.logits[rows], dm.value[rows]
+    return obs.contiguous(memory_format=torch.channels_last), dm.logits[rows], dm.value[rows], dm.weight[rows]
 
 
 def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs=None) -> dict:

@@ -116,7 +116,8 @@ def _collect(args: argparse.Namespace) -> None:
 
     cfg = env_config(args.config) if args.config else None
     m = collect(args.source, args.episodes, args.out, workers=args.workers, seed=args.seed, resume=args.resume,
-                env_cfg=cfg, progress=not args.no_progress and sys.stderr.isatty(), actor=args.actor)
+                env_cfg=cfg, progress=not args.no_progress and sys.stderr.isatty(), actor=args.actor,
+                round_index=args.round)
     print(f"{args.out}: {m['counts']['episodes']} episodes, {m['counts']['steps']} steps, success rate "
           f"{m['success_rate']:.1%}, {m['bytes'] / 1e6:.1f} MB, {m['collect_seconds']:.1f} s")
 
@@ -164,7 +165,11 @@ def _pretrain(args: argparse.Namespace) -> None:
                  progress=not args.no_progress and sys.stderr.isatty(), precision=args.precision,
                  frame_stack=args.frame_stack, temperature=args.temperature, lr_schedule=args.lr_schedule,
                  warmup_epochs=args.warmup_epochs, schedule_epochs=args.schedule_epochs, accelerator=args.accelerator,
-                 overwrite=args.overwrite)
+                 overwrite=args.overwrite, init=args.init, rounds=args.rounds, round_episodes=args.round_episodes,
+                 round_epochs=args.round_epochs, gap_weight=args.gap_weight, workers=args.workers)
+    for r in s["rounds"][1:]:
+        print(f"round {r['round']}: flew {r['episodes']} episodes ({r['steps']} steps, success "
+              f"{r['flight_success_rate']:.0%}), {r['epochs']} epochs, val policy loss {r['val_policy_loss']:.4f}")
     rate = f", pre-trained success rate {s['success_rate']:.1%}" if "success_rate" in s else ""
     print(f"{args.sensor}/{args.arch}: {s['epochs']} epochs in {s['wall_seconds']:.0f} s, val policy loss "
           f"{s['val_policy_loss']:.4f}, value loss {s['val_value_loss']:.4f}{rate} -> {out}")
@@ -180,7 +185,7 @@ def _finetune(args: argparse.Namespace) -> None:
     out = args.out or f"runs/finetune/{Path(args.pretrained).name}"
     s = finetune(args.pretrained, args.seed, out, ppo, sensor=args.sensor,
                  progress_bar=not args.no_progress and sys.stdout.isatty(), device=args.device,
-                 overwrite=args.overwrite).summary
+                 overwrite=args.overwrite, critic_warmup=args.critic_warmup).summary
     print(f"{s['task']}: {'converged' if s['converged'] else 'NOT converged'}; "
           f"phase 1 {s['collect_seconds']:.0f} s ({s['dataset_steps']} steps), phase 2 {s['pretrain_seconds']:.0f} s "
           f"({s['pretrain_epochs']} epochs), phase 3 {s['finetune_seconds']:.0f} s ({s['finetune_timesteps']} steps); "
@@ -279,6 +284,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--resume", action="store_true", help="finish an interrupted collection")
     c.add_argument("--config", help="env preset (default: the source run's env config)")
     c.add_argument("--actor", help="a target-task run that flies instead, the source only labelling (a DAgger round)")
+    c.add_argument("--round", type=int, default=0, help="with --actor: the relabel round K (1-9), its own world seeds")
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(func=_collect)
 
@@ -311,6 +317,14 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--frame-stack", type=int, help="frames per observation (default: the dataset's env config)")
     pt.add_argument("--eval-episodes", type=int, default=100, help="episodes for the success rate (Table 5)")
     pt.add_argument("--config", help="the target task's env preset; must match the dataset's")
+    pt.add_argument("--init", help="start from this `dronekt pretrain` run's weights (default: a fresh network)")
+    pt.add_argument("--rounds", type=int, default=0,
+                    help="relabel rounds after the fit (DAgger): the agent flies, the source labels, the fit goes on")
+    pt.add_argument("--round-episodes", type=int, default=100, help="episodes the agent flies in each round")
+    pt.add_argument("--round-epochs", type=int, default=10, help="each round's cosine schedule, in epochs")
+    pt.add_argument("--gap-weight", type=float, default=1.0,
+                    help="policy-loss weight of relabelled states whose frames never show the target")
+    pt.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes flying each round")
     pt.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     pt.add_argument("--no-progress", action="store_true")
     pt.set_defaults(func=_pretrain)
@@ -325,6 +339,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--workers", type=int, help="envs in subprocesses")
     f.add_argument("--ppo", nargs="+", default=[], metavar="FIELD=VALUE",
                    help="change PPOConfig fields over FINETUNE_OVERRIDES, e.g. --ppo learning_rate=3e-4 target_kl=none")
+    f.add_argument("--critic-warmup", type=int, default=0, metavar="N",
+                   help="freeze the actor for the first N iterations while the critic learns (0: the paper's)")
     f.add_argument("--device", default="auto", help=DEVICE_HELP)
     f.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     f.add_argument("--no-progress", action="store_true")

@@ -28,6 +28,7 @@ from pipeline.views import IMAGE_VIEWS, NAV_DIM
 from schemas.dronekt_pb2 import Step
 
 EPISODES_PER_SHARD = 10
+ROUND_SEEDS = 10_000  # episode seeds per relabel round: a seed's 100,000 hold ten rounds
 
 
 def policy_outputs(model, obs: np.ndarray) -> tuple[np.ndarray, float]:
@@ -172,12 +173,13 @@ def _kept_shards(root: Path, old: dict[str, Any]) -> tuple[list[dict], list[dict
 def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1, seed: int = 0,
             resume: bool = False, env_cfg: EnvConfig | None = None, episodes_per_shard: int = EPISODES_PER_SHARD,
             progress: bool = False, deterministic: bool = False, kind: str = "collect",
-            actor: str | Path | None = None) -> dict[str, Any]:
+            actor: str | Path | None = None, round_index: int = 0) -> dict[str, Any]:
     """Collect `episodes` episodes with the source agent into the dataset folder `out`.
 
     With `actor` (a target-task run), that agent flies and the source only labels what it sees
     (kind "relabel": a DAgger round, Ross et al. 2011): the dataset then holds the states the
     pre-trained target agent really reaches, with the source's logits and value for each.
+    `round_index` k > 0 flies round k's own seeds (of the seed's relabel range; Phase 2's rounds).
     The folder is locked while it is written (a second writer is refused; a killed one lets go).
     """
     for name, value in (("episodes", episodes), ("workers", workers)):
@@ -197,7 +199,9 @@ def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1
                              f"{ {k: f'actor {a} vs source {b}' for k, (a, b) in diff.items()} }")
         cfg = actor_cfg  # the world is the same; the env must show the actor the frame stacks it expects
         kind = "relabel"
-    seed_base = SEED_BASE[kind if kind in SEED_BASE else "collect"] + seed * 100_000
+    if not isinstance(round_index, int) or not 0 <= round_index < 10 or (round_index and episodes > ROUND_SEEDS):
+        raise ValueError(f"round {round_index!r} of {episodes} episodes: rounds are 0-9, of at most {ROUND_SEEDS:,}")
+    seed_base = SEED_BASE[kind if kind in SEED_BASE else "collect"] + seed * 100_000 + round_index * ROUND_SEEDS
     description = describe(source_zip, meta, cfg, seed_base, kind, None if actor is None else (actor_zip, actor_meta),
                            deterministic=deterministic, episodes=episodes)
     root = Path(out)

@@ -9,6 +9,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+from stable_baselines3.common.callbacks import BaseCallback
+
 from pipeline.config import FINETUNE_OVERRIDES, PPOConfig, env_config, ppo_config
 from pipeline.pretrain import SENSORS
 from pipeline.runinfo import read_json, sum_or_none, write_json
@@ -32,21 +34,55 @@ def pretrained_run(path: str | Path, sensor: str | None = None) -> tuple[Any, di
     return model, meta, summary
 
 
+class CriticWarmup(BaseCallback):
+    """For the first `iterations` PPO updates only the critic learns; the actor is frozen (PIRLNav,
+    Ramrakhya et al. 2023). Phase 2's value head fits the source's values, which belong to the
+    source's policy, not the target agent's; PPO's first advantages come from that critic, and a
+    pre-trained actor updated with them loses what it was taught before the critic catches up.
+    The frozen iterations fly and count like any other (steps, success, the stopping rule)."""
+
+    def __init__(self, iterations: int) -> None:
+        super().__init__()
+        self.iterations = iterations
+        self.updates = 0
+
+    def actor_parameters(self) -> list:
+        policy = self.model.policy
+        parts = [policy.mlp_extractor.policy_net, policy.action_net]
+        if not policy.share_features_extractor:  # a shared extractor is the critic's too: it keeps learning
+            parts.append(policy.pi_features_extractor)
+        return [p for part in parts for p in part.parameters()]
+
+    def _on_rollout_end(self) -> None:  # just before each update
+        self.updates += 1
+        for p in self.actor_parameters():
+            p.requires_grad_(self.updates > self.iterations)
+
+    def _on_step(self) -> bool:
+        return True
+
+
 def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig | None = None,
              sensor: str | None = None, progress_bar: bool = False, callbacks=None, device: str = "auto",
-             overwrite: bool = False) -> RunResult:
+             overwrite: bool = False, critic_warmup: int = 0) -> RunResult:
+    """Phase 3 from a Phase 2 run folder. `critic_warmup` N > 0 freezes the actor for the first N
+    iterations (CriticWarmup); 0, the default, is the paper's fine-tuning."""
+    if not isinstance(critic_warmup, int) or isinstance(critic_warmup, bool) or critic_warmup < 0:
+        raise ValueError(f"finetune critic_warmup must be a non-negative integer, got {critic_warmup!r}")
     model, meta, pre = pretrained_run(pretrained, sensor)
     if sensor is not None and SENSORS[sensor] != meta["task"]:
         raise ValueError(f"{pretrained}: a checkpoint of task {meta['task']}, not {SENSORS[sensor]}")
     cfg = env_config(meta["env_config"])
     ppo = ppo or ppo_config("default", **FINETUNE_OVERRIDES)
+    warmup = [CriticWarmup(critic_warmup)] if critic_warmup else []
     result = train(meta["task"], seed, out, cfg, ppo, arch=meta["arch"], init_from=model, progress_bar=progress_bar,
-                   extra_config={"phase": "finetune", "pretrained": str(pretrained)}, callbacks=callbacks,
-                   device=device, overwrite=overwrite)
+                   extra_config={"phase": "finetune", "pretrained": str(pretrained), "critic_warmup": critic_warmup},
+                   callbacks=[*warmup, *(callbacks or [])], device=device, overwrite=overwrite)
     s = result.summary
     collect_s = pre.get("collect_seconds") or 0.0
     s.update({
-        "phase": "finetune", "method": "proposed", "pretrained": str(pretrained), "sensor": pre["sensor"],
+        "phase": "finetune", "method": "dagger" if critic_warmup or len(pre.get("rounds", [])) > 1 else "proposed",
+        "pretrained": str(pretrained), "sensor": pre["sensor"], "critic_warmup": critic_warmup,
         "collect_seconds": collect_s, "pretrain_seconds": pre["wall_seconds"], "finetune_seconds": s["wall_seconds"],
         "total_seconds": round(collect_s + pre["wall_seconds"] + s["wall_seconds"], 3),
         "dataset_steps": pre["dataset_steps"], "finetune_timesteps": s["timesteps"],

@@ -18,7 +18,7 @@ from typing import Any
 import lightning as L
 import numpy as np
 import torch
-from lightning.pytorch.callbacks import EarlyStopping, LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.callbacks import Callback, EarlyStopping, LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
 from torch.nn import functional as F
 
@@ -32,14 +32,15 @@ from pipeline.config import (
     EnvConfig,
     check_count,
     check_number,
+    env_config,
     ppo_config,
     world_diff,
 )
 from pipeline.dataset import Dataset, DatasetError
 from pipeline.env import ACTION_NAMES, DroneEnv
 from pipeline.policies import logits_and_value, sharpen
-from pipeline.runinfo import cpu_seconds, machine, start_run, sum_or_none, write_json
-from pipeline.views import stack_index
+from pipeline.runinfo import cpu_seconds, machine, sha256, start_run, sum_or_none, write_json
+from pipeline.views import stack_index, target_in_view
 
 SENSORS = {"depth": "search-depth", "rgbd": "search-rgbd", "rgb": "search-rgb"}
 
@@ -78,11 +79,15 @@ class TransferDataModule(L.LightningDataModule):
     o^T is what the target env shows: the last `frame_stack` frames of the episode, rebuilt
     from the dataset's single frames by the env's own rule (pipeline.views.stack_index).
     `datasets` may be several folders of one world (a collection and its relabel rounds, DAgger):
-    their samples are pooled and the split is drawn over all their episodes together.
+    their samples are pooled, each split by its own episodes, so that adding a round never moves
+    an episode trained on into validation.
+    `gap_weight` weighs the policy loss of relabelled samples whose frames never show the target:
+    there the source turns towards a target the student cannot see (the imitation gap).
     """
 
     def __init__(self, datasets: str | Path | Sequence[str | Path], sensor: str, batch_size: int = 256,
-                 val_fraction: float = 0.1, seed: int = 0, frame_stack: int | None = None) -> None:
+                 val_fraction: float = 0.1, seed: int = 0, frame_stack: int | None = None,
+                 gap_weight: float = 1.0) -> None:
         super().__init__()
         self.paths = [Path(datasets)] if isinstance(datasets, (str, Path)) else [Path(d) for d in datasets]
         if not self.paths:
@@ -95,6 +100,7 @@ class TransferDataModule(L.LightningDataModule):
         self.batch_size = batch_size
         self.val_fraction = val_fraction
         self.seed = seed
+        self.gap_weight = check_number("gap_weight", gap_weight, zero=True)
         self.datasets = [Dataset(p) for p in self.paths]
         first = self.datasets[0].env_config
         # The target task's config: the datasets' world with this stack depth (EnvConfig checks it).
@@ -122,24 +128,24 @@ class TransferDataModule(L.LightningDataModule):
         ds.validate()  # checksums, counts, every shard readable end to end
 
     def split(self) -> tuple[list[list[int]], list[list[int]]]:
-        """Training and validation episode indices, one list per dataset."""
-        keys = [(d, e) for d, ds in enumerate(self.datasets) for e in sorted(e.index for e in ds.episodes)]
-        if len(keys) < 2:
+        """Training and validation episode indices, one list per dataset, each drawn from its own
+        episodes (the first dataset's as when it is alone; a one-episode round trains only)."""
+        if len(self.datasets[0].episodes) < 2:
             raise DatasetError(f"{self.paths[0]}: one episode cannot be split into training and validation")
-        order = np.random.default_rng(self.seed).permutation(len(keys))
-        n_val = min(len(order) - 1, max(1, round(self.val_fraction * len(order))))
-        train: list[list[int]] = [[] for _ in self.datasets]
-        val: list[list[int]] = [[] for _ in self.datasets]
-        for rank, k in enumerate(order):
-            d, e = keys[k]
-            (val if rank < n_val else train)[d].append(e)
-        return [sorted(t) for t in train], [sorted(v) for v in val]
+        train, val = [], []
+        for d, ds in enumerate(self.datasets):
+            episodes = np.array(sorted(e.index for e in ds.episodes))
+            order = np.random.default_rng(self.seed if d == 0 else [self.seed, d]).permutation(len(episodes))
+            n_val = min(len(order) - 1, max(1, round(self.val_fraction * len(order))))
+            val.append(sorted(episodes[order[:n_val]].tolist()))
+            train.append(sorted(episodes[order[n_val:]].tolist()))
+        return train, val
 
     def setup(self, stage: str | None = None) -> None:
         if self.loaded:
             return
         t0 = time.perf_counter()
-        frames, stacks, logits, values, is_val, offset = [], [], [], [], [], 0
+        frames, stacks, logits, values, is_val, seen, relabel, offset = [], [], [], [], [], [], [], 0
         for ds, val_episodes in zip(self.datasets, self.val_episodes):
             f = ds.load()  # one pass over the shards for both splits
             if not (np.isfinite(f.logits).all() and np.isfinite(f.value).all()):
@@ -148,7 +154,10 @@ class TransferDataModule(L.LightningDataModule):
                 raise DatasetError(f"{ds.root}: logits of {f.logits.shape[1]} actions, the task has "
                                    f"{len(ACTION_NAMES)}")
             frames.append(f.view(self.sensor))  # NHWC
-            stacks.append(stack_index(f.episode, self.frame_stack) + offset)
+            stack = stack_index(f.episode, self.frame_stack)
+            seen.append(target_in_view(f.rgb)[stack].any(1))  # in any frame the student sees at this step
+            relabel.append(np.full(len(stack), ds.manifest.get("kind") == "relabel"))
+            stacks.append(stack + offset)
             logits.append(f.logits)
             values.append(f.value)
             is_val.append(np.isin(f.episode, val_episodes))
@@ -157,6 +166,8 @@ class TransferDataModule(L.LightningDataModule):
         self.frames = torch.from_numpy(np.ascontiguousarray(np.concatenate(frames).transpose(0, 3, 1, 2)))
         self.stack = torch.from_numpy(np.concatenate(stacks))
         self.logits, self.value = torch.from_numpy(np.concatenate(logits)), torch.from_numpy(np.concatenate(values))
+        self.seen, self.relabel = torch.from_numpy(np.concatenate(seen)), torch.from_numpy(np.concatenate(relabel))
+        self.weight = torch.where(self.relabel & ~self.seen, self.gap_weight, 1.0).float()
         val = np.concatenate(is_val)
         self.train_rows = torch.from_numpy(np.flatnonzero(~val))
         self.val_rows = torch.from_numpy(np.flatnonzero(val))
@@ -164,14 +175,14 @@ class TransferDataModule(L.LightningDataModule):
         self.frame_bytes = self.frames.numel()
         self.loaded = True
 
-    def batch(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(observations as the env shows them, channels first; logits; value) of these samples."""
+    def batch(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(observations as the env shows them, channels first; logits; value; policy-loss weight)."""
         # index_select on (N, C*H*W) rows copies whole frames: 2x faster than indexing the 4-D tensor
         # with a 2-D index (RGB-D batch of 256: 5.9 against 12.4 ms, 17-19 % of a training step before).
         n, c, h, w = self.frames.shape
         obs = torch.index_select(self.frames.view(n, -1), 0, self.stack[rows].flatten())
         obs = obs.view(len(rows), self.frame_stack * c, h, w)  # (B, k*C, H, W), oldest frame first
-        return obs.contiguous(memory_format=torch.channels_last), self.logits[rows], self.value[rows]
+        return obs.contiguous(memory_format=torch.channels_last), self.logits[rows], self.value[rows], self.weight[rows]
 
     def train_dataloader(self):
         return Batches(self, self.train_rows, self.batch_size, shuffle=True, seed=self.seed)
@@ -230,12 +241,17 @@ class PretrainModule(L.LightningModule):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return logits_and_value(self.policy, obs)
 
-    def _losses(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
-        obs, logits, value = batch
+    def per_sample(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each sample's ||y - pi(o)||_2^2 (eq. 2) and (v - V(o))^2 (eq. 3)."""
+        obs, logits, value, _ = batch
         pred_logits, pred_value = self(obs)
-        policy_loss = F.mse_loss(pred_logits, logits, reduction="none").sum(-1).mean()  # ||.||_2^2, eq. (2)
-        value_loss = F.mse_loss(pred_value, value)  # eq. (3)
-        return policy_loss, value_loss
+        return (F.mse_loss(pred_logits, logits, reduction="none").sum(-1),
+                F.mse_loss(pred_value, value, reduction="none"))
+
+    def _losses(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
+        policy, value = self.per_sample(batch)
+        weight = batch[3]  # 1 everywhere but where a relabelled state hides the target (gap_weight)
+        return (policy * weight).sum() / weight.sum().clamp_min(1e-8), value.mean()
 
     def training_step(self, batch, batch_idx):
         policy_loss, value_loss = self._losses(batch)
@@ -260,6 +276,18 @@ class PretrainModule(L.LightningModule):
         return {"optimizer": optimizer, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}
 
 
+class ScheduleEnd(Callback):
+    """Ends the fit once the cosine schedule has brought the rate to 0. From then on Adam's steps are
+    0 and the validation loss cannot change, so the epochs that patience 30 would still run change
+    nothing: the best checkpoint is the one early stopping would keep. Depth seed 0 ran 55 epochs,
+    epochs 30-54 at rate 0 with one validation loss, to the fit of epoch 25 (docs/phase2.md)."""
+
+    def on_validation_end(self, trainer, module) -> None:
+        if module.lr_schedule != "constant" and trainer.global_step >= module.schedule_steps:
+            trainer.should_stop = True
+            self.stopped_epoch = trainer.current_epoch
+
+
 def dataset_totals(datasets: list[Dataset]) -> dict[str, Any]:
     """Phase 1's cost and quality over the datasets trained on: steps and seconds add up
     (a relabel round's actor, pre-trained beforehand, is not counted here)."""
@@ -273,15 +301,125 @@ def dataset_totals(datasets: list[Dataset]) -> dict[str, Any]:
 
 
 @torch.no_grad()
-def val_losses(module: PretrainModule, dm: TransferDataModule) -> tuple[float, float]:
-    """Mean validation policy and value loss over all samples."""
+def val_losses(module: PretrainModule, dm: TransferDataModule) -> dict[str, float | None]:
+    """Mean validation losses over all samples (the policy loss weighted as in training), and the
+    policy loss where the student's frames show the target and where they do not (unweighted):
+    the second is what the imitation gap costs."""
     module.eval()
-    totals, n = np.zeros(2), 0
+    policy, value, weight, seen = [], [], [], []
     for batch in dm.val_dataloader():
-        pl, vl = module._losses(batch)
-        totals += np.array([pl.item(), vl.item()]) * len(batch[0])
-        n += len(batch[0])
-    return float(totals[0] / n), float(totals[1] / n)
+        p, v = module.per_sample(batch)
+        policy.append(p.float())
+        value.append(v.float())
+        weight.append(batch[3])
+    policy, value, weight = torch.cat(policy), torch.cat(value), torch.cat(weight)
+    seen = dm.seen[dm.val_rows]
+
+    def mean(x: torch.Tensor) -> float | None:
+        return float(x.mean()) if len(x) else None
+
+    return {"val_policy_loss": float((policy * weight).sum() / weight.sum().clamp_min(1e-8)),
+            "val_value_loss": float(value.mean()), "val_policy_loss_seen": mean(policy[seen]),
+            "val_policy_loss_hidden": mean(policy[~seen]), "val_hidden_fraction": float((~seen).float().mean())}
+
+
+@dataclasses.dataclass(frozen=True)
+class FitSettings:
+    """One fit's Lightning settings (a round of Phase 2 is one fit)."""
+
+    max_epochs: int
+    patience: int
+    min_delta: float
+    learning_rate: float
+    lr_schedule: str
+    warmup_epochs: int
+    schedule_epochs: int
+    precision: str
+    accelerator: str
+    progress: bool
+
+
+def fit(policy, dm: TransferDataModule, folder: Path, fs: FitSettings) -> dict[str, Any]:
+    """Train `policy` in place on `dm` under early stopping; it ends with the best checkpoint's weights.
+    Lightning's checkpoint and metrics go to `folder`."""
+    t0 = time.perf_counter()
+    dm.setup()
+    module = PretrainModule(policy, fs.learning_rate, fs.lr_schedule, fs.warmup_epochs, fs.schedule_epochs,
+                            steps_per_epoch=len(dm.train_dataloader()))
+    before = val_losses(module, dm)
+    module.train()  # val_losses (and SB3) leave the policy in eval mode
+    # Lightning's INFO lines (accelerator summary, a litlogger advert) and a torch deprecation it
+    # triggers say nothing about this run.
+    logging.getLogger("lightning.pytorch.utilities.rank_zero").setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")
+    checkpoint = ModelCheckpoint(dirpath=folder / "checkpoints", filename="best", monitor="val/loss", mode="min",
+                                 save_top_k=1)
+    early_stopping = EarlyStopping(monitor="val/loss", patience=fs.patience, min_delta=fs.min_delta, mode="min")
+    schedule_end = ScheduleEnd()
+    trainer = L.Trainer(
+        max_epochs=fs.max_epochs, accelerator=fs.accelerator, devices=1, precision=fs.precision,
+        logger=CSVLogger(folder, name="", version="logs"),
+        callbacks=[early_stopping, schedule_end, checkpoint, LearningRateMonitor("epoch")],
+        enable_progress_bar=fs.progress, enable_model_summary=False, num_sanity_val_steps=0,
+        log_every_n_steps=1, deterministic=False)
+    t_fit = time.perf_counter()
+    trainer.fit(module, datamodule=dm)
+    fit_seconds = time.perf_counter() - t_fit
+    # EarlyStopping stops; it does not restore: the best checkpoint is the one kept.
+    best = torch.load(checkpoint.best_model_path, map_location="cpu", weights_only=True)
+    module.cpu()  # where fit ran on a GPU: model.zip, the validation losses and evaluation are the CPU's
+    module.load_state_dict(best["state_dict"])
+    stopped_by = ("schedule end" if hasattr(schedule_end, "stopped_epoch") else
+                  "early stopping" if early_stopping.stopped_epoch else "max_epochs")
+    return {"epochs": trainer.current_epoch, "best_epoch": int(best["epoch"]) + 1, "stopped_by": stopped_by,
+            "seconds": round(time.perf_counter() - t0, 3), "device": str(trainer.strategy.root_device),
+            "seconds_per_epoch": round(fit_seconds / max(1, trainer.current_epoch), 3),
+            "samples": {"train": len(dm.train_rows), "val": len(dm.val_rows)},
+            **val_losses(module, dm), **{f"untrained_{k}": v for k, v in before.items() if k.endswith("_loss")}}
+
+
+def load_init(model, init: str | Path, task: str, cfg: EnvConfig) -> str:
+    """Copy a Phase 2 run's weights (its fit, before any --temperature) into `model`."""
+    from pipeline.finetune import pretrained_run
+
+    source, meta, summary = pretrained_run(init)
+    if summary["task"] != task:
+        raise ValueError(f"{init}: pre-trained for {summary['task']}, not {task}")
+    diff = world_diff(env_config(meta["env_config"]), cfg)
+    if diff:
+        raise DatasetError(f"{init}: pre-trained in another world than the dataset's: {diff}")
+    try:
+        model.policy.load_state_dict(source.policy.state_dict())
+    except RuntimeError as err:  # another architecture or frame stack
+        raise ValueError(f"{init}: its network does not fit this run's ({str(err).splitlines()[0]})") from None
+    sharpen(model.policy, 1 / summary.get("temperature", 1.0))  # back to the fit's own logits
+    return str(init)
+
+
+def round_source(dm: TransferDataModule) -> Path:
+    """The source agent that labelled the first dataset, to label the rounds: the same file, or none."""
+    src = dm.datasets[0].manifest["source"]
+    path = Path(src["path"])
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: the source agent of {dm.paths[0]} is not there; relabel rounds need it")
+    if sha256(path) != src["sha256"]:
+        raise DatasetError(f"{path}: not the source agent that collected {dm.paths[0]} (another sha256)")
+    return path
+
+
+def fly_round(model, temperature: float, source: Path, folder: Path, episodes: int, seed: int, k: int,
+              workers: int) -> Path:
+    """Round k's dataset: the current target agent (sampling at `temperature`) flies `episodes`
+    episodes on round k's relabel seeds, the source labels every state from its own view."""
+    from pipeline.collect import collect
+
+    state = {name: w.clone() for name, w in model.policy.state_dict().items()}
+    sharpen(model.policy, temperature)
+    folder.mkdir(parents=True, exist_ok=True)
+    model.save(folder / "actor.zip")
+    model.policy.load_state_dict(state)
+    collect(source, episodes, folder / "dataset", workers=workers, seed=seed, round_index=k, actor=folder / "actor.zip")
+    return folder / "dataset"
 
 
 def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str | Path, arch: str = "nature_cnn",
@@ -290,7 +428,9 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
              env_cfg: EnvConfig | None = None, progress: bool = False, precision: str = "bf16-mixed",
              frame_stack: int | None = None, temperature: float = 1.0, lr_schedule: str = LR_SCHEDULE,
              warmup_epochs: int = WARMUP_EPOCHS, schedule_epochs: int = SCHEDULE_EPOCHS,
-             accelerator: str = "auto", overwrite: bool = False) -> dict[str, Any]:
+             accelerator: str = "auto", overwrite: bool = False, init: str | Path | None = None,
+             rounds: int = 0, round_episodes: int = 100, round_epochs: int = 10, gap_weight: float = 1.0,
+             workers: int = 2) -> dict[str, Any]:
     """Phase 2 into a run folder: Lightning checkpoint, model.zip (SB3 PPO), metrics CSV, summary.json.
 
     `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on
@@ -305,78 +445,82 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     `lr_schedule`, `warmup_epochs`, `schedule_epochs`: see PretrainModule ("constant" is the paper's).
     `accelerator` "auto" trains on a GPU where there is one (Lightning's choice), else the CPU;
     model.zip is saved from the CPU either way.
+    `init` starts from a Phase 2 run's weights instead of a fresh network.
+    `rounds` K > 0 adds K relabel rounds (DAgger, Ross et al. 2011) after the fit: in each, the
+    agent flies `round_episodes` episodes (with `workers` processes), the source labels them, and
+    the fit continues from the current weights on all data so far, with a cosine of `round_epochs`.
+    `gap_weight`: see TransferDataModule. The paper's Phase 2 is rounds 0.
     """
     task = SENSORS[check_sensor(sensor)]
     check_number("temperature", temperature)
     for name, value in (("max_epochs", max_epochs), ("batch_size", batch_size), ("patience", patience),
-                        ("schedule_epochs", schedule_epochs)):
+                        ("schedule_epochs", schedule_epochs), ("round_episodes", round_episodes),
+                        ("round_epochs", round_epochs), ("workers", workers)):
         check_count(f"pretrain {name}", value)
-    if not isinstance(warmup_epochs, int) or not 0 <= warmup_epochs < schedule_epochs:
-        raise ValueError(f"pretrain warmup_epochs must be an integer in [0, schedule_epochs={schedule_epochs}), "
-                         f"got {warmup_epochs!r}")
+    if not isinstance(rounds, int) or isinstance(rounds, bool) or not 0 <= rounds <= 9:
+        raise ValueError(f"pretrain rounds must be an integer from 0 to 9, got {rounds!r}")
+    if not isinstance(warmup_epochs, int) or not 0 <= warmup_epochs < min(schedule_epochs, round_epochs):
+        raise ValueError(f"pretrain warmup_epochs must be an integer in [0, schedule_epochs={schedule_epochs}) "
+                         f"and below round_epochs={round_epochs}, got {warmup_epochs!r}")
     if lr_schedule not in LR_SCHEDULES:
         raise ValueError(f"unknown lr_schedule {lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
     t0, cpu0 = time.perf_counter(), cpu_seconds()
-    dm = TransferDataModule(dataset, sensor, batch_size=batch_size, seed=seed, frame_stack=frame_stack)
+    dm = TransferDataModule(dataset, sensor, batch_size=batch_size, seed=seed, frame_stack=frame_stack,
+                            gap_weight=gap_weight)
     cfg = dm.env_config
     diff = world_diff(env_cfg, cfg) if env_cfg else {}
     if diff:
         raise DatasetError(f"{dm.paths[0]}: collected in another env config than the target task's: "
                            f"{ {k: f'task {a} vs dataset {b}' for k, (a, b) in diff.items()} }")
+    source = round_source(dm) if rounds else None
     names = [str(p) for p in dm.paths]
     data = names[0] if len(names) == 1 else names
     out = start_run(out, {"phase": "pretrain", "dataset": data, "sensor": sensor, "task": task, "arch": arch,
                           "seed": seed, "max_epochs": max_epochs, "patience": patience, "min_delta": min_delta,
                           "learning_rate": learning_rate, "batch_size": batch_size, "precision": precision,
                           "temperature": temperature, "lr_schedule": lr_schedule, "warmup_epochs": warmup_epochs,
-                          "schedule_epochs": schedule_epochs, "accelerator": accelerator,
-                          "env": cfg.to_dict(),
+                          "schedule_epochs": schedule_epochs, "accelerator": accelerator, "init": init and str(init),
+                          "rounds": rounds, "round_episodes": round_episodes, "round_epochs": round_epochs,
+                          "gap_weight": gap_weight, "env": cfg.to_dict(),
                           "train_episodes": dm.train_episodes, "val_episodes": dm.val_episodes}, overwrite=overwrite)
     L.seed_everything(seed, verbose=False)
     model = build_policy(task, cfg, arch, seed)
-    dm.setup()
-    module = PretrainModule(model.policy, learning_rate, lr_schedule, warmup_epochs, schedule_epochs,
-                            steps_per_epoch=len(dm.train_dataloader()))
-    untrained = val_losses(module, dm)
-    module.train()  # val_losses (and SB3) leave the policy in eval mode
-    # Lightning's INFO lines (accelerator summary, a litlogger advert) and a torch deprecation it
-    # triggers say nothing about this run.
-    logging.getLogger("lightning.pytorch.utilities.rank_zero").setLevel(logging.WARNING)
-    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")
-    checkpoint = ModelCheckpoint(dirpath=out / "checkpoints", filename="best", monitor="val/loss", mode="min",
-                                 save_top_k=1)
-    trainer = L.Trainer(
-        max_epochs=max_epochs, accelerator=accelerator, devices=1, precision=precision,
-        logger=CSVLogger(out, name="", version="logs"),
-        callbacks=[EarlyStopping(monitor="val/loss", patience=patience, min_delta=min_delta, mode="min"), checkpoint,
-                   LearningRateMonitor("epoch")],
-        enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0,
-        log_every_n_steps=1, deterministic=False)
-    t_fit = time.perf_counter()
-    trainer.fit(module, datamodule=dm)
-    fit_seconds = time.perf_counter() - t_fit
-    # EarlyStopping stops; it does not restore: the best checkpoint is the one kept.
-    best = torch.load(checkpoint.best_model_path, map_location="cpu", weights_only=True)
-    module.cpu()  # where fit ran on a GPU: model.zip, the validation losses and evaluation are the CPU's
-    module.load_state_dict(best["state_dict"])
-    policy_loss, value_loss = val_losses(module, dm)
-    model.policy.load_state_dict(module.policy.state_dict())
+    if init is not None:
+        load_init(model, init, task, cfg)
+    fs = FitSettings(max_epochs, patience, min_delta, learning_rate, lr_schedule, warmup_epochs, schedule_epochs,
+                     precision, accelerator, progress)
+    inputs = list(dm.datasets)
+    history = [{"round": 0, "dataset": data, **fit(model.policy, dm, out, fs)}]
+    for k in range(1, rounds + 1):
+        t_round = time.perf_counter()
+        folder = out / f"round-{k}"
+        flown = Dataset(fly_round(model, temperature, source, folder, round_episodes, seed, k, workers))
+        dm = TransferDataModule([*dm.paths, flown.root], sensor, batch_size=batch_size, seed=seed,
+                                frame_stack=frame_stack, gap_weight=gap_weight)
+        fitted = fit(model.policy, dm, folder, dataclasses.replace(fs, schedule_epochs=round_epochs))
+        history.append({"round": k, "dataset": str(flown.root), "episodes": len(flown.episodes), "steps": len(flown),
+                        "flight_success_rate": flown.manifest["success_rate"],
+                        "flight_seconds": flown.manifest["collect_seconds"], **fitted,
+                        "seconds": round(time.perf_counter() - t_round, 3)})
+    last = history[-1]
     sharpen(model.policy, temperature)
     model.dronekt["pretrained_from"] = data
     model.save(out / "model.zip")
     train_seconds, train_cpu_seconds = time.perf_counter() - t0, cpu_seconds() - cpu0
+    flown = dm.datasets[len(inputs):]
     summary: dict[str, Any] = {
         "phase": "pretrain", "task": task, "sensor": sensor, "arch": arch, "seed": seed, "dataset": data,
-        "epochs": trainer.current_epoch, "best_epoch": int(best["epoch"]) + 1, "wall_seconds": round(train_seconds, 3),
-        "cpu_seconds": round(train_cpu_seconds, 3), "device": str(trainer.strategy.root_device),
-        "seconds_per_epoch": round(fit_seconds / max(1, trainer.current_epoch), 3),
-        "load_seconds": round(dm.load_seconds, 3),
-        "samples": {"train": len(dm.train_rows), "val": len(dm.val_rows)}, "frame_stack": dm.frame_stack,
-        "val_policy_loss": policy_loss, "val_value_loss": value_loss, "temperature": temperature,
-        "untrained_val_policy_loss": untrained[0], "untrained_val_value_loss": untrained[1],
-        **dataset_totals(dm.datasets),
+        "epochs": sum(h["epochs"] for h in history), "best_epoch": last["best_epoch"], "stopped_by": last["stopped_by"],
+        "wall_seconds": round(train_seconds, 3), "cpu_seconds": round(train_cpu_seconds, 3), "device": last["device"],
+        "seconds_per_epoch": last["seconds_per_epoch"], "load_seconds": round(dm.load_seconds, 3),
+        "samples": last["samples"], "frame_stack": dm.frame_stack, "temperature": temperature,
+        **{k: v for k, v in last.items() if k.startswith(("val_", "untrained_"))},
+        **dataset_totals(inputs),
+        # The rounds' flights are env steps of this method; their seconds are inside wall_seconds.
+        "relabel_steps": sum(len(d) for d in flown), "rounds": history,
         "machine": machine(),
     }
+    summary["dataset_steps"] += summary["relabel_steps"]
     if eval_episodes:
         from pipeline.train import evaluate
 
@@ -386,4 +530,3 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
                        eval_episodes=eval_episodes, eval_seconds=round(time.perf_counter() - t1, 3))
     write_json(out / "summary.json", summary)
     return summary
-

@@ -48,6 +48,15 @@ def stack_index(episode: np.ndarray, k: int) -> np.ndarray:
     return np.stack([np.maximum(rows - lag, first) for lag in range(k - 1, -1, -1)], axis=1)
 
 
+def target_in_view(rgb: np.ndarray, min_pixels: int = 3) -> np.ndarray:
+    """(N,) whether the red target box shows in each of N rgb frames (N, H, W, 3): the one object
+    whose red is far above its green and blue (pipeline.world.TARGET_RGBA; lit, it draws as about
+    (205, 11, 11)). This is what the target agent could know; the source always knows the bearing."""
+    r, g, b = (rgb[..., i].astype(np.int16) for i in range(3))
+    red = (r > 2 * g + 30) & (r > 2 * b + 30)
+    return red.reshape(len(rgb), -1).sum(1) >= min_pixels
+
+
 @functools.lru_cache(maxsize=4)
 def _depth_table(far_mm: int) -> np.ndarray:
     mm = np.arange(far_mm + 1, dtype=np.uint32)

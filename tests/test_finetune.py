@@ -110,3 +110,25 @@ def test_make_smoke_runs_the_chain_in_one_folder(tmp_path):
     summary = json.loads((tmp_path / "finetune" / "summary.json").read_text())
     assert summary["phase"] == "finetune" and summary["pretrain_epochs"] >= 1
     assert "success rate" in proc.stdout
+
+
+def test_critic_warmup_trains_only_the_critic_and_is_off_by_default(pretrained, tmp_path):
+    """Two tiny iterations: frozen for both, the actor ends as pre-trained and the critic does not;
+    without the option (the paper's fine-tuning, `proposed`) both learn."""
+    before = {k: v.clone() for k, v in load_agent(pretrained)[0].policy.state_dict().items()}
+    actor = ("pi_features_extractor.", "mlp_extractor.policy_net.", "action_net.")
+
+    def changed(run):
+        after = load_agent(run)[0].policy.state_dict()
+        moved = {k for k in before if not torch.equal(before[k], after[k])}
+        return any(k.startswith(actor) for k in moved), any(k.startswith(("vf_", "value_net.")) for k in moved)
+
+    ppo = ppo_config("tiny", max_steps=256)  # 2 iterations of 128 steps
+    warm = finetune(pretrained, 0, tmp_path / "warm", ppo, critic_warmup=2)
+    assert changed(warm.run_dir) == (False, True)
+    assert warm.summary["critic_warmup"] == 2 and warm.summary["method"] == "dagger"
+    assert warm.summary["iterations"] == 2 and warm.summary["timesteps"] == 256  # the frozen iterations count
+    plain = finetune(pretrained, 0, tmp_path / "plain", ppo)
+    assert changed(plain.run_dir) == (True, True) and plain.summary["critic_warmup"] == 0
+    with pytest.raises(ValueError, match="critic_warmup"):
+        finetune(pretrained, 0, tmp_path / "bad", ppo, critic_warmup=-1)

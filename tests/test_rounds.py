@@ -1,0 +1,131 @@
+"""Phase 2's relabel rounds (DAgger across observation spaces), the imitation gap's weight, and the
+end of a fit at the schedule's end: on the tiny world, with real flights, datasets and fits."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.dataset import Dataset
+from pipeline.finetune import pretrained_run
+from pipeline.policies import logits_and_value
+from pipeline.pretrain import PretrainModule, TransferDataModule, pretrain, val_losses
+from pipeline.runinfo import SEED_BASE
+from pipeline.train import load_agent
+from pipeline.views import target_in_view
+
+
+@pytest.fixture(scope="module")
+def round_run(tiny_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("rounds") / "depth"
+    return out, pretrain(tiny_dataset, "depth", out, max_epochs=2, eval_episodes=0, rounds=1, round_episodes=3,
+                         round_epochs=2, warmup_epochs=0, workers=1)
+
+
+def test_a_round_is_a_dataset_of_the_actors_states_with_the_sources_labels(round_run, tiny_source):
+    out, s = round_run
+    flown = Dataset(out / "round-1" / "dataset")
+    flown.validate()  # raises on any damage
+    assert flown.manifest["kind"] == "relabel" and flown.manifest["complete"] and len(flown.episodes) == 3
+    # Round 1's own seeds: the relabel range, past round 0's ten thousand.
+    assert [e.seed for e in flown.episodes] == [SEED_BASE["relabel"] + 10_000 + i for i in range(3)]
+    source, _ = load_agent(tiny_source)
+    actor, _ = load_agent(out / "round-1" / "actor.zip")
+    dm = TransferDataModule(flown.root, "depth", val_fraction=0.5)
+    dm.setup()
+    rows = torch.arange(len(flown))
+    obs = dm.batch(rows)[0]
+    steps = [r["step"] for e in flown.episodes for r in flown.steps(e.index)]
+    with torch.no_grad():
+        nav = torch.tensor(np.array([st.source_obs for st in steps]), dtype=torch.float32)
+        labels, values = logits_and_value(source.policy, nav)
+        acting, _ = logits_and_value(actor.policy, obs)
+    torch.testing.assert_close(torch.tensor([list(st.logits) for st in steps]), labels, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(torch.tensor([st.value for st in steps]), values, atol=1e-5, rtol=1e-5)
+    # The target agent flew: its own logits on its own frame stacks are the ones recorded.
+    torch.testing.assert_close(torch.tensor([list(st.actor_logits) for st in steps]), acting, atol=1e-4, rtol=1e-4)
+    assert all(st.actor == "target" for st in steps)
+
+
+def test_the_round_continues_from_the_fit_and_counts_its_steps(round_run, tiny_dataset):
+    out, s = round_run
+    flown = Dataset(out / "round-1" / "dataset")
+    first, second = s["rounds"]
+    actor, _ = load_agent(out / "round-1" / "actor.zip")
+    best = torch.load(out / "checkpoints" / "best.ckpt", map_location="cpu", weights_only=True)["state_dict"]
+    for name, w in actor.policy.state_dict().items():  # the actor is round 0's best fit
+        assert torch.equal(w, best[f"policy.{name}"])
+    # Round 1 started from those weights, not from a fresh network: its losses before training are theirs.
+    dm = TransferDataModule([tiny_dataset, flown.root], "depth")
+    dm.setup()
+    before = val_losses(PretrainModule(actor.policy), dm)
+    assert second["untrained_val_policy_loss"] == pytest.approx(before["val_policy_loss"], rel=1e-5)
+    assert second["untrained_val_policy_loss"] != pytest.approx(first["untrained_val_policy_loss"], rel=1e-3)
+    assert s["relabel_steps"] == len(flown) and s["dataset_steps"] == len(Dataset(tiny_dataset)) + len(flown)
+    assert second["steps"] == len(flown) and second["flight_success_rate"] == flown.manifest["success_rate"]
+    assert s["epochs"] == first["epochs"] + second["epochs"] and second["stopped_by"] == "schedule end"
+    model, meta, summary = pretrained_run(out)  # fine-tuning takes it like any Phase 2 run
+    assert summary["rounds"] == s["rounds"] and meta["task"] == "search-depth"
+
+
+def test_adding_a_round_keeps_the_first_datasets_split(round_run, tiny_dataset):
+    out, _ = round_run
+    alone = TransferDataModule(tiny_dataset, "depth", seed=3)
+    both = TransferDataModule([tiny_dataset, out / "round-1" / "dataset"], "depth", seed=3)
+    assert both.val_episodes[0] == alone.val_episodes[0] and both.train_episodes[0] == alone.train_episodes[0]
+    assert len(both.val_episodes[1]) == 1  # 10 % of 3 episodes, at least one
+
+
+def test_the_gap_weight_drops_relabelled_states_that_hide_the_target(round_run, tiny_dataset):
+    out, _ = round_run
+    paths = [tiny_dataset, out / "round-1" / "dataset"]
+    dm = TransferDataModule(paths, "depth", gap_weight=0.0)
+    dm.setup()
+    hidden = dm.relabel & ~dm.seen
+    assert hidden.any() and torch.equal(dm.weight == 0, hidden)
+    rows = torch.arange(len(dm.weight))
+    module = PretrainModule(load_agent(out / "round-1" / "actor.zip")[0].policy)
+    with torch.no_grad():
+        policy_loss, _ = module._losses(dm.batch(rows))
+        each, _ = module.per_sample(dm.batch(rows))
+    assert policy_loss == pytest.approx(float(each[~hidden].mean()), rel=1e-5)
+    with pytest.raises(ValueError, match="gap_weight"):
+        TransferDataModule(paths, "depth", gap_weight=-1.0)
+
+
+def test_target_in_view_agrees_with_the_bearing(tiny_dataset):
+    """Seen where the target is ahead at a distance, never where it is behind the camera's field."""
+    ds = Dataset(tiny_dataset)
+    ahead, behind = [], []
+    for e in ds.episodes:
+        for r in ds.steps(e.index):
+            x, y, z, w = r["quaternion"]
+            yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+            d = np.array(r["step"].target_position[:2]) - r["position"][:2]
+            bearing = math.degrees(math.remainder(math.atan2(d[1], d[0]) - yaw, 2 * math.pi))
+            seen = bool(target_in_view(r["rgb"][None])[0])
+            if abs(bearing) > 60:
+                behind.append(seen)
+            elif abs(bearing) < 15 and 1.0 < np.linalg.norm(d) < 3.0:
+                ahead.append(seen)
+    assert behind and not any(behind)
+    assert ahead and np.mean(ahead) > 0.8
+
+
+def test_a_cosine_fit_ends_at_the_schedules_end(tiny_dataset, tmp_path):
+    """At rate 0 nothing changes: the fit stops there, not `patience` epochs later."""
+    s = pretrain(tiny_dataset, "depth", tmp_path / "c", max_epochs=10, patience=10, schedule_epochs=3,
+                 eval_episodes=0, batch_size=32)
+    assert (s["epochs"], s["stopped_by"]) == (3, "schedule end")
+    s = pretrain(tiny_dataset, "depth", tmp_path / "k", max_epochs=4, patience=10, lr_schedule="constant",
+                 eval_episodes=0, batch_size=32)
+    assert (s["epochs"], s["stopped_by"]) == (4, "max_epochs")
+
+
+def test_bad_round_settings_are_refused(tiny_dataset, tmp_path):
+    with pytest.raises(ValueError, match="rounds must be"):
+        pretrain(tiny_dataset, "depth", tmp_path / "r", rounds=-1)
+    with pytest.raises(ValueError, match="round_episodes"):
+        pretrain(tiny_dataset, "depth", tmp_path / "r", rounds=1, round_episodes=0)
+    assert not (tmp_path / "r").exists()
