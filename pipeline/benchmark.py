@@ -81,7 +81,7 @@ def check_settings(run_dir: Path, expected: dict[str, Any]) -> None:
 
 # The Phase 2 settings a pre-training folder records in its config.json.
 PRETRAIN_SETTINGS = ("arch", "max_epochs", "patience", "min_delta", "learning_rate", "batch_size", "precision",
-                     "temperature", "lr_schedule", "warmup_epochs", "schedule_epochs")
+                     "temperature", "lr_schedule", "warmup_epochs", "schedule_epochs", "init", "rounds")
 
 
 def pretrain_settings(config: str) -> dict[str, Any]:

@@ -221,11 +221,12 @@ TRAIN_PRESETS: dict[str, dict[str, Any]] = {
 # each kept resetting the paper's rule, which counts any fall), zero-shot 68 % against 66 %.
 MIN_DELTA = 0.02
 
-# Phase 2's learning rate (pretrain.PretrainModule): "cosine" warms up to LEARNING_RATE over
-# WARMUP_EPOCHS and anneals it to 0 at SCHEDULE_EPOCHS; "constant" is the paper's Adam at 5e-4.
-# Measured in docs/phase2.md, "How many epochs".
+# Phase 2's learning rate (pretrain.PretrainModule): "cosine" warms up to LEARNING_RATE (the paper's
+# alpha) over WARMUP_EPOCHS and anneals it to 0 at SCHEDULE_EPOCHS, where the fit ends (nothing can
+# change at rate 0); "constant" is the paper's Adam at 5e-4 under patience 30. A peak of 2e-3 over
+# 30 epochs under-fitted RGB-D seed 2 (57 % zero-shot); measured in docs/phase2.md.
 LR_SCHEDULES = ("cosine", "constant")
-LR_SCHEDULE, LEARNING_RATE, WARMUP_EPOCHS, SCHEDULE_EPOCHS = "cosine", 2e-3, 1, 30
+LR_SCHEDULE, LEARNING_RATE, WARMUP_EPOCHS, SCHEDULE_EPOCHS = "cosine", 5e-4, 1, 60
 
 
 # Phase 2 settings per preset (pretrain's keyword arguments): "tiny" keeps a grid of the tiny world tiny.

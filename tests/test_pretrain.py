@@ -239,7 +239,8 @@ def test_a_collection_and_its_relabel_round_train_together(rgbd_run, tiny_datase
     both.setup()
     first, second = Dataset(tiny_dataset), Dataset(relabel)
     assert len(both.train_rows) + len(both.val_rows) == len(first) + len(second)
-    assert sum(map(len, both.val_episodes)) == round(0.1 * (len(first.episodes) + len(second.episodes)))
+    # Each dataset split by its own episodes (10 %, at least one): a new round never moves old episodes.
+    assert [len(v) for v in both.val_episodes] == [max(1, round(0.1 * len(d.episodes))) for d in (first, second)]
     alone = TransferDataModule(relabel, "rgbd")
     alone.setup()
     rows = torch.arange(len(second))
@@ -290,7 +291,8 @@ def test_the_schedule_sets_adams_rate_at_every_step(tiny_dataset, tmp_path, sche
                  learning_rate=2e-3, lr_schedule=schedule, warmup_epochs=1, schedule_epochs=3, patience=10)
     rows = [r for r in csv.DictReader(open(tmp_path / "r" / "logs" / "metrics.csv")) if r.get("lr-Adam")]
     steps = -(-s["samples"]["train"] // 32)  # batches per epoch
-    expected = [2e-3 * (lr_factor(e * steps, steps, 3 * steps) if schedule == "cosine" else 1) for e in range(4)]
+    epochs = 3 if schedule == "cosine" else 4  # a cosine fit ends where its rate reaches 0
+    expected = [2e-3 * (lr_factor(e * steps, steps, 3 * steps) if schedule == "cosine" else 1) for e in range(epochs)]
     assert [float(r["lr-Adam"]) for r in rows] == pytest.approx(expected)  # the rate each epoch starts at
     config = json.loads((tmp_path / "r" / "config.json").read_text())
     assert (config["lr_schedule"], config["warmup_epochs"], config["schedule_epochs"]) == (schedule, 1, 3)
