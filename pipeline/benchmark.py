@@ -18,12 +18,13 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import FINETUNE_OVERRIDES, env_config, ppo_config, pretrain_config
+from pipeline.config import DAGGER, FINETUNE_OVERRIDES, env_config, ppo_config, pretrain_config
 from pipeline.runinfo import read_json, sha256, write_json
 
 BASELINE_TASKS = ("navigation", "search-depth", "search-rgbd", "search-rgb")
 SENSORS = ("depth", "rgbd", "rgb")
-METHODS = ("baseline", "proposed")
+METHODS = ("baseline", "proposed", "dagger")
+PAPER_METHODS = ("baseline", "proposed")  # the grid by default: "dagger" goes beyond the paper
 RESULTS = Path("reports/results")
 
 
@@ -81,15 +82,21 @@ def check_settings(run_dir: Path, expected: dict[str, Any]) -> None:
 
 # The Phase 2 settings a pre-training folder records in its config.json.
 PRETRAIN_SETTINGS = ("arch", "max_epochs", "patience", "min_delta", "learning_rate", "batch_size", "precision",
-                     "temperature", "lr_schedule", "warmup_epochs", "schedule_epochs", "init", "rounds")
+                     "temperature", "lr_schedule", "warmup_epochs", "schedule_epochs", "init", "rounds",
+                     "round_episodes", "round_epochs", "gap_weight")
 
 
-def pretrain_settings(config: str) -> dict[str, Any]:
-    """pretrain's defaults under the preset's overrides, as its config.json records them."""
+def pretrain_kwargs(config: str, method: str) -> dict[str, Any]:
+    """pretrain's keyword arguments for a method's cells: dagger's rounds, then the preset's."""
+    return (DAGGER["pretrain"] if method == "dagger" else {}) | pretrain_config(config)  # tiny keeps rounds tiny
+
+
+def pretrain_settings(config: str, method: str = "proposed") -> dict[str, Any]:
+    """pretrain's defaults under the preset's and the method's overrides, as its config.json records them."""
     from pipeline.pretrain import pretrain
 
     params = inspect.signature(pretrain).parameters
-    settings = {k: params[k].default for k in PRETRAIN_SETTINGS} | pretrain_config(config)
+    settings = {k: params[k].default for k in PRETRAIN_SETTINGS} | pretrain_kwargs(config, method)
     return {k: settings[k] for k in PRETRAIN_SETTINGS}
 
 
@@ -125,8 +132,11 @@ def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, m
     return result
 
 
-def run_proposed(sensor: str, seed: int, runs: Path, results: Path, config: str, max_steps: int | None,
-                 episodes: int, workers: int) -> dict:
+def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path, config: str,
+                 max_steps: int | None, episodes: int, workers: int) -> dict:
+    """One cell of a transfer method: "proposed" (the paper's three phases) or "dagger" (the same
+    dataset, then Phase 2's relabel rounds and Phase 3's critic warm-up: config.DAGGER), each in its
+    own run folders."""
     from pipeline.collect import collect
     from pipeline.finetune import finetune
     from pipeline.pretrain import pretrain
@@ -139,24 +149,29 @@ def run_proposed(sensor: str, seed: int, runs: Path, results: Path, config: str,
     if not manifest.get("complete"):
         collect(source, episodes, dataset, workers=workers, seed=seed, resume=dataset.exists())
     source_sha256 = check_source(dataset, source)
-    pre = _fresh(runs / "pretrain" / sensor / f"s{seed}")
+    folders = runs if method == "proposed" else runs / method
+    pre = _fresh(folders / "pretrain" / sensor / f"s{seed}")
     if (pre / "summary.json").exists():
-        check_settings(pre, {"sensor": sensor, "seed": seed, **pretrain_settings(config)})
+        check_settings(pre, {"sensor": sensor, "seed": seed, **pretrain_settings(config, method)})
     else:
-        pretrain(dataset, sensor, pre, seed=seed, **pretrain_config(config))
+        pretrain(dataset, sensor, pre, seed=seed, workers=workers, **pretrain_kwargs(config, method))
     pre_summary, pre_config = read_json(pre / "summary.json"), read_json(pre / "config.json")
-    fine = _fresh(runs / "finetune" / sensor / f"s{seed}")
+    fine = _fresh(folders / "finetune" / sensor / f"s{seed}")
     ppo = ppo_config(config, **FINETUNE_OVERRIDES, max_steps=max_steps)
+    warmup = DAGGER["critic_warmup"] if method == "dagger" else 0
     if (fine / "summary.json").exists():
-        check_settings(fine, {"pretrained": str(pre), "seed": seed, "ppo": ppo.to_dict()})
+        check_settings(fine, {"pretrained": str(pre), "seed": seed, "ppo": ppo.to_dict(), "critic_warmup": warmup})
         s = read_json(fine / "summary.json")
     else:
-        s = finetune(pre, seed, fine, ppo).summary
+        s = finetune(pre, seed, fine, ppo, critic_warmup=warmup).summary
     keys = ["converged", "collect_seconds", "pretrain_seconds", "finetune_seconds", "pretrain_epochs",
             "pretrain_policy_loss", "pretrain_value_loss", "pretrain_success_rate", "dataset_steps",
             "dataset_success_rate", "finetune_timesteps", "iterations"]
     cpu_keys = ["collect_cpu_seconds", "pretrain_cpu_seconds", "finetune_cpu_seconds"]  # None in older runs
-    result = {"task": f"search-{sensor}", "method": "proposed", "seed": seed, **{k: s[k] for k in keys},
+    rounds = [{k: r.get(k) for k in ("round", "steps", "flight_success_rate", "epochs", "seconds")}
+              for r in pre_summary.get("rounds", [])[1:]]
+    result = {"task": f"search-{sensor}", "method": method, "seed": seed, **{k: s[k] for k in keys},
+              "relabel_steps": pre_summary.get("relabel_steps", 0), "rounds": rounds, "critic_warmup": warmup,
               **{k: s.get(k) for k in cpu_keys}, "timesteps": s["total_timesteps"], "wall_seconds": s["total_seconds"],
               "cpu_seconds": s.get("total_cpu_seconds"), "pretrain_best_epoch": pre_summary["best_epoch"],
               "pretrain_seconds_per_epoch": pre_summary.get("seconds_per_epoch"),
@@ -164,11 +179,11 @@ def run_proposed(sensor: str, seed: int, runs: Path, results: Path, config: str,
               "env": _world(fine), "curve": _curve(fine), "cpu_steal": s.get("cpu_steal"), "machine": s["machine"],
               "git_revision": _revision(fine), "pretrain_git_revision": _revision(pre), "source_sha256": source_sha256,
               "finished_utc": finished_utc(fine)}
-    write_json(result_path(results, "proposed", f"search-{sensor}", seed), result)
+    write_json(result_path(results, method, f"search-{sensor}", seed), result)
     return result
 
 
-def plan(seeds: int, tasks: tuple[str, ...], methods: tuple[str, ...] = METHODS) -> list[tuple[str, str, int]]:
+def plan(seeds: int, tasks: tuple[str, ...], methods: tuple[str, ...] = PAPER_METHODS) -> list[tuple[str, str, int]]:
     """(method, task, seed), in the order of `tasks`, every seed completing its comparisons before the next.
 
     `methods` picks a part of the grid, e.g. only the baselines, which do not depend on the transfer method."""
@@ -178,13 +193,13 @@ def plan(seeds: int, tasks: tuple[str, ...], methods: tuple[str, ...] = METHODS)
             if task == "navigation":
                 jobs.append(("baseline", task, seed))
             else:
-                jobs += [("proposed", task, seed), ("baseline", task, seed)]
+                jobs += [("proposed", task, seed), ("dagger", task, seed), ("baseline", task, seed)]
     return [job for job in jobs if job[0] in methods]
 
 
 def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str | Path = "runs/benchmark",
              results: str | Path = RESULTS, config: str = "default", max_steps: int | None = None,
-             episodes: int = 300, workers: int = 2, methods: tuple[str, ...] = METHODS,
+             episodes: int = 300, workers: int = 2, methods: tuple[str, ...] = PAPER_METHODS,
              log=print) -> list[dict[str, Any]]:
     runs, results = Path(runs), Path(results)
     results.mkdir(parents=True, exist_ok=True)
@@ -205,7 +220,8 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
         if method == "baseline":
             r = run_baseline(task, seed, runs, results, config, max_steps)
         else:
-            r = run_proposed(task.removeprefix("search-"), seed, runs, results, config, max_steps, episodes, workers)
+            r = run_transfer(method, task.removeprefix("search-"), seed, runs, results, config, max_steps, episodes,
+                             workers)
         log(f"done {method} {task} seed {seed}: converged={r['converged']} steps={r['timesteps']} "
             f"seconds={r['wall_seconds']:.0f}")
         done.append(r)

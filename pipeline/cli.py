@@ -365,13 +365,13 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--out", required=True, help="the .rrd or .png to write")
     v.set_defaults(func=_viz)
 
-    from pipeline.benchmark import BASELINE_TASKS, METHODS
+    from pipeline.benchmark import BASELINE_TASKS, METHODS, PAPER_METHODS
 
     bm = sub.add_parser("benchmark", help="the paper's experiment grid (resumable) and its report")
     bm.add_argument("action", choices=["run", "report"])
     bm.add_argument("--seeds", type=int, default=3)
     bm.add_argument("--tasks", nargs="+", default=list(BASELINE_TASKS), choices=list(BASELINE_TASKS))
-    bm.add_argument("--methods", nargs="+", default=list(METHODS), choices=list(METHODS),
+    bm.add_argument("--methods", nargs="+", default=list(PAPER_METHODS), choices=list(METHODS),
                     help="run only this part of the grid (baselines do not depend on the transfer method)")
     bm.add_argument("--config", default="default", help="env and PPO preset")
     bm.add_argument("--max-steps", type=int, help="step budget per PPO run (default: the preset's)")

@@ -231,7 +231,7 @@ LR_SCHEDULE, LEARNING_RATE, WARMUP_EPOCHS, SCHEDULE_EPOCHS = "cosine", 5e-4, 1, 
 
 # Phase 2 settings per preset (pretrain's keyword arguments): "tiny" keeps a grid of the tiny world tiny.
 PRETRAIN_PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": dict(max_epochs=2, eval_episodes=2),
+    "tiny": dict(max_epochs=2, eval_episodes=2, round_episodes=3, round_epochs=2),
     "default": {},
 }
 
@@ -239,6 +239,14 @@ PRETRAIN_PRESETS: dict[str, dict[str, Any]] = {
 # Phase 3 starts from a good policy: smaller, KL-bounded steps so the first updates, made while
 # the critic still adapts, do not wreck it, and little entropy bonus so it does not flatten it.
 FINETUNE_OVERRIDES: dict[str, Any] = dict(learning_rate=1e-4, ent_coef=0.001, target_kl=0.03)
+
+
+# The `dagger` method of the grid (beyond the paper): the proposed method's dataset, then relabel
+# rounds in Phase 2 (pretrain's keyword arguments) and a critic warm-up in Phase 3 (finetune's
+# critic_warmup). A plain setting (one round, every label weighed) until the ablation planned in
+# docs/dagger.md has chosen one.
+DAGGER: dict[str, Any] = {"pretrain": dict(rounds=1, round_episodes=100, round_epochs=10, gap_weight=1.0),
+                          "critic_warmup": 2}
 
 
 def ppo_config(preset: str = "default", **overrides: Any) -> PPOConfig:
@@ -255,6 +263,7 @@ def pretrain_config(preset: str = "default") -> dict[str, Any]:
     return dict(PRETRAIN_PRESETS[preset])
 
 
-__all__ = ["EnvConfig", "PPOConfig", "MIN_DELTA", "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
+__all__ = ["DAGGER", "EnvConfig", "PPOConfig", "MIN_DELTA",
+           "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
            "SCHEDULE_EPOCHS", "PRESETS", "PRETRAIN_PRESETS", "check_count", "check_number", "env_config",
            "ppo_config", "pretrain_config"]

@@ -422,6 +422,22 @@ def fly_round(model, temperature: float, source: Path, folder: Path, episodes: i
     return folder / "dataset"
 
 
+def check_pretrain_settings(temperature: float, rounds: int, warmup_epochs: int, lr_schedule: str,
+                            **counts: int) -> None:
+    """Every Phase 2 setting in range, before a run folder is made (counts: positive integers)."""
+    check_number("temperature", temperature)
+    for name, value in counts.items():
+        check_count(f"pretrain {name}", value)
+    if not isinstance(rounds, int) or isinstance(rounds, bool) or not 0 <= rounds <= 9:
+        raise ValueError(f"pretrain rounds must be an integer from 0 to 9, got {rounds!r}")
+    limit = min(counts["schedule_epochs"], counts["round_epochs"])
+    if not isinstance(warmup_epochs, int) or not 0 <= warmup_epochs < limit:
+        raise ValueError(f"pretrain warmup_epochs must be an integer below schedule_epochs and round_epochs "
+                         f"({limit}), got {warmup_epochs!r}")
+    if lr_schedule not in LR_SCHEDULES:
+        raise ValueError(f"unknown lr_schedule {lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
+
+
 def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str | Path, arch: str = "nature_cnn",
              seed: int = 0, max_epochs: int = 1000, patience: int = 30, min_delta: float = MIN_DELTA,
              learning_rate: float = LEARNING_RATE, batch_size: int = 256, eval_episodes: int = 100,
@@ -452,18 +468,9 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     `gap_weight`: see TransferDataModule. The paper's Phase 2 is rounds 0.
     """
     task = SENSORS[check_sensor(sensor)]
-    check_number("temperature", temperature)
-    for name, value in (("max_epochs", max_epochs), ("batch_size", batch_size), ("patience", patience),
-                        ("schedule_epochs", schedule_epochs), ("round_episodes", round_episodes),
-                        ("round_epochs", round_epochs), ("workers", workers)):
-        check_count(f"pretrain {name}", value)
-    if not isinstance(rounds, int) or isinstance(rounds, bool) or not 0 <= rounds <= 9:
-        raise ValueError(f"pretrain rounds must be an integer from 0 to 9, got {rounds!r}")
-    if not isinstance(warmup_epochs, int) or not 0 <= warmup_epochs < min(schedule_epochs, round_epochs):
-        raise ValueError(f"pretrain warmup_epochs must be an integer in [0, schedule_epochs={schedule_epochs}) "
-                         f"and below round_epochs={round_epochs}, got {warmup_epochs!r}")
-    if lr_schedule not in LR_SCHEDULES:
-        raise ValueError(f"unknown lr_schedule {lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
+    check_pretrain_settings(temperature, rounds, warmup_epochs, lr_schedule, max_epochs=max_epochs,
+                            batch_size=batch_size, patience=patience, schedule_epochs=schedule_epochs,
+                            round_episodes=round_episodes, round_epochs=round_epochs, workers=workers)
     t0, cpu0 = time.perf_counter(), cpu_seconds()
     dm = TransferDataModule(dataset, sensor, batch_size=batch_size, seed=seed, frame_stack=frame_stack,
                             gap_weight=gap_weight)

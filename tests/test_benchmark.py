@@ -6,7 +6,7 @@ import shutil
 import pytest
 
 from pipeline.benchmark import check_source, plan, run_grid
-from pipeline.config import PRESETS, PRETRAIN_PRESETS, TRAIN_PRESETS, env_config, pretrain_config
+from pipeline.config import DAGGER, PRESETS, PRETRAIN_PRESETS, TRAIN_PRESETS, env_config, pretrain_config
 from viz.report import build_report, load_results
 
 
@@ -105,6 +105,30 @@ def test_plan_orders_each_seed_completely():
     assert plan(2, ("navigation", "search-rgb"), ("baseline",)) == [
         ("baseline", "navigation", 0), ("baseline", "search-rgb", 0),
         ("baseline", "navigation", 1), ("baseline", "search-rgb", 1)]
+
+
+def test_dagger_cells_come_after_proposed_and_only_when_asked():
+    assert ("dagger", "search-rgb", 0) not in plan(1, ("search-rgb",))  # the paper's grid by default
+    assert plan(1, ("search-rgb",), ("proposed", "dagger")) == [("proposed", "search-rgb", 0),
+                                                                ("dagger", "search-rgb", 0)]
+
+
+def test_a_dagger_cell_counts_its_rounds_and_warms_up_the_critic(tiny_dataset, tiny_source, tmp_path):
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    shutil.copytree(tiny_source, runs / "baseline" / "navigation" / "s0")
+    shutil.copytree(tiny_dataset, runs / "datasets" / "s0")
+    [r] = run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("dagger",),
+                   workers=1, log=lambda _: None)
+    manifest = json.loads((tiny_dataset / "manifest.json").read_text())
+    relabel = json.loads((runs / "dagger" / "pretrain" / "depth" / "s0" / "round-1" / "dataset" /
+                          "manifest.json").read_text())
+    assert r["method"] == "dagger" and r["critic_warmup"] == DAGGER["critic_warmup"]
+    assert [x["round"] for x in r["rounds"]] == list(range(1, DAGGER["pretrain"]["rounds"] + 1))
+    # Every env step counts: the source's dataset, the agent's own flights, and Phase 3.
+    assert r["relabel_steps"] == relabel["counts"]["steps"] > 0
+    assert r["dataset_steps"] == manifest["counts"]["steps"] + r["relabel_steps"]
+    assert r["timesteps"] == r["dataset_steps"] + r["finetune_timesteps"]
+    assert (results / "dagger-search-depth-s0.json").is_file() and not (runs / "pretrain").exists()
 
 
 def test_runner_skips_finished_runs_and_redoes_half_finished_ones(tmp_path):

@@ -303,7 +303,7 @@ def test_bad_phase2_settings_are_refused_before_the_run_folder(tiny_dataset, tmp
     for kwargs, message in [({"lr_schedule": "step"}, "unknown lr_schedule 'step'"),
                             ({"batch_size": 0}, "batch_size must be a positive integer, got 0"),
                             ({"max_epochs": 0}, "max_epochs must be a positive integer, got 0"),
-                            ({"warmup_epochs": 20, "schedule_epochs": 20}, "warmup_epochs must be an integer in")]:
+                            ({"warmup_epochs": 20, "schedule_epochs": 20}, "warmup_epochs must be an integer below")]:
         with pytest.raises(ValueError, match=message):
             pretrain(tiny_dataset, "depth", tmp_path / "bad", **kwargs)
         assert not (tmp_path / "bad").exists()

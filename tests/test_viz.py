@@ -121,3 +121,26 @@ def test_the_blueprint_opens_on_frame_above_the_room_and_ids_are_unique(tiny_dat
     eye = np.ravel(fields["EyeControls3D:position"])
     room = Dataset(tiny_dataset).env_config
     assert eye[2] > room.wall_height and np.allclose(np.ravel(fields["EyeControls3D:look_target"]), 0)
+
+
+def test_a_relabel_round_shows_the_actors_and_the_sources_probabilities(tiny_dataset, tiny_source, tmp_path):
+    from pipeline.collect import collect
+    from pipeline.pretrain import pretrain
+    from viz.rerun_viz import softmax
+
+    pretrain(tiny_dataset, "depth", tmp_path / "agent", max_epochs=1, eval_episodes=0)
+    collect(tiny_source, episodes=1, out=tmp_path / "round", actor=tmp_path / "agent", round_index=1)
+    ds = Dataset(tmp_path / "round")
+    out = tmp_path / "round.rrd"
+    record_episodes(ds, [0], out)
+    steps = [r["step"] for r in ds.steps(0)]
+    actor = [v[0] for _, v in _series(out, "/plots/actor_prob/forward", "Scalars:scalars")]
+    source = [v[0] for _, v in _series(out, "/plots/action_prob/forward", "Scalars:scalars")]
+    np.testing.assert_allclose(actor, [softmax(s.actor_logits)[0] for s in steps], rtol=1e-6)
+    np.testing.assert_allclose(source, [softmax(s.logits)[0] for s in steps], rtol=1e-6)
+    tv = [v[0] for _, v in _series(out, "/plots/disagreement", "Scalars:scalars")]
+    expected = [0.5 * np.abs(softmax(s.actor_logits) - softmax(s.logits)).sum() for s in steps]
+    np.testing.assert_allclose(tv, expected, rtol=1e-6, atol=1e-9)
+    assert len(tv) == len(steps) and all(0 <= x <= 1 for x in tv)
+    record_episodes(tiny_dataset, [0], tmp_path / "collection.rrd")
+    assert "/plots/actor_prob/forward" not in _read(tmp_path / "collection.rrd")[0]  # the source flew: no actor

@@ -22,6 +22,7 @@ from pipeline.config import PPOConfig  # noqa: E402
 from viz.curves import ema  # noqa: E402
 
 SENSORS = ("depth", "rgbd", "rgb")
+TRANSFER = ("proposed", "dagger")  # the paper's method; ours beyond it (relabel rounds, critic warm-up)
 RULE_ITERATIONS = PPOConfig().patience  # the stopping rule: success >= 90 % in 5 consecutive iterations
 TASK_NAMES = {"navigation": "navigation (the source: depth grid + target)", "search-depth": "target search, depth",
               "search-rgbd": "target search, RGB-D", "search-rgb": "target search, RGB"}
@@ -108,7 +109,7 @@ def reduction(base: list[dict], prop: list[dict], key: str) -> str:
 def when(rs: list[dict]) -> str:
     """When each method's runs finished, so that a reader sees whether times were measured back to back."""
     parts = []
-    for method in ("baseline", "proposed"):
+    for method in ("baseline", *TRANSFER):
         mine = [r for r in rs if r["method"] == method]
         dates = sorted(r["finished_utc"][:10] for r in mine if r.get("finished_utc"))
         missing = len(mine) - len(dates)
@@ -156,28 +157,30 @@ def fig3_transfer(runs, folder: Path) -> list[str]:
     """Fig. 3: baseline and proposed method on one axis of env steps, the proposed runs' fine-tuning
     shifted right by their Phase 1 dataset, so that the gap between the curves is the saving."""
     title = "Fig. 3: from scratch against the transfer, in env steps"
-    present = [s for s in SENSORS if runs("proposed", f"search-{s}")]
+    present = [s for s in SENSORS if any(runs(m, f"search-{s}") for m in TRANSFER)]
     if not present:
         return [f"## {title}", "", "missing: no result files yet", ""]
     fig, axes = plt.subplots(1, len(present), figsize=(4.2 * len(present), 3.4), dpi=110, squeeze=False)
-    colors = {"baseline": "tab:grey", "proposed": "tab:blue"}
+    colors = {"baseline": "tab:grey", "proposed": "tab:blue", "dagger": "tab:orange"}
+    labels = {"baseline": "PPO from scratch",
+              "proposed": "transfer (the paper's): Phase 1 dataset, then Phase 3 (Phase 2 takes no env steps)",
+              "dagger": "transfer with relabel rounds: dataset and the agent's own flights, then Phase 3"}
     for ax, sensor in zip(axes[0], present):
         task = f"search-{sensor}"
-        for method in ("baseline", "proposed"):
+        for method in ("baseline", *TRANSFER):
             for k, r in enumerate(runs(method, task)):
                 curve = r.get("curve") or []
-                offset = r.get("dataset_steps", 0) if method == "proposed" else 0
-                label = None if k else ("PPO from scratch" if method == "baseline" else
-                                        "transfer: Phase 1 dataset, then Phase 3 (Phase 2 takes no env steps)")
+                offset = r.get("dataset_steps", 0) if method != "baseline" else 0
                 ax.plot([(offset + c[1]) / 1000 for c in curve], [100 * v for v in ema([c[2] for c in curve])],
-                        color=colors[method], linewidth=1.2, label=label)
-                if method == "proposed":
+                        color=colors[method], linewidth=1.2, label=None if k else labels[method])
+                if method != "baseline":
                     ax.plot([0, offset / 1000], [0, 0], color=colors[method], linewidth=4, solid_capstyle="butt")
         _rule_line(ax)
         ax.set_title(TASK_NAMES[task], fontsize=9)
         ax.set_xlabel("env steps (thousands)")
     axes[0][0].set_ylabel("success rate per iteration (%), EMA 0.3")
-    fig.legend(*axes[0][0].get_legend_handles_labels(), loc="lower center", ncol=3, fontsize=7, frameon=False)
+    handles = {label: h for ax in axes[0] for h, label in zip(*ax.get_legend_handles_labels())}
+    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=2, fontsize=7, frameon=False)
     fig.tight_layout(rect=(0, 0.08, 1, 1))  # the legend below the panels, off the curves
     fig.savefig(folder / "fig3_finetune.png")
     plt.close(fig)
@@ -238,16 +241,26 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
               "reduction (CPU s) | baseline steps | proposed steps (dataset + Phase 3) | reduction (steps) | "
               "paper reduction |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    for sensor in SENSORS:
+    shown = [m for m in TRANSFER if any(r["method"] == m for r in rs)] or ["proposed"]
+
+    def rows(sensor: str):  # (label, method's runs): "depth" is the paper's method, "depth, dagger" ours
+        return [(sensor if m == "proposed" else f"{sensor}, {m}", runs(m, f"search-{sensor}")) for m in shown]
+
+    for sensor, (name, p) in ((s_, row) for s_ in SENSORS for row in rows(s_)):
         task = f"search-{sensor}"
-        b, p = runs("baseline", task), runs("proposed", task)
-        lines.append(f"| {sensor} | {cell(b, 'wall_seconds')} | {cell(p, 'collect_seconds', 1)} | "
+        b = runs("baseline", task)
+        lines.append(f"| {name} | {cell(b, 'wall_seconds')} | {cell(p, 'collect_seconds', 1)} | "
                      f"{cell(p, 'pretrain_seconds')} | {cell(p, 'finetune_seconds')} | {cell(p, 'wall_seconds')} | "
                      f"{reduction(b, p, 'wall_seconds')} | {reduction(b, p, 'cpu_seconds')} | {cell(b, 'timesteps')} | "
                      f"{cell(p, 'timesteps')} | {reduction(b, p, 'timesteps')} | {PAPER['reduction'][sensor]} % |")
     lines += ["", "Reduction (CPU s): the same over CPU seconds (user + system, every process of the run), which "
               "a slower or shared host changes far less than wall seconds; \"not recorded\" where a result "
               "file predates them. " + when(rs), ""]
+    if "dagger" in shown:
+        lines += ["Rows \"SENSOR, dagger\": the method beyond the paper (docs/dagger.md): the same dataset, then "
+                  "Phase 2's relabel rounds (the agent flies, the source labels) and a critic warm-up in Phase 3. "
+                  "Its steps count the rounds' flights, its Phase 2 seconds the rounds' flights and fits, and "
+                  "Table 5 gives its agent after the last round.", ""]
 
     # The stopping rule needs RULE_ITERATIONS of fine-tuning even from a perfect pre-trained agent,
     # so the proposed method can never cost fewer steps than its dataset plus those rollouts.
@@ -256,17 +269,17 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
               f"{RULE_ITERATIONS} rollouts; that caps its possible reduction in steps against the baseline.", "",
               f"| sensor | iteration (env steps) | floor: dataset + {RULE_ITERATIONS} iterations | "
               "most reduction possible (steps) | measured |", "|---|---|---|---|---|"]
-    for sensor in SENSORS:
-        base, prop = runs("baseline", f"search-{sensor}"), runs("proposed", f"search-{sensor}")
+    for sensor, (name, prop) in ((s_, row) for s_ in SENSORS for row in rows(s_)):
+        base = runs("baseline", f"search-{sensor}")
         timed = [r for r in prop if r.get("iterations")]
         if not timed:
-            lines.append(f"| {sensor} | missing | missing | missing | missing |")
+            lines.append(f"| {name} | missing | missing | missing | missing |")
             continue
         b = stats([r["timesteps"] for r in base if r["converged"]])
         iteration = statistics.fmean(r["finetune_timesteps"] / r["iterations"] for r in timed)
         floor = statistics.fmean(r["dataset_steps"] for r in timed) + RULE_ITERATIONS * iteration
         most = f"{100 * (1 - floor / b[0]):.2f} %" if b else "missing (no converged baseline)"
-        lines.append(f"| {sensor} | {iteration:,.0f} | {floor:,.0f} | {most} | {reduction(base, prop, 'timesteps')} |")
+        lines.append(f"| {name} | {iteration:,.0f} | {floor:,.0f} | {most} | {reduction(base, prop, 'timesteps')} |")
     lines += [""]
 
     lines += ["## Table 3: Phase 1 datasets", "", "One dataset per seed serves all three sensors.", "",
@@ -305,20 +318,18 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
 
     lines += ["## Table 5: success rate of the pre-trained agent (100 episodes, before any RL)", "",
               "| sensor | per seed | mean ± sd | paper mean |", "|---|---|---|---|"]
-    for sensor in SENSORS:
-        p = runs("proposed", f"search-{sensor}")
+    for sensor, (name, p) in ((s_, row) for s_ in SENSORS for row in rows(s_)):
         per = ", ".join(f"s{r['seed']}: {100 * r['pretrain_success_rate']:.0f} %" for r in p) or "missing"
-        lines.append(f"| {sensor} | {per} | {fmt(stats([r['pretrain_success_rate'] for r in p]), 1, pct=True)} | "
+        lines.append(f"| {name} | {per} | {fmt(stats([r['pretrain_success_rate'] for r in p]), 1, pct=True)} | "
                      f"{PAPER['pretrained_success'][sensor]} % |")
     lines += [""]
 
     lines += ["## Table 6: Phase 3 fine-tuning", "",
               "| sensor | per seed: s (CPU steal) | mean s | mean env steps | paper mean s |", "|---|---|---|---|---|"]
-    for sensor in SENSORS:
-        p = runs("proposed", f"search-{sensor}")
+    for sensor, (name, p) in ((s_, row) for s_ in SENSORS for row in rows(s_)):
         per = ", ".join(f"s{r['seed']}: {r['finetune_seconds']:,.0f}{'' if r['converged'] else '*'} ({steal(r)})"
                         for r in p)
-        lines.append(f"| {sensor} | {per or 'missing'} | {cell(p, 'finetune_seconds')} | "
+        lines.append(f"| {name} | {per or 'missing'} | {cell(p, 'finetune_seconds')} | "
                      f"{cell(p, 'finetune_timesteps')} | {PAPER['finetune_seconds'][sensor]:,} |")
     lines += [""]
 

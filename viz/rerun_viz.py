@@ -57,8 +57,10 @@ ACTION_COLORS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [
 ACTION_LABEL = "action taken: " + ", ".join(f"{i} {name}" for i, name in enumerate(ACTION_NAMES))
 
 
-def blueprint(room_size: float) -> rrb.Blueprint:
-    """The 3D view opens above a corner of the room looking at its centre; the time panel on `frame`."""
+def blueprint(room_size: float, relabel: bool = False) -> rrb.Blueprint:
+    """The 3D view opens above a corner of the room looking at its centre; the time panel on `frame`.
+    A relabel round (the target agent flew, the source labelled) adds the actor's probabilities
+    and where the two differ."""
     eye = rrb.EyeControls3D(position=[-0.9 * room_size, -1.1 * room_size, 1.3 * room_size], look_target=[0, 0, 0],
                             eye_up=[0, 0, 1])
     return rrb.Blueprint(
@@ -69,8 +71,12 @@ def blueprint(room_size: float) -> rrb.Blueprint:
                 rrb.Spatial2DView(name="depth", origin="world/camera/depth"),
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(name="action probabilities", origin="plots/action_prob",
-                                   plot_legend=rrb.PlotLegend("LeftTop")),
+                rrb.TimeSeriesView(name="source's action probabilities" + (" (the labels)" if relabel else ""),
+                                   origin="plots/action_prob", plot_legend=rrb.PlotLegend("LeftTop")),
+                *([rrb.TimeSeriesView(name="actor's action probabilities (it flew)", origin="plots/actor_prob",
+                                      plot_legend=rrb.PlotLegend("LeftTop")),
+                   rrb.TimeSeriesView(name="source against actor", origin="plots/disagreement",
+                                      plot_legend=rrb.PlotLegend("LeftTop"))] if relabel else []),
                 rrb.TimeSeriesView(name="value and reward", contents=["plots/value", "plots/reward"],
                                    plot_legend=rrb.PlotLegend("LeftTop")),
                 rrb.TimeSeriesView(name="action", origin="plots/action", plot_legend=rrb.PlotLegend("LeftTop")),
@@ -82,9 +88,21 @@ def blueprint(room_size: float) -> rrb.Blueprint:
     )
 
 
-def _log_series_styles(rec: rr.RecordingStream) -> None:
+def softmax(logits) -> np.ndarray:
+    z = np.asarray(logits, dtype=np.float64)
+    p = np.exp(z - z.max())
+    return p / p.sum()
+
+
+def _log_series_styles(rec: rr.RecordingStream, relabel: bool) -> None:
     for name, color in zip(ACTION_NAMES, ACTION_COLORS):
         rec.log(f"plots/action_prob/{name}", rr.SeriesLines(colors=[color], names=[f"P({name})"]), static=True)
+        if relabel:
+            rec.log(f"plots/actor_prob/{name}", rr.SeriesLines(colors=[color], names=[f"P_actor({name})"]),
+                    static=True)
+    if relabel:
+        rec.log("plots/disagreement", rr.SeriesLines(colors=[[200, 0, 0]], names=[
+            "total variation between the two: 0 the same, 1 no action in common"]), static=True)
     rec.log("plots/value", rr.SeriesLines(colors=[[0, 0, 0]], names=["value v_t (source)"]), static=True)
     rec.log("plots/reward", rr.SeriesLines(colors=[[230, 159, 0]], names=["reward r_t"]), static=True)
     rec.log("plots/action", rr.SeriesPoints(colors=[[0, 114, 178]], names=[ACTION_LABEL], markers=["circle"],
@@ -138,9 +156,10 @@ def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str
     rec = rr.RecordingStream(APP_ID, recording_id=recording_id)
     tmp = out.with_name(out.name + ".tmp")
     rec.save(tmp)
-    rec.send_blueprint(blueprint(cfg.room_size))
+    relabel = ds.manifest.get("kind") == "relabel"
+    rec.send_blueprint(blueprint(cfg.room_size, relabel))
     rec.send_recording_name(f"{ds.root.name}: episodes {', '.join(str(e.index) for e in episodes)}")
-    _log_series_styles(rec)
+    _log_series_styles(rec, relabel)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     rec.log("world/drone/body", rr.Ellipsoids3D(half_sizes=[[0.15, 0.15, 0.05]], colors=[40, 40, 40],
                                                 fill_mode="solid"), static=True)
@@ -167,11 +186,14 @@ def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str
             rec.log("world/camera/rgb", rr.Image(record["rgb"]))
             rec.log("world/camera/depth", rr.DepthImage(record["depth_mm"], meter=1000.0,
                                                         depth_range=[0.0, cfg.depth_range * 1000]))
-            logits = np.asarray(step.logits, dtype=np.float64)
-            probs = np.exp(logits - logits.max())
-            probs /= probs.sum()
+            probs = softmax(step.logits)
             for name, prob in zip(ACTION_NAMES, probs):
                 rec.log(f"plots/action_prob/{name}", rr.Scalars(prob))
+            if step.actor_logits:  # another agent flew this step (a relabel round)
+                actor = softmax(step.actor_logits)
+                for name, prob in zip(ACTION_NAMES, actor):
+                    rec.log(f"plots/actor_prob/{name}", rr.Scalars(prob))
+                rec.log("plots/disagreement", rr.Scalars(0.5 * np.abs(actor - probs).sum()))
             rec.log("plots/value", rr.Scalars(step.value))
             rec.log("plots/reward", rr.Scalars(step.reward))
             rec.log("plots/action", rr.Scalars(step.action))
