@@ -306,7 +306,7 @@ def val_losses(module: PretrainModule, dm: TransferDataModule) -> dict[str, floa
     policy loss where the student's frames show the target and where they do not (unweighted):
     the second is what the imitation gap costs."""
     module.eval()
-    policy, value, weight, seen = [], [], [], []
+    policy, value, weight = [], [], []
     for batch in dm.val_dataloader():
         p, v = module.per_sample(batch)
         policy.append(p.float())

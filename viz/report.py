@@ -243,10 +243,11 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     shown = [m for m in TRANSFER if any(r["method"] == m for r in rs)] or ["proposed"]
 
-    def rows(sensor: str):  # (label, method's runs): "depth" is the paper's method, "depth, dagger" ours
-        return [(sensor if m == "proposed" else f"{sensor}, {m}", runs(m, f"search-{sensor}")) for m in shown]
+    # (sensor, row label, that method's runs): "depth" is the paper's method, "depth, dagger" ours.
+    transfer_rows = [(sensor, sensor if m == "proposed" else f"{sensor}, {m}", runs(m, f"search-{sensor}"))
+                     for sensor in SENSORS for m in shown]
 
-    for sensor, (name, p) in ((s_, row) for s_ in SENSORS for row in rows(s_)):
+    for sensor, name, p in transfer_rows:
         task = f"search-{sensor}"
         b = runs("baseline", task)
         lines.append(f"| {name} | {cell(b, 'wall_seconds')} | {cell(p, 'collect_seconds', 1)} | "
@@ -269,7 +270,7 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
               f"{RULE_ITERATIONS} rollouts; that caps its possible reduction in steps against the baseline.", "",
               f"| sensor | iteration (env steps) | floor: dataset + {RULE_ITERATIONS} iterations | "
               "most reduction possible (steps) | measured |", "|---|---|---|---|---|"]
-    for sensor, (name, prop) in ((s_, row) for s_ in SENSORS for row in rows(s_)):
+    for sensor, name, prop in transfer_rows:
         base = runs("baseline", f"search-{sensor}")
         timed = [r for r in prop if r.get("iterations")]
         if not timed:
@@ -318,7 +319,7 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
 
     lines += ["## Table 5: success rate of the pre-trained agent (100 episodes, before any RL)", "",
               "| sensor | per seed | mean ± sd | paper mean |", "|---|---|---|---|"]
-    for sensor, (name, p) in ((s_, row) for s_ in SENSORS for row in rows(s_)):
+    for sensor, name, p in transfer_rows:
         per = ", ".join(f"s{r['seed']}: {100 * r['pretrain_success_rate']:.0f} %" for r in p) or "missing"
         lines.append(f"| {name} | {per} | {fmt(stats([r['pretrain_success_rate'] for r in p]), 1, pct=True)} | "
                      f"{PAPER['pretrained_success'][sensor]} % |")
@@ -326,7 +327,7 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
 
     lines += ["## Table 6: Phase 3 fine-tuning", "",
               "| sensor | per seed: s (CPU steal) | mean s | mean env steps | paper mean s |", "|---|---|---|---|---|"]
-    for sensor, (name, p) in ((s_, row) for s_ in SENSORS for row in rows(s_)):
+    for sensor, name, p in transfer_rows:
         per = ", ".join(f"s{r['seed']}: {r['finetune_seconds']:,.0f}{'' if r['converged'] else '*'} ({steal(r)})"
                         for r in p)
         lines.append(f"| {name} | {per or 'missing'} | {cell(p, 'finetune_seconds')} | "
