@@ -132,6 +132,19 @@ def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, m
     return result
 
 
+def pretrain_cell(folders: Path, method: str, dataset: Path, sensor: str, seed: int, config: str, workers: int,
+                  **extra: Any) -> Path:
+    """A method's Phase 2 folder for (sensor, seed): reused if finished under the same settings."""
+    from pipeline.pretrain import pretrain
+
+    pre = _fresh(folders / "pretrain" / sensor / f"s{seed}")
+    if (pre / "summary.json").exists():
+        check_settings(pre, {"sensor": sensor, "seed": seed, **pretrain_settings(config, method), **extra})
+    else:
+        pretrain(dataset, sensor, pre, seed=seed, workers=workers, **pretrain_kwargs(config, method), **extra)
+    return pre
+
+
 def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path, config: str,
                  max_steps: int | None, episodes: int, workers: int) -> dict:
     """One cell of a transfer method: "proposed" (the paper's three phases) or "dagger" (the same
@@ -139,7 +152,6 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
     own run folders."""
     from pipeline.collect import collect
     from pipeline.finetune import finetune
-    from pipeline.pretrain import pretrain
 
     source = runs / "baseline" / "navigation" / "s0"
     if not (source / "summary.json").exists():
@@ -149,12 +161,10 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
     if not manifest.get("complete"):
         collect(source, episodes, dataset, workers=workers, seed=seed, resume=dataset.exists())
     source_sha256 = check_source(dataset, source)
+    pre = pretrain_cell(runs, "proposed", dataset, sensor, seed, config, workers)
+    if method != "proposed":  # its round 0 is the proposed cell's Phase 2, whose seconds it counts
+        pre = pretrain_cell(runs / method, method, dataset, sensor, seed, config, workers, round0=str(pre))
     folders = runs if method == "proposed" else runs / method
-    pre = _fresh(folders / "pretrain" / sensor / f"s{seed}")
-    if (pre / "summary.json").exists():
-        check_settings(pre, {"sensor": sensor, "seed": seed, **pretrain_settings(config, method)})
-    else:
-        pretrain(dataset, sensor, pre, seed=seed, workers=workers, **pretrain_kwargs(config, method))
     pre_summary, pre_config = read_json(pre / "summary.json"), read_json(pre / "config.json")
     fine = _fresh(folders / "finetune" / sensor / f"s{seed}")
     ppo = ppo_config(config, **FINETUNE_OVERRIDES, max_steps=max_steps)

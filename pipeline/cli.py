@@ -166,7 +166,8 @@ def _pretrain(args: argparse.Namespace) -> None:
                  frame_stack=args.frame_stack, temperature=args.temperature, lr_schedule=args.lr_schedule,
                  warmup_epochs=args.warmup_epochs, schedule_epochs=args.schedule_epochs, accelerator=args.accelerator,
                  overwrite=args.overwrite, init=args.init, rounds=args.rounds, round_episodes=args.round_episodes,
-                 round_epochs=args.round_epochs, gap_weight=args.gap_weight, workers=args.workers)
+                 round_epochs=args.round_epochs, gap_weight=args.gap_weight, workers=args.workers,
+                 round0=args.round0)
     for r in s["rounds"][1:]:
         print(f"round {r['round']}: flew {r['episodes']} episodes ({r['steps']} steps, success "
               f"{r['flight_success_rate']:.0%}), {r['epochs']} epochs, val policy loss {r['val_policy_loss']:.4f}")
@@ -320,6 +321,9 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--init", help="start from this `dronekt pretrain` run's weights (default: a fresh network)")
     pt.add_argument("--rounds", type=int, default=0,
                     help="relabel rounds after the fit (DAgger): the agent flies, the source labels, the fit goes on")
+    pt.add_argument("--round0", metavar="RUN",
+                    help="take round 0 from this finished `dronekt pretrain` run (same dataset and seed) instead of "
+                         "fitting it: the rounds (or, with none, --temperature) go on from its weights; its seconds count")
     pt.add_argument("--round-episodes", type=int, default=100, help="episodes the agent flies in each round")
     pt.add_argument("--round-epochs", type=int, default=10, help="each round's cosine schedule, in epochs")
     pt.add_argument("--gap-weight", type=float, default=1.0,

@@ -39,7 +39,7 @@ from pipeline.config import (
 from pipeline.dataset import Dataset, DatasetError
 from pipeline.env import ACTION_NAMES, DroneEnv
 from pipeline.policies import logits_and_value, sharpen
-from pipeline.runinfo import cpu_seconds, machine, sha256, start_run, sum_or_none, write_json
+from pipeline.runinfo import cpu_seconds, machine, read_json, sha256, start_run, sum_or_none, write_json
 from pipeline.views import stack_index, target_in_view
 
 SENSORS = {"depth": "search-depth", "rgbd": "search-rgbd", "rgb": "search-rgb"}
@@ -396,6 +396,22 @@ def load_init(model, init: str | Path, task: str, cfg: EnvConfig) -> str:
     return str(init)
 
 
+def check_round0(run: str | Path, dm: TransferDataModule, seed: int) -> dict[str, Any]:
+    """The summary of a finished Phase 2 run (rounds 0) of this dataset and seed, to be round 0."""
+    summary = read_json(Path(run) / "summary.json")
+    if summary.get("rounds", [{}])[1:] or summary["seed"] != seed or summary["dataset"] != str(dm.paths[0]):
+        raise ValueError(f"{run}: not round 0 of this run (dataset {summary['dataset']}, seed {summary['seed']}, "
+                         f"{len(summary.get('rounds', [{}])) - 1} rounds; this run: {dm.paths[0]}, seed {seed})")
+    return summary
+
+
+def round0_record(run: str | Path, summary: dict[str, Any]) -> dict[str, Any]:
+    """Round 0's entry of `rounds`, taken from the finished run's summary."""
+    fields = ("dataset", "epochs", "best_epoch", "stopped_by", "device", "seconds_per_epoch", "samples")
+    return {"round": 0, "from": str(run), "seconds": summary["wall_seconds"], "success_rate": summary.get("success_rate"),
+            **{k: summary[k] for k in fields}, **{k: v for k, v in summary.items() if k.startswith("val_")}}
+
+
 def round_source(dm: TransferDataModule) -> Path:
     """The source agent that labelled the first dataset, to label the rounds: the same file, or none."""
     src = dm.datasets[0].manifest["source"]
@@ -446,7 +462,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
              warmup_epochs: int = WARMUP_EPOCHS, schedule_epochs: int = SCHEDULE_EPOCHS,
              accelerator: str = "auto", overwrite: bool = False, init: str | Path | None = None,
              rounds: int = 0, round_episodes: int = 100, round_epochs: int = 10, gap_weight: float = 1.0,
-             workers: int = 2) -> dict[str, Any]:
+             workers: int = 2, round0: str | Path | None = None) -> dict[str, Any]:
     """Phase 2 into a run folder: Lightning checkpoint, model.zip (SB3 PPO), metrics CSV, summary.json.
 
     `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on
@@ -466,6 +482,9 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     agent flies `round_episodes` episodes (with `workers` processes), the source labels them, and
     the fit continues from the current weights on all data so far, with a cosine of `round_epochs`.
     `gap_weight`: see TransferDataModule. The paper's Phase 2 is rounds 0.
+    `round0` takes round 0 from a finished Phase 2 run of the same dataset, sensor and seed (rounds
+    0) instead of fitting it again: its weights, and its epochs and seconds, which the summary counts
+    (with rounds 0, the run is that fit at another temperature).
     """
     task = SENSORS[check_sensor(sensor)]
     check_pretrain_settings(temperature, rounds, warmup_epochs, lr_schedule, max_epochs=max_epochs,
@@ -479,6 +498,9 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     if diff:
         raise DatasetError(f"{dm.paths[0]}: collected in another env config than the target task's: "
                            f"{ {k: f'task {a} vs dataset {b}' for k, (a, b) in diff.items()} }")
+    if round0 is not None and init is not None:
+        raise ValueError("pretrain round0 does not go with init: round0 is the fit that init would start from")
+    earlier = check_round0(round0, dm, seed) if round0 is not None else {}
     source = round_source(dm) if rounds else None
     names = [str(p) for p in dm.paths]
     data = names[0] if len(names) == 1 else names
@@ -488,7 +510,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
                           "temperature": temperature, "lr_schedule": lr_schedule, "warmup_epochs": warmup_epochs,
                           "schedule_epochs": schedule_epochs, "accelerator": accelerator, "init": init and str(init),
                           "rounds": rounds, "round_episodes": round_episodes, "round_epochs": round_epochs,
-                          "gap_weight": gap_weight, "env": cfg.to_dict(),
+                          "gap_weight": gap_weight, "round0": round0 and str(round0), "env": cfg.to_dict(),
                           "train_episodes": dm.train_episodes, "val_episodes": dm.val_episodes}, overwrite=overwrite)
     L.seed_everything(seed, verbose=False)
     model = build_policy(task, cfg, arch, seed)
@@ -497,7 +519,11 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     fs = FitSettings(max_epochs, patience, min_delta, learning_rate, lr_schedule, warmup_epochs, schedule_epochs,
                      precision, accelerator, progress)
     inputs = list(dm.datasets)
-    history = [{"round": 0, "dataset": data, **fit(model.policy, dm, out, fs)}]
+    if round0 is None:
+        history = [{"round": 0, "dataset": data, **fit(model.policy, dm, out, fs)}]
+    else:
+        load_init(model, round0, task, cfg)
+        history = [round0_record(round0, earlier)]
     for k in range(1, rounds + 1):
         t_round = time.perf_counter()
         folder = out / f"round-{k}"
@@ -518,7 +544,9 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     summary: dict[str, Any] = {
         "phase": "pretrain", "task": task, "sensor": sensor, "arch": arch, "seed": seed, "dataset": data,
         "epochs": sum(h["epochs"] for h in history), "best_epoch": last["best_epoch"], "stopped_by": last["stopped_by"],
-        "wall_seconds": round(train_seconds, 3), "cpu_seconds": round(train_cpu_seconds, 3), "device": last["device"],
+        # round0's own seconds count: this run is its fit plus the rounds.
+        "wall_seconds": round(train_seconds + earlier.get("wall_seconds", 0), 3),
+        "cpu_seconds": round(train_cpu_seconds + earlier.get("cpu_seconds", 0), 3), "device": last["device"],
         "seconds_per_epoch": last["seconds_per_epoch"], "load_seconds": round(dm.load_seconds, 3),
         "samples": last["samples"], "frame_stack": dm.frame_stack, "temperature": temperature,
         **{k: v for k, v in last.items() if k.startswith(("val_", "untrained_"))},

@@ -128,7 +128,12 @@ def test_a_dagger_cell_counts_its_rounds_and_warms_up_the_critic(tiny_dataset, t
     assert r["relabel_steps"] == relabel["counts"]["steps"] > 0
     assert r["dataset_steps"] == manifest["counts"]["steps"] + r["relabel_steps"]
     assert r["timesteps"] == r["dataset_steps"] + r["finetune_timesteps"]
-    assert (results / "dagger-search-depth-s0.json").is_file() and not (runs / "pretrain").exists()
+    assert (results / "dagger-search-depth-s0.json").is_file() and not (results / "proposed-search-depth-s0.json").exists()
+    # Round 0 is the proposed cell's Phase 2, fitted once: its seconds count in dagger's.
+    paper = json.loads((runs / "pretrain" / "depth" / "s0" / "summary.json").read_text())
+    dagger = json.loads((runs / "dagger" / "pretrain" / "depth" / "s0" / "summary.json").read_text())
+    assert dagger["rounds"][0]["from"] == str(runs / "pretrain" / "depth" / "s0") and not paper["rounds"][1:]
+    assert r["pretrain_seconds"] == dagger["wall_seconds"] > paper["wall_seconds"]
 
 
 def test_runner_skips_finished_runs_and_redoes_half_finished_ones(tmp_path):

@@ -69,6 +69,28 @@ def test_the_round_continues_from_the_fit_and_counts_its_steps(round_run, tiny_d
     assert summary["rounds"] == s["rounds"] and meta["task"] == "search-depth"
 
 
+def test_rounds_can_start_from_a_finished_phase_2_and_count_its_seconds(round_run, tiny_dataset, tmp_path):
+    first = tmp_path / "paper"
+    r0 = pretrain(tiny_dataset, "depth", first, max_epochs=2, eval_episodes=0, warmup_epochs=0, temperature=0.5)
+    s = pretrain(tiny_dataset, "depth", tmp_path / "more", eval_episodes=0, rounds=1, round_episodes=3,
+                 round_epochs=2, warmup_epochs=0, workers=1, round0=first)
+    # Round 1's actor is the finished run's fit (its logits before the temperature), and no fit ran again.
+    fitted, _ = load_agent(first / "model.zip")
+    actor, _ = load_agent(tmp_path / "more" / "round-1" / "actor.zip")
+    assert torch.allclose(actor.policy.action_net.weight, fitted.policy.action_net.weight * 0.5)
+    assert torch.equal(actor.policy.features_extractor.cnn[0].weight, fitted.policy.features_extractor.cnn[0].weight)
+    assert not (tmp_path / "more" / "checkpoints").exists()
+    zero = s["rounds"][0]
+    assert zero["from"] == str(first) and zero["epochs"] == r0["epochs"] and zero["seconds"] == r0["wall_seconds"]
+    assert s["epochs"] == r0["epochs"] + s["rounds"][1]["epochs"] and s["wall_seconds"] > r0["wall_seconds"]
+    # A run with rounds of its own is not a round 0, and round0 is not an init.
+    with pytest.raises(ValueError, match="not round 0"):
+        pretrain(tiny_dataset, "depth", tmp_path / "x", rounds=1, round_episodes=3, workers=1, round0=round_run[0])
+    with pytest.raises(ValueError, match="round0 does not go with init"):
+        pretrain(tiny_dataset, "depth", tmp_path / "y", rounds=1, round0=first, init=first)
+    assert not (tmp_path / "y").exists()
+
+
 def test_adding_a_round_keeps_the_first_datasets_split(round_run, tiny_dataset):
     out, _ = round_run
     alone = TransferDataModule(tiny_dataset, "depth", seed=3)
