@@ -10,7 +10,8 @@ EPISODES ?= 300
 WORKERS ?= $(shell nproc 2>/dev/null || echo 2)
 RUNS ?= runs
 SOURCE ?= $(RUNS)/source/navigation-$(CONFIG)-s$(SEED)
-DATASET ?= datasets/navigation-$(CONFIG)
+# Named by its source agent, which also gives the block of collection seeds.
+DATASET ?= datasets/navigation-$(CONFIG)-s$(SEED)
 PRETRAINED ?= $(RUNS)/pretrain/$(SENSOR)-$(ARCH)-$(CONFIG)-s$(SEED)
 FINETUNED ?= $(RUNS)/finetune/$(SENSOR)-$(ARCH)-$(CONFIG)-s$(SEED)
 DRONEKT := $(BIN)/dronekt
@@ -58,7 +59,8 @@ $(SOURCE)/model.zip:
 	$(DRONEKT) train --task navigation --seed $(SEED) --config $(CONFIG) --out $(SOURCE)
 
 collect: install $(SOURCE)/model.zip
-	$(DRONEKT) collect --source $(SOURCE) --episodes $(EPISODES) --workers $(WORKERS) --out $(DATASET) --resume
+	$(DRONEKT) collect --source $(SOURCE) --seed $(SEED) --episodes $(EPISODES) --workers $(WORKERS) --out $(DATASET) \
+		--resume
 
 $(DATASET)/manifest.json:
 	$(MAKE) collect

@@ -137,12 +137,13 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs
     at the new rate. What an epoch costs, times the epochs early stopping runs, is Phase 2's seconds."""
     import torch
 
+    from pipeline.config import SENSORS
     from pipeline.policies import ARCHS
     from pipeline.pretrain import PretrainModule, TransferDataModule, build_policy
 
     torch.set_num_threads(max(1, __import__("os").cpu_count() or 1))
     results: dict = {}
-    for sensor in ("depth", "rgbd", "rgb"):
+    for sensor in SENSORS:
         dm = TransferDataModule(dataset, sensor, batch_size=batch_size)
         t0 = time.perf_counter()
         dm.setup()

@@ -22,7 +22,6 @@ from pipeline.config import DAGGER, FINETUNE_OVERRIDES, env_config, ppo_config, 
 from pipeline.runinfo import read_json, sha256, write_json
 
 BASELINE_TASKS = ("navigation", "search-depth", "search-rgbd", "search-rgb")
-SENSORS = ("depth", "rgbd", "rgb")
 METHODS = ("baseline", "proposed", "dagger")
 PAPER_METHODS = ("baseline", "proposed")  # the grid by default: "dagger" goes beyond the paper
 RESULTS = Path("reports/results")
@@ -168,12 +167,12 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
     pre_summary, pre_config = read_json(pre / "summary.json"), read_json(pre / "config.json")
     fine = _fresh(folders / "finetune" / sensor / f"s{seed}")
     ppo = ppo_config(config, **FINETUNE_OVERRIDES, max_steps=max_steps)
-    warmup = DAGGER["critic_warmup"] if method == "dagger" else 0
+    aids = DAGGER["finetune"] if method == "dagger" else {"critic_warmup": 0}  # the paper's: none
     if (fine / "summary.json").exists():
-        check_settings(fine, {"pretrained": str(pre), "seed": seed, "ppo": ppo.to_dict(), "critic_warmup": warmup})
+        check_settings(fine, {"pretrained": str(pre), "seed": seed, "ppo": ppo.to_dict(), **aids})
         s = read_json(fine / "summary.json")
     else:
-        s = finetune(pre, seed, fine, ppo, critic_warmup=warmup).summary
+        s = finetune(pre, seed, fine, ppo, **aids).summary
     keys = ["converged", "collect_seconds", "pretrain_seconds", "finetune_seconds", "pretrain_epochs",
             "pretrain_policy_loss", "pretrain_value_loss", "pretrain_success_rate", "dataset_steps",
             "dataset_success_rate", "finetune_timesteps", "iterations"]
@@ -181,7 +180,7 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
     rounds = [{k: r.get(k) for k in ("round", "steps", "flight_success_rate", "epochs", "seconds")}
               for r in pre_summary.get("rounds", [])[1:]]
     result = {"task": f"search-{sensor}", "method": method, "seed": seed, **{k: s[k] for k in keys},
-              "relabel_steps": pre_summary.get("relabel_steps", 0), "rounds": rounds, "critic_warmup": warmup,
+              "relabel_steps": pre_summary.get("relabel_steps", 0), "rounds": rounds, **aids,
               **{k: s.get(k) for k in cpu_keys}, "timesteps": s["total_timesteps"], "wall_seconds": s["total_seconds"],
               "cpu_seconds": s.get("total_cpu_seconds"), "pretrain_best_epoch": pre_summary["best_epoch"],
               "pretrain_seconds_per_epoch": pre_summary.get("seconds_per_epoch"),

@@ -186,7 +186,8 @@ def _finetune(args: argparse.Namespace) -> None:
     out = args.out or f"runs/finetune/{Path(args.pretrained).name}"
     s = finetune(args.pretrained, args.seed, out, ppo, sensor=args.sensor,
                  progress_bar=not args.no_progress and sys.stdout.isatty(), device=args.device,
-                 overwrite=args.overwrite, critic_warmup=args.critic_warmup).summary
+                 overwrite=args.overwrite, critic_warmup=args.critic_warmup,
+                 distill=args.distill, distill_iterations=args.distill_iterations).summary
     print(f"{s['task']}: {'converged' if s['converged'] else 'NOT converged'}; "
           f"phase 1 {s['collect_seconds']:.0f} s ({s['dataset_steps']} steps), phase 2 {s['pretrain_seconds']:.0f} s "
           f"({s['pretrain_epochs']} epochs), phase 3 {s['finetune_seconds']:.0f} s ({s['finetune_timesteps']} steps); "
@@ -243,8 +244,16 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dronekt", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    from pipeline.config import LEARNING_RATE, LR_SCHEDULE, LR_SCHEDULES, MIN_DELTA, SCHEDULE_EPOCHS, WARMUP_EPOCHS
-    from pipeline.env import TASKS
+    from pipeline.config import (
+        LEARNING_RATE,
+        LR_SCHEDULE,
+        LR_SCHEDULES,
+        MIN_DELTA,
+        SCHEDULE_EPOCHS,
+        SENSORS,
+        TASKS,
+        WARMUP_EPOCHS,
+    )
     from pipeline.policies import ARCHS
 
     t = sub.add_parser("train", help="PPO from scratch until the stopping rule (source agent or baseline)")
@@ -292,7 +301,7 @@ def build_parser() -> argparse.ArgumentParser:
     pt = sub.add_parser("pretrain", help="Phase 2: supervised pre-training of the target agent")
     pt.add_argument("--dataset", required=True, nargs="+",
                     help="dataset folder(s) of one world: a collection and its relabel (DAgger) rounds train together")
-    pt.add_argument("--sensor", required=True, choices=["depth", "rgbd", "rgb"])
+    pt.add_argument("--sensor", required=True, choices=list(SENSORS))
     pt.add_argument("--arch", default="nature_cnn", choices=list(ARCHS))
     pt.add_argument("--seed", type=int, default=0)
     pt.add_argument("--out", help="run folder (default runs/pretrain/SENSOR-ARCH-sSEED)")
@@ -323,7 +332,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="relabel rounds after the fit (DAgger): the agent flies, the source labels, the fit goes on")
     pt.add_argument("--round0", metavar="RUN",
                     help="take round 0 from this finished `dronekt pretrain` run (same dataset and seed) instead of "
-                         "fitting it: the rounds (or, with none, --temperature) go on from its weights; its seconds count")
+                         "fitting it: the rounds (or, with none, --temperature) go on from its weights; "
+                         "its seconds count")
     pt.add_argument("--round-episodes", type=int, default=100, help="episodes the agent flies in each round")
     pt.add_argument("--round-epochs", type=int, default=10, help="each round's cosine schedule, in epochs")
     pt.add_argument("--gap-weight", type=float, default=1.0,
@@ -338,13 +348,18 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--out", help="run folder (default runs/finetune/<pretrained run name>)")
     f.add_argument("--max-steps", type=int, help="step budget; a run that hits it is not converged")
-    f.add_argument("--sensor", choices=["depth", "rgbd", "rgb"], help="refuse a run pre-trained for another sensor")
+    f.add_argument("--sensor", choices=list(SENSORS), help="refuse a run pre-trained for another sensor")
     f.add_argument("--config", default="default", choices=["default", "tiny"], help="PPO preset")
     f.add_argument("--workers", type=int, help="envs in subprocesses")
     f.add_argument("--ppo", nargs="+", default=[], metavar="FIELD=VALUE",
                    help="change PPOConfig fields over FINETUNE_OVERRIDES, e.g. --ppo learning_rate=3e-4 target_kl=none")
     f.add_argument("--critic-warmup", type=int, default=0, metavar="N",
                    help="freeze the actor for the first N iterations while the critic learns (0: the paper's)")
+    f.add_argument("--distill", type=float, default=0.0, metavar="W",
+                   help="weight of the KL to the source's actions inside PPO's loss at the first update "
+                        "(0: the paper's)")
+    f.add_argument("--distill-iterations", type=int, default=10, metavar="N",
+                   help="updates over which the distillation weight falls linearly to 0")
     f.add_argument("--device", default="auto", help=DEVICE_HELP)
     f.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     f.add_argument("--no-progress", action="store_true")

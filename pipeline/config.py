@@ -7,6 +7,17 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+# The paper's tasks and the view each observes: target navigation (the source) and target search
+# with three cameras; SENSORS names a target task by its camera.
+TASKS = {"navigation": "nav", "search-depth": "depth", "search-rgbd": "rgbd", "search-rgb": "rgb"}
+SENSORS = {"depth": "search-depth", "rgbd": "search-rgbd", "rgb": "search-rgb"}
+ENV_IDS = {
+    "navigation": "dronekt/TargetNavigation-v0",
+    "search-depth": "dronekt/TargetSearch-Depth-v0",
+    "search-rgbd": "dronekt/TargetSearch-RGBD-v0",
+    "search-rgb": "dronekt/TargetSearch-RGB-v0",
+}
+
 
 def check_number(name: str, value: Any, zero: bool = False) -> Any:
     """`value` if it is a finite number above 0 (at least 0 with `zero`), else a ValueError naming it."""
@@ -241,12 +252,16 @@ PRETRAIN_PRESETS: dict[str, dict[str, Any]] = {
 FINETUNE_OVERRIDES: dict[str, Any] = dict(learning_rate=1e-4, ent_coef=0.001, target_kl=0.03)
 
 
-# The `dagger` method of the grid (beyond the paper): the proposed method's dataset, then relabel
-# rounds in Phase 2 (pretrain's keyword arguments) and a critic warm-up in Phase 3 (finetune's
-# critic_warmup). A plain setting (one round, every label weighed) until the ablation planned in
-# docs/dagger.md has chosen one.
-DAGGER: dict[str, Any] = {"pretrain": dict(rounds=1, round_episodes=100, round_epochs=10, gap_weight=1.0),
-                          "critic_warmup": 2}
+# The `dagger` method of the grid (beyond the paper): the proposed method's dataset and Phase 2 fit
+# (round 0), then relabel rounds in Phase 2 (pretrain's keyword arguments) and fine-tuning aids in
+# Phase 3 (finetune's). Chosen on depth seed 0 (docs/dagger.md, "Measurements"): the sharpened
+# agent flies one round of 50 episodes, the labels of its states that hide the target are left out
+# of the policy loss, and the critic warms up for 2 iterations; 15 iterations against 22.
+# Distillation (weight 1 over 10 updates) made it worse there, so it stays off. On the grid's seeds
+# 0-1 it lifts zero-shot success in every cell but slows Phase 3 where that stays below ~90 %.
+DAGGER: dict[str, Any] = {"pretrain": dict(temperature=0.25, rounds=1, round_episodes=50, round_epochs=10,
+                                           gap_weight=0.0),
+                          "finetune": dict(critic_warmup=2, distill=0.0, distill_iterations=10)}
 
 
 def ppo_config(preset: str = "default", **overrides: Any) -> PPOConfig:
@@ -263,7 +278,7 @@ def pretrain_config(preset: str = "default") -> dict[str, Any]:
     return dict(PRETRAIN_PRESETS[preset])
 
 
-__all__ = ["DAGGER", "EnvConfig", "PPOConfig", "MIN_DELTA",
+__all__ = ["DAGGER", "ENV_IDS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "MIN_DELTA",
            "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
            "SCHEDULE_EPOCHS", "PRESETS", "PRETRAIN_PRESETS", "check_count", "check_number", "env_config",
            "ppo_config", "pretrain_config"]

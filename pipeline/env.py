@@ -9,19 +9,11 @@ import gymnasium as gym
 import numpy as np
 import pybullet as p
 
-from pipeline.config import EnvConfig, env_config
+from pipeline.config import TASKS, EnvConfig, env_config
 from pipeline.quadrotor import Quadrotor, QuadrotorParams
 from pipeline.views import NAV_GRID, camera_pose, check_view, image_view, nav_view, observation_space, quaternion_of
 from pipeline.world import Camera, Layout, World
 
-# The paper's tasks: target navigation (the source) and target search with three cameras.
-TASKS = {"navigation": "nav", "search-depth": "depth", "search-rgbd": "rgbd", "search-rgb": "rgb"}
-ENV_IDS = {
-    "navigation": "dronekt/TargetNavigation-v0",
-    "search-depth": "dronekt/TargetSearch-Depth-v0",
-    "search-rgbd": "dronekt/TargetSearch-RGBD-v0",
-    "search-rgb": "dronekt/TargetSearch-RGB-v0",
-}
 # Discrete actions: (forward speed, yaw rate) as fractions of the config's forward_speed and yaw_rate.
 ACTIONS = (
     ("forward", 1.0, 0.0),
@@ -113,7 +105,6 @@ class DroneEnv(gym.Env):
         self.drone = Quadrotor(self.client, self.params, self.cfg.control_hz)
         self.camera = Camera(self.client, self.cfg, offset=CAMERA_OFFSET)
         self.controls_per_step = self.cfg.control_hz // self.cfg.agent_hz
-        self.obstacle_bodies = set()
         self.steps = 0
         self.control_steps = 0
 

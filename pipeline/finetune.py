@@ -9,10 +9,15 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import torch
 from stable_baselines3.common.callbacks import BaseCallback
+from torch.nn import functional as F
 
-from pipeline.config import FINETUNE_OVERRIDES, PPOConfig, env_config, ppo_config
-from pipeline.pretrain import SENSORS
+from pipeline.config import FINETUNE_OVERRIDES, PPOConfig, check_count, check_number, env_config, ppo_config
+from pipeline.dataset import Dataset
+from pipeline.policies import logits_and_value
+from pipeline.pretrain import SENSORS, dataset_source
 from pipeline.runinfo import read_json, sum_or_none, write_json
 from pipeline.train import RunResult, load_agent, train
 
@@ -62,27 +67,108 @@ class CriticWarmup(BaseCallback):
         return True
 
 
+class Distillation(BaseCallback):
+    """A distillation term inside PPO's loss (kickstarting, Schmitt et al. 2018), across observation
+    spaces: on every visited state, weight x KL(source || agent), the source's action distribution
+    from its own view of the state (`info["source_obs"]`, train.SourceView) at `temperature`
+    against the agent's from its camera. The weight falls linearly from `weight` at the first
+    update to 0 after `iterations` updates, so PPO alone has the last word.
+
+    It uses SB3's PPO as it is: the source's logits are stored beside the rollout buffer by
+    position, each minibatch's rows are read where the buffer draws them, and the term's gradient
+    is added just before each optimiser step (after PPO's own gradient clipping)."""
+
+    def __init__(self, source, weight: float, iterations: int, temperature: float = 1.0) -> None:
+        super().__init__()
+        self.source, self.weight, self.iterations, self.temperature = source, weight, iterations, temperature
+        self.updates, self.current, self.kl, self.sums = 0, 0.0, [], None  # kl: the term's mean over each update
+
+    def _on_training_start(self) -> None:
+        buffer, policy = self.model.rollout_buffer, self.model.policy
+        self.logits = np.zeros((buffer.buffer_size, buffer.n_envs, self.model.action_space.n), np.float32)
+        draw = buffer._get_samples
+
+        def drawn(batch_inds, env=None):  # remember which rows the minibatch holds
+            samples = draw(batch_inds, env)
+            self.batch = samples.observations, batch_inds
+            return samples
+
+        buffer._get_samples = drawn
+        self.hook = policy.optimizer.register_step_pre_hook(lambda *_: self.add_gradient())
+
+    def _on_step(self) -> bool:  # the buffer's next row is the state this step's action was taken in
+        nav = torch.as_tensor(np.stack([info["source_obs"] for info in self.locals["infos"]]))
+        with torch.no_grad():
+            logits, _ = logits_and_value(self.source.policy, nav)
+        self.logits[self.model.rollout_buffer.pos] = logits.numpy() / self.temperature
+        return True
+
+    def _on_rollout_end(self) -> None:  # just before each update
+        self.updates += 1
+        self.current = self.weight * max(0.0, 1 - (self.updates - 1) / self.iterations)
+        # The rollout buffer flattens (step, env) rows env-major; so do the logits.
+        self.targets = F.log_softmax(torch.as_tensor(self.logits.swapaxes(0, 1).reshape(-1, self.logits.shape[-1])), -1)
+        self.sums = []
+
+    def add_gradient(self) -> None:
+        policy = self.model.policy
+        if not self.current or not policy.action_net.weight.requires_grad:  # decayed, or a frozen actor
+            return
+        obs, rows = self.batch
+        target = self.targets[rows].to(obs.device)
+        agent = F.log_softmax(policy.get_distribution(obs).distribution.logits, -1)
+        kl = (target.exp() * (target - agent)).sum(-1).mean()
+        (self.current * kl).backward()
+        self.sums.append(kl.item())
+
+    def _on_rollout_start(self) -> None:  # after each update: its mean KL, while the term weighed
+        if self.updates and self.current and self.sums is not None:
+            self.kl.append(round(float(np.mean(self.sums)), 5) if self.sums else None)
+        self.sums = None
+
+    def _on_training_end(self) -> None:
+        self._on_rollout_start()
+        self.hook.remove()
+
+
+def pretrained_source(pre: dict[str, Any]):
+    """The source agent that collected a Phase 2 run's (first) dataset."""
+    dataset = pre["dataset"] if isinstance(pre["dataset"], str) else pre["dataset"][0]
+    source, _ = load_agent(dataset_source(Dataset(dataset)))
+    return source
+
+
 def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig | None = None,
              sensor: str | None = None, progress_bar: bool = False, callbacks=None, device: str = "auto",
-             overwrite: bool = False, critic_warmup: int = 0) -> RunResult:
+             overwrite: bool = False, critic_warmup: int = 0, distill: float = 0.0,
+             distill_iterations: int = 10) -> RunResult:
     """Phase 3 from a Phase 2 run folder. `critic_warmup` N > 0 freezes the actor for the first N
-    iterations (CriticWarmup); 0, the default, is the paper's fine-tuning."""
+    iterations (CriticWarmup); `distill` W > 0 adds the KL to the source, weighed W at first and
+    0 after `distill_iterations` (Distillation). 0 for both, the default, is the paper's fine-tuning."""
     if not isinstance(critic_warmup, int) or isinstance(critic_warmup, bool) or critic_warmup < 0:
         raise ValueError(f"finetune critic_warmup must be a non-negative integer, got {critic_warmup!r}")
+    check_number("finetune distill", distill, zero=True)
+    check_count("finetune distill_iterations", distill_iterations)
     model, meta, pre = pretrained_run(pretrained, sensor)
     if sensor is not None and SENSORS[sensor] != meta["task"]:
         raise ValueError(f"{pretrained}: a checkpoint of task {meta['task']}, not {SENSORS[sensor]}")
     cfg = env_config(meta["env_config"])
     ppo = ppo or ppo_config("default", **FINETUNE_OVERRIDES)
-    warmup = [CriticWarmup(critic_warmup)] if critic_warmup else []
+    aids = [CriticWarmup(critic_warmup)] if critic_warmup else []
+    if distill:
+        aids.append(Distillation(pretrained_source(pre), distill, distill_iterations, pre.get("temperature", 1.0)))
+    settings = {"critic_warmup": critic_warmup, "distill": distill, "distill_iterations": distill_iterations}
     result = train(meta["task"], seed, out, cfg, ppo, arch=meta["arch"], init_from=model, progress_bar=progress_bar,
-                   extra_config={"phase": "finetune", "pretrained": str(pretrained), "critic_warmup": critic_warmup},
-                   callbacks=[*warmup, *(callbacks or [])], device=device, overwrite=overwrite)
+                   extra_config={"phase": "finetune", "pretrained": str(pretrained), **settings},
+                   callbacks=[*aids, *(callbacks or [])], device=device, overwrite=overwrite,
+                   source_view=bool(distill))
     s = result.summary
+    if distill:
+        s["distill_kl"] = aids[-1].kl  # the term's mean KL in each update while it weighed
     collect_s = pre.get("collect_seconds") or 0.0
     s.update({
-        "phase": "finetune", "method": "dagger" if critic_warmup or len(pre.get("rounds", [])) > 1 else "proposed",
-        "pretrained": str(pretrained), "sensor": pre["sensor"], "critic_warmup": critic_warmup,
+        "phase": "finetune", "method": "dagger" if critic_warmup or distill or len(pre.get("rounds", [])) > 1
+        else "proposed", "pretrained": str(pretrained), "sensor": pre["sensor"], **settings,
         "collect_seconds": collect_s, "pretrain_seconds": pre["wall_seconds"], "finetune_seconds": s["wall_seconds"],
         "total_seconds": round(collect_s + pre["wall_seconds"] + s["wall_seconds"], 3),
         "dataset_steps": pre["dataset_steps"], "finetune_timesteps": s["timesteps"],

@@ -28,6 +28,7 @@ from pipeline.config import (
     LR_SCHEDULES,
     MIN_DELTA,
     SCHEDULE_EPOCHS,
+    SENSORS,
     WARMUP_EPOCHS,
     EnvConfig,
     check_count,
@@ -41,8 +42,6 @@ from pipeline.env import ACTION_NAMES, DroneEnv
 from pipeline.policies import logits_and_value, sharpen
 from pipeline.runinfo import cpu_seconds, machine, read_json, sha256, start_run, sum_or_none, write_json
 from pipeline.views import stack_index, target_in_view
-
-SENSORS = {"depth": "search-depth", "rgbd": "search-rgbd", "rgb": "search-rgb"}
 
 
 def check_sensor(sensor: str) -> str:
@@ -109,7 +108,7 @@ class TransferDataModule(L.LightningDataModule):
         for ds in self.datasets:
             self._check(ds)
         self.train_episodes, self.val_episodes = self.split()
-        self.loaded = False
+        self.loaded, self.load_seconds = False, 0.0
 
     def _check(self, ds: Dataset) -> None:
         """Every problem a dataset can have, before any training starts."""
@@ -408,18 +407,20 @@ def check_round0(run: str | Path, dm: TransferDataModule, seed: int) -> dict[str
 def round0_record(run: str | Path, summary: dict[str, Any]) -> dict[str, Any]:
     """Round 0's entry of `rounds`, taken from the finished run's summary."""
     fields = ("dataset", "epochs", "best_epoch", "stopped_by", "device", "seconds_per_epoch", "samples")
-    return {"round": 0, "from": str(run), "seconds": summary["wall_seconds"], "success_rate": summary.get("success_rate"),
+    return {"round": 0, "from": str(run), "seconds": summary["wall_seconds"],
+            "success_rate": summary.get("success_rate"),
             **{k: summary[k] for k in fields}, **{k: v for k, v in summary.items() if k.startswith("val_")}}
 
 
-def round_source(dm: TransferDataModule) -> Path:
-    """The source agent that labelled the first dataset, to label the rounds: the same file, or none."""
-    src = dm.datasets[0].manifest["source"]
+def dataset_source(dataset: Dataset) -> Path:
+    """The source agent that labelled a dataset, to label rounds or to distil from: the same file, or none."""
+    src = dataset.manifest["source"]
     path = Path(src["path"])
     if not path.is_file():
-        raise FileNotFoundError(f"{path}: the source agent of {dm.paths[0]} is not there; relabel rounds need it")
+        raise FileNotFoundError(f"{path}: the source agent of {dataset.root} is not there; relabel rounds and "
+                                "distillation need it")
     if sha256(path) != src["sha256"]:
-        raise DatasetError(f"{path}: not the source agent that collected {dm.paths[0]} (another sha256)")
+        raise DatasetError(f"{path}: not the source agent that collected {dataset.root} (another sha256)")
     return path
 
 
@@ -501,7 +502,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     if round0 is not None and init is not None:
         raise ValueError("pretrain round0 does not go with init: round0 is the fit that init would start from")
     earlier = check_round0(round0, dm, seed) if round0 is not None else {}
-    source = round_source(dm) if rounds else None
+    source = dataset_source(dm.datasets[0]) if rounds else None
     names = [str(p) for p in dm.paths]
     data = names[0] if len(names) == 1 else names
     out = start_run(out, {"phase": "pretrain", "dataset": data, "sensor": sensor, "task": task, "arch": arch,

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import torch
 from stable_baselines3 import PPO
@@ -134,10 +135,34 @@ class IterationCallback(BaseCallback):
         self._flush()
 
 
-def make_vec_env(task: str, cfg: EnvConfig, n_envs: int, seed: int, subprocess: bool | None = None):
-    """n_envs envs (in subprocesses when there is more than one), each seeded in the training range."""
+class SourceView(gym.Wrapper):
+    """Each step's `info["source_obs"]`: the source task's view (`nav`) of the state the action was
+    taken in, the one PPO's rollout buffer stores the target's observation of (for distillation)."""
+
+    def __init__(self, env: DroneEnv) -> None:
+        super().__init__(env)
+        self.nav = None
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.nav = info["views"]["nav"]
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["source_obs"], self.nav = self.nav, info["views"]["nav"]
+        return obs, reward, terminated, truncated, info
+
+
+def make_vec_env(task: str, cfg: EnvConfig, n_envs: int, seed: int, subprocess: bool | None = None,
+                 source_view: bool = False):
+    """n_envs envs (in subprocesses when there is more than one), each seeded in the training range;
+    `source_view` adds SourceView."""
     check_task(task)
-    fns = [lambda: DroneEnv(task=task, config=cfg) for _ in range(n_envs)]
+    if source_view:
+        fns = [lambda: SourceView(DroneEnv(task=task, config=cfg, extra_views=("nav",))) for _ in range(n_envs)]
+    else:
+        fns = [lambda: DroneEnv(task=task, config=cfg) for _ in range(n_envs)]
     if subprocess is None:
         subprocess = n_envs > 1
     vec = SubprocVecEnv(fns) if subprocess else DummyVecEnv(fns)
@@ -183,16 +208,18 @@ class RunResult:
 
 def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOConfig, arch: str | None = None,
           init_from: PPO | None = None, progress_bar: bool = False, extra_config: dict | None = None,
-          callbacks: list[BaseCallback] | None = None, device: str = "auto", overwrite: bool = False) -> RunResult:
+          callbacks: list[BaseCallback] | None = None, device: str = "auto", overwrite: bool = False,
+          source_view: bool = False) -> RunResult:
     """PPO until the stopping rule is met or ppo.max_steps env steps; writes a complete run folder.
-    `device` "auto" trains a CNN on CUDA where there is a GPU (model.zip still loads on a CPU)."""
+    `device` "auto" trains a CNN on CUDA where there is a GPU (model.zip still loads on a CPU).
+    `source_view`: every step's info carries the source's view too (SourceView)."""
     check_task(task)
     device = resolve_device(device, task)
     out = start_run(out, {"task": task, "seed": seed, "arch": arch, "env": env_cfg.to_dict(),
                           "ppo": ppo.to_dict(), "device": device, **(extra_config or {})}, overwrite=overwrite)
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     t_start, cpu_start = time.perf_counter(), cpu_seconds()
-    env = make_vec_env(task, env_cfg, ppo.n_envs, seed)
+    env = make_vec_env(task, env_cfg, ppo.n_envs, seed, source_view=source_view)
     try:
         model = build_model(task, env, ppo, seed, arch, tensorboard_log=str(out / "tb"), env_cfg=env_cfg,
                             device=device)

@@ -93,27 +93,27 @@ class World:
             def free(circles, gap=clearance, taken=taken) -> bool:
                 return all(math.hypot(x - a, y - b) >= r + c + gap for x, y, r in circles for a, b, c in taken)
 
-            def draw(radius: float, margin: float) -> np.ndarray:
+            def draw(margin: float) -> np.ndarray:  # a point at least `margin` inside the walls
                 lim = half - margin
                 return rng.uniform(-lim, lim, size=2)
 
             partitions = []
             for _ in range(cfg.n_partitions):
                 for _ in range(100):
-                    xy = draw(cfg.partition_length / 2, cfg.partition_length / 2 + 0.8)
+                    xy = draw(cfg.partition_length / 2 + 0.8)
                     yaw = float(rng.choice([0.0, math.pi / 2]))
                     circles = _circles_of_segment(xy[0], xy[1], yaw, cfg.partition_length, PARTITION_THICKNESS)
                     if free(circles):
                         taken.extend(circles)
                         partitions.append((xy[0], xy[1], yaw))
                         break
-            target = draw(box_r, box_r + 0.3)
+            target = draw(box_r + 0.3)
             if not free([(*target, box_r)]):
                 continue
             taken.append((*target, box_r))
             start = None
             for _ in range(100):
-                xy = draw(drone_radius, 0.7)
+                xy = draw(0.7)
                 if math.hypot(*(xy - target)) >= cfg.min_start_distance and free([(*xy, drone_radius)], 0.5):
                     start = xy
                     break
@@ -125,7 +125,7 @@ class World:
                                     ("distractors", cfg.n_distractors, box_r)]:
                 for _ in range(n):
                     for _ in range(100):
-                        xy = draw(radius, radius + 0.3)
+                        xy = draw(radius + 0.3)
                         if free([(*xy, radius)]):
                             taken.append((*xy, radius))
                             placed[kind].append(xy)

@@ -122,13 +122,14 @@ def test_a_dagger_cell_counts_its_rounds_and_warms_up_the_critic(tiny_dataset, t
     manifest = json.loads((tiny_dataset / "manifest.json").read_text())
     relabel = json.loads((runs / "dagger" / "pretrain" / "depth" / "s0" / "round-1" / "dataset" /
                           "manifest.json").read_text())
-    assert r["method"] == "dagger" and r["critic_warmup"] == DAGGER["critic_warmup"]
+    assert r["method"] == "dagger" and all(r[k] == v for k, v in DAGGER["finetune"].items())
     assert [x["round"] for x in r["rounds"]] == list(range(1, DAGGER["pretrain"]["rounds"] + 1))
     # Every env step counts: the source's dataset, the agent's own flights, and Phase 3.
     assert r["relabel_steps"] == relabel["counts"]["steps"] > 0
     assert r["dataset_steps"] == manifest["counts"]["steps"] + r["relabel_steps"]
     assert r["timesteps"] == r["dataset_steps"] + r["finetune_timesteps"]
-    assert (results / "dagger-search-depth-s0.json").is_file() and not (results / "proposed-search-depth-s0.json").exists()
+    assert (results / "dagger-search-depth-s0.json").is_file()
+    assert not (results / "proposed-search-depth-s0.json").exists()
     # Round 0 is the proposed cell's Phase 2, fitted once: its seconds count in dagger's.
     paper = json.loads((runs / "pretrain" / "depth" / "s0" / "summary.json").read_text())
     dagger = json.loads((runs / "dagger" / "pretrain" / "depth" / "s0" / "summary.json").read_text())

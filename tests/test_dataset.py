@@ -73,7 +73,7 @@ def test_a_lone_shard_describes_itself_with_foxglove_schemas(tiny_dataset):
         schemas = {s.name for s in summary.schemas.values()}
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert {"foxglove.RawImage", "foxglove.FrameTransform", "foxglove.CameraCalibration", "dronekt.Step"} <= schemas
-    assert summary.compression if hasattr(summary, "compression") else True
+    assert summary.chunk_indexes and {c.compression for c in summary.chunk_indexes} == {"zstd"}  # mcap's default
     assert json.loads(meta["dronekt"]["description"])["env_config"]["room_size"] == 4.0
     assert len(json.loads(meta["dronekt"]["episodes"])) == 3
 

@@ -2,6 +2,8 @@
 
 import json
 import math
+import subprocess
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -24,6 +26,14 @@ def test_check_env(env_id):
     gym_check_env(env.unwrapped)
     sb3_check_env(env.unwrapped, warn=True)
     env.close()
+
+
+def test_the_package_and_its_config_load_without_the_simulator_or_torch():
+    code = ("import sys, gymnasium, pipeline.config; print(sorted(m for m in ('pybullet', 'torch', "
+            "'stable_baselines3', 'lightning') if m in sys.modules), "
+            "'dronekt/TargetSearch-RGB-v0' in gymnasium.registry)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["[]", "True"]
 
 
 def _rollout(seed, actions, view="rgbd"):

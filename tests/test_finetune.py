@@ -12,10 +12,12 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
 from pipeline.config import ppo_config
+from pipeline.dataset import Dataset
+from pipeline.env import DroneEnv
 from pipeline.finetune import finetune
 from pipeline.policies import logits_and_value
-from pipeline.pretrain import pretrain
-from pipeline.train import load_agent
+from pipeline.pretrain import TransferDataModule, pretrain
+from pipeline.train import SourceView, load_agent
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -132,3 +134,42 @@ def test_critic_warmup_trains_only_the_critic_and_is_off_by_default(pretrained, 
     assert changed(plain.run_dir) == (True, True) and plain.summary["critic_warmup"] == 0
     with pytest.raises(ValueError, match="critic_warmup"):
         finetune(pretrained, 0, tmp_path / "bad", ppo, critic_warmup=-1)
+
+
+def test_the_source_view_of_each_step_is_that_of_the_state_the_action_was_taken_in():
+    env = SourceView(DroneEnv(task="search-depth", config="tiny", extra_views=("nav",)))
+    _, info = env.reset(seed=5)
+    before = info["views"]["nav"]
+    for _ in range(3):
+        _, _, _, _, info = env.step(0)
+        assert np.array_equal(info["source_obs"], before) and info["source_obs"].shape == (194,)
+        before = info["views"]["nav"]
+    env.close()
+
+
+def test_distillation_pulls_the_agent_to_the_source_and_is_off_by_default(pretrained, tiny_dataset, tmp_path):
+    """Three tiny iterations with a weight that dwarfs PPO's loss: on the source's own states the
+    agent ends closer to the source's action distribution than without the term."""
+    source, _ = load_agent(json.loads((tiny_dataset / "manifest.json").read_text())["source"]["path"])
+    dm = TransferDataModule(tiny_dataset, "rgb", val_fraction=0.5)
+    dm.setup()
+    ds = Dataset(tiny_dataset)
+    obs = dm.batch(torch.arange(len(ds)))[0]
+    nav = torch.tensor(np.array([r["step"].source_obs for e in ds.episodes for r in ds.steps(e.index)]))
+
+    def kl_to_source(run):
+        agent, _ = load_agent(run)
+        with torch.no_grad():
+            target = torch.log_softmax(logits_and_value(source.policy, nav)[0], -1)
+            mine = torch.log_softmax(logits_and_value(agent.policy, obs)[0], -1)
+        return float((target.exp() * (target - mine)).sum(-1).mean())
+
+    ppo = ppo_config("tiny", max_steps=384)
+    taught = finetune(pretrained, 0, tmp_path / "taught", ppo, distill=50.0, distill_iterations=2)
+    plain = finetune(pretrained, 0, tmp_path / "plain", ppo)
+    assert kl_to_source(taught.run_dir) < 0.8 * kl_to_source(plain.run_dir)
+    s = taught.summary
+    assert s["method"] == "dagger" and s["distill"] == 50.0 and len(s["distill_kl"]) == 2  # 0 after two updates
+    assert plain.summary["distill"] == 0 and "distill_kl" not in plain.summary and plain.summary["method"] == "proposed"
+    with pytest.raises(ValueError, match="distill"):
+        finetune(pretrained, 0, tmp_path / "bad", ppo, distill=-1.0)

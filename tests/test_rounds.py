@@ -83,6 +83,11 @@ def test_rounds_can_start_from_a_finished_phase_2_and_count_its_seconds(round_ru
     zero = s["rounds"][0]
     assert zero["from"] == str(first) and zero["epochs"] == r0["epochs"] and zero["seconds"] == r0["wall_seconds"]
     assert s["epochs"] == r0["epochs"] + s["rounds"][1]["epochs"] and s["wall_seconds"] > r0["wall_seconds"]
+    # Without rounds it is the same fit at another temperature.
+    cooler = pretrain(tiny_dataset, "depth", tmp_path / "cool", eval_episodes=0, round0=first, temperature=0.25)
+    assert cooler["epochs"] == r0["epochs"] and not cooler["rounds"][1:]
+    again, _ = load_agent(tmp_path / "cool" / "model.zip")
+    assert torch.allclose(again.policy.action_net.weight, fitted.policy.action_net.weight * 2)
     # A run with rounds of its own is not a round 0, and round0 is not an init.
     with pytest.raises(ValueError, match="not round 0"):
         pretrain(tiny_dataset, "depth", tmp_path / "x", rounds=1, round_episodes=3, workers=1, round0=round_run[0])

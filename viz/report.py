@@ -18,10 +18,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-from pipeline.config import PPOConfig  # noqa: E402
+from pipeline.config import SENSORS, PPOConfig  # noqa: E402
 from viz.curves import ema  # noqa: E402
 
-SENSORS = ("depth", "rgbd", "rgb")
 TRANSFER = ("proposed", "dagger")  # the paper's method; ours beyond it (relabel rounds, critic warm-up)
 RULE_ITERATIONS = PPOConfig().patience  # the stopping rule: success >= 90 % in 5 consecutive iterations
 TASK_NAMES = {"navigation": "navigation (the source: depth grid + target)", "search-depth": "target search, depth",
@@ -258,10 +257,11 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
               "a slower or shared host changes far less than wall seconds; \"not recorded\" where a result "
               "file predates them. " + when(rs), ""]
     if "dagger" in shown:
-        lines += ["Rows \"SENSOR, dagger\": the method beyond the paper (docs/dagger.md): the same dataset, then "
-                  "Phase 2's relabel rounds (the agent flies, the source labels) and a critic warm-up in Phase 3. "
-                  "Its steps count the rounds' flights, its Phase 2 seconds the rounds' flights and fits, and "
-                  "Table 5 gives its agent after the last round.", ""]
+        lines += ["Rows \"SENSOR, dagger\": the method beyond the paper (docs/dagger.md, settings in "
+                  "`pipeline.config.DAGGER`): the same dataset and Phase 2 fit, then relabel rounds (the agent "
+                  "flies, the source labels its states), the policy sharpened to a temperature, and Phase 3's "
+                  "aids (a critic warm-up). Its steps count the rounds' flights, its Phase 2 seconds the fit's, "
+                  "the rounds' flights and their fits, and Table 5 gives its agent after the last round.", ""]
 
     # The stopping rule needs RULE_ITERATIONS of fine-tuning even from a perfect pre-trained agent,
     # so the proposed method can never cost fewer steps than its dataset plus those rollouts.
