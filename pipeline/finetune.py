@@ -81,7 +81,7 @@ class Distillation(BaseCallback):
     def __init__(self, source, weight: float, iterations: int, temperature: float = 1.0) -> None:
         super().__init__()
         self.source, self.weight, self.iterations, self.temperature = source, weight, iterations, temperature
-        self.updates, self.current, self.kl, self.sums = 0, 0.0, [], None  # kl: the term's mean over each update
+        self.updates, self.current, self.weighed = 0, 0.0, []  # weighed: each weighed update's KL values
 
     def _on_training_start(self) -> None:
         buffer, policy = self.model.rollout_buffer, self.model.policy
@@ -109,6 +109,8 @@ class Distillation(BaseCallback):
         # The rollout buffer flattens (step, env) rows env-major; so do the logits.
         self.targets = F.log_softmax(torch.as_tensor(self.logits.swapaxes(0, 1).reshape(-1, self.logits.shape[-1])), -1)
         self.sums = []
+        if self.current:
+            self.weighed.append(self.sums)
 
     def add_gradient(self) -> None:
         policy = self.model.policy
@@ -121,13 +123,12 @@ class Distillation(BaseCallback):
         (self.current * kl).backward()
         self.sums.append(kl.item())
 
-    def _on_rollout_start(self) -> None:  # after each update: its mean KL, while the term weighed
-        if self.updates and self.current and self.sums is not None:
-            self.kl.append(round(float(np.mean(self.sums)), 5) if self.sums else None)
-        self.sums = None
+    @property
+    def kl(self) -> list[float | None]:
+        """The term's mean KL in each update while it weighed (None where the actor was frozen)."""
+        return [round(float(np.mean(sums)), 5) if sums else None for sums in self.weighed]
 
     def _on_training_end(self) -> None:
-        self._on_rollout_start()
         self.hook.remove()
 
 
