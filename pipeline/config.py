@@ -254,12 +254,11 @@ FINETUNE_OVERRIDES: dict[str, Any] = dict(learning_rate=1e-4, ent_coef=0.001, ta
 
 # The `dagger` method of the grid (beyond the paper): the proposed method's dataset and Phase 2 fit
 # (round 0), then relabel rounds in Phase 2 (pretrain's keyword arguments) and fine-tuning aids in
-# Phase 3 (finetune's). Chosen on depth seed 0 (docs/dagger.md, "Measurements"): the sharpened
-# agent flies one round of 50 episodes, the labels of its states that hide the target are left out
-# of the policy loss, and the critic warms up for 2 iterations; 15 iterations against 22.
-# Distillation (weight 1 over 10 updates) made it worse there, so it stays off. On the grid's seeds
-# 0-1 it lifts zero-shot success in every cell but slows Phase 3 where that stays below ~90 %.
-DAGGER: dict[str, Any] = {"pretrain": dict(temperature=0.25, rounds=1, round_episodes=50, round_epochs=10,
+# Phase 3 (finetune's). Chosen in docs/dagger.md, "Measurements": the agent, sharpened to T = 0.5,
+# flies one round of 50 episodes, the labels of its states that hide the target are left out of the
+# policy loss, and the critic warms up for 2 iterations. T = 0.25 lifted zero-shot success more but
+# stalled Phase 3 on half the cells; distillation (weight 1 over 10 updates) made it worse, so it is off.
+DAGGER: dict[str, Any] = {"pretrain": dict(temperature=0.5, rounds=1, round_episodes=50, round_epochs=10,
                                            gap_weight=0.0),
                           "finetune": dict(critic_warmup=2, distill=0.0, distill_iterations=10)}
 
