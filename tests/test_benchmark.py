@@ -7,7 +7,7 @@ import pytest
 
 from pipeline.benchmark import check_source, plan, run_grid
 from pipeline.config import DAGGER, PRESETS, PRETRAIN_PRESETS, TRAIN_PRESETS, env_config, pretrain_config
-from viz.report import build_report, load_results
+from viz.report import build_report, load_results, mean_seconds
 
 
 def _result(method, task, seed, converged=True, seconds=100.0, steps=1000, **extra):
@@ -50,7 +50,14 @@ def test_report_means_spreads_reductions_and_missing_cells(tmp_path):
     assert "missing" in depth
     assert "| target search, RGB | 0, 1, 2* |" in text
     assert "| s0: 1,000 (-), s1: 3,000 (25 %), s2: 9,999 (-) |" in text  # per seed, with the hypervisor's share
-    assert (tmp_path / "fig2_baseline.png").is_file() and (tmp_path / "fig3_finetune.png").is_file()
+    for fig in ("fig2_baseline.png", "fig3_finetune.png", "fig4_seconds.png"):
+        assert (tmp_path / fig).is_file() and f"]({fig})" in text
+    def runs(method, task):
+        return [r for r in load_results(results) if (r["method"], r["task"]) == (method, task)]
+
+    # Fig. 4's bars: the converged baselines' mean, and the transfer's mean seconds per phase.
+    assert mean_seconds(runs, "search-rgb") == {"baseline": 2000.0, "proposed": [10.0, 20.0, 170.0]}
+    assert mean_seconds(runs, "search-depth") == {"baseline": 500.0}
     assert "test cpu (2 cores)" in text
     phase2 = next(line for line in text.splitlines() if line.startswith("| rgb |") and "s0: 0.5, " in line)
     assert "s0: 0.5, constant (abc), s1: 0.5, constant (abc)" in phase2  # 20 s / 40 epochs, the rate, the code

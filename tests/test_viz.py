@@ -117,9 +117,10 @@ def test_the_blueprint_opens_on_frame_above_the_room_and_ids_are_unique(tiny_dat
         batch = chunk.to_record_batch()
         fields.update({name: batch.column(name).to_pylist()[-1] for name in batch.schema.names
                        if name.startswith(("TimePanelBlueprint:", "EyeControls3D:"))})
-    assert np.ravel(fields["TimePanelBlueprint:timeline"]).tolist() == ["frame"]
-    eye = np.ravel(fields["EyeControls3D:position"])
     room = Dataset(tiny_dataset).env_config
+    assert np.ravel(fields["TimePanelBlueprint:timeline"]).tolist() == ["frame"]
+    assert np.ravel(fields["TimePanelBlueprint:fps"]).tolist() == [room.agent_hz]  # it plays in real time
+    eye = np.ravel(fields["EyeControls3D:position"])
     assert eye[2] > room.wall_height and np.allclose(np.ravel(fields["EyeControls3D:look_target"]), 0)
 
 

@@ -1,4 +1,4 @@
-"""reports/REPORT.md: the paper's Tables 1-6 and Figs. 2-3, rebuilt from reports/results/*.json.
+"""reports/REPORT.md: the paper's Tables 1-6 and Figs. 2-3, and a Fig. 4 of seconds, from reports/results/*.json.
 
 Nothing in the report is typed by hand: every figure comes from a result file, and a cell
 without a finished run says so.
@@ -188,6 +188,64 @@ def fig3_transfer(runs, folder: Path) -> list[str]:
             "where each reaches the rule.", "", f"![{title}](fig3_finetune.png)", ""]
 
 
+PHASES = [("collect_seconds", "Phase 1: the source collects the dataset", "tab:green"),
+          ("pretrain_seconds", "Phase 2: supervised pre-training (and relabel rounds)", "tab:purple"),
+          ("finetune_seconds", "Phase 3: PPO fine-tuning", "tab:blue")]
+
+
+def mean_seconds(runs, task: str) -> dict[str, Any]:
+    """Mean wall seconds of the converged runs of a task: the baseline's total, each transfer method's
+    per phase (PHASES); a method without a converged run is left out."""
+    out: dict[str, Any] = {}
+    base = [r["wall_seconds"] for r in runs("baseline", task) if r["converged"]]
+    if base:
+        out["baseline"] = statistics.fmean(base)
+    for method in TRANSFER:
+        done = [r for r in runs(method, task) if r["converged"]]
+        if done:
+            out[method] = [statistics.fmean(r[key] for r in done) for key, *_ in PHASES]
+    return out
+
+
+def fig4_seconds(runs, folder: Path) -> list[str]:
+    """Fig. 4: where the seconds go. Per sensor, the mean wall seconds of PPO from scratch against each
+    transfer method's, stacked by phase, so that the time reduction the paper claims can be read off."""
+    title = "Fig. 4: from scratch against the transfer, in seconds"
+    present = [s for s in SENSORS if any(runs(m, f"search-{s}") for m in TRANSFER)]
+    if not present:
+        return [f"## {title}", "", "missing: no result files yet", ""]
+    fig, axes = plt.subplots(1, len(present), figsize=(4.2 * len(present), 3.6), dpi=110, squeeze=False)
+    for ax, sensor in zip(axes[0], present):
+        task = f"search-{sensor}"
+        seconds = mean_seconds(runs, task)
+        base = seconds.pop("baseline", None)
+        names = ["PPO from\nscratch", *("the paper's\ntransfer" if m == "proposed" else
+                                         "relabel rounds\n(dagger, ours)" for m in seconds)]
+        if base:
+            ax.bar(0, base, color="tab:grey", label="PPO from scratch")
+            ax.text(0, base, f"{base:,.0f} s", ha="center", va="bottom", fontsize=7)
+        for x, phases in enumerate(seconds.values(), start=1):
+            bottom = 0.0
+            for height, (_, label, color) in zip(phases, PHASES):
+                ax.bar(x, height, bottom=bottom, color=color, label=label)
+                bottom += height
+            note = f"{bottom:,.0f} s" + (f"\n-{100 * (1 - bottom / base):.0f} %" if base else "")
+            ax.text(x, bottom, note, ha="center", va="bottom", fontsize=7)
+        ax.set_xticks(range(len(names)), names, fontsize=7)
+        ax.set_title(TASK_NAMES[task], fontsize=9)
+        ax.margins(y=0.2)
+    axes[0][0].set_ylabel("wall seconds, mean of converged seeds")
+    handles = {label: h for ax in axes[0] for h, label in zip(*ax.get_legend_handles_labels())}
+    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=2, fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
+    fig.savefig(folder / "fig4_seconds.png")
+    plt.close(fig)
+    return [f"## {title}", "", "Mean wall seconds of the converged seeds, each transfer method stacked by phase; "
+            "the label above each bar gives its total and its reduction against PPO from scratch. Seconds depend "
+            "on the host: compare them with the dates under Table 2 in mind (Table 2 also gives the reduction in "
+            "CPU seconds).", "", f"![{title}](fig4_seconds.png)", ""]
+
+
 def build_report(results: str | Path = "reports/results", out: str | Path = "reports/REPORT.md") -> Path:
     rs = load_results(results)
     out = Path(out)
@@ -334,6 +392,6 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
                      f"{cell(p, 'finetune_timesteps')} | {PAPER['finetune_seconds'][sensor]:,} |")
     lines += [""]
 
-    lines += fig2_baseline(runs, out.parent) + fig3_transfer(runs, out.parent)
+    lines += fig2_baseline(runs, out.parent) + fig3_transfer(runs, out.parent) + fig4_seconds(runs, out.parent)
     out.write_text("\n".join(lines) + "\n")
     return out

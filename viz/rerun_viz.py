@@ -57,8 +57,9 @@ ACTION_COLORS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [
 ACTION_LABEL = "action taken: " + ", ".join(f"{i} {name}" for i, name in enumerate(ACTION_NAMES))
 
 
-def blueprint(room_size: float, relabel: bool = False) -> rrb.Blueprint:
-    """The 3D view opens above a corner of the room looking at its centre; the time panel on `frame`.
+def blueprint(room_size: float, agent_hz: float, relabel: bool = False) -> rrb.Blueprint:
+    """The 3D view opens above a corner of the room looking at its centre; the time panel on `frame`,
+    which the viewer plays from the first episode's first frame at the agent's rate (real time).
     A relabel round (the target agent flew, the source labelled) adds the actor's probabilities
     and where the two differ."""
     eye = rrb.EyeControls3D(position=[-0.9 * room_size, -1.1 * room_size, 1.3 * room_size], look_target=[0, 0, 0],
@@ -83,7 +84,7 @@ def blueprint(room_size: float, relabel: bool = False) -> rrb.Blueprint:
             ),
             column_shares=[3, 1, 2],
         ),
-        rrb.TimePanel(timeline="frame", state="expanded"),
+        rrb.TimePanel(timeline="frame", state="expanded", fps=agent_hz),
         collapse_panels=True,
     )
 
@@ -157,7 +158,7 @@ def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str
     tmp = out.with_name(out.name + ".tmp")
     rec.save(tmp)
     relabel = ds.manifest.get("kind") == "relabel"
-    rec.send_blueprint(blueprint(cfg.room_size, relabel))
+    rec.send_blueprint(blueprint(cfg.room_size, cfg.agent_hz, relabel))
     rec.send_recording_name(f"{ds.root.name}: episodes {', '.join(str(e.index) for e in episodes)}")
     _log_series_styles(rec, relabel)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -184,7 +185,8 @@ def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str
             eye, rotation = camera_pose(pos, quat, CAMERA_OFFSET)
             rec.log("world/camera", rr.Transform3D(translation=eye, mat3x3=rotation))
             rec.log("world/camera/rgb", rr.Image(record["rgb"]))
-            rec.log("world/camera/depth", rr.DepthImage(record["depth_mm"], meter=1000.0,
+            # Back-projected into the 3D view as sparse points, so that the scene behind them shows.
+            rec.log("world/camera/depth", rr.DepthImage(record["depth_mm"], meter=1000.0, point_fill_ratio=0.2,
                                                         depth_range=[0.0, cfg.depth_range * 1000]))
             probs = softmax(step.logits)
             for name, prob in zip(ACTION_NAMES, probs):
