@@ -46,6 +46,7 @@ def test_episode_recording_has_one_row_per_step(tiny_dataset, tmp_path):
     for entity in ["/plots/reward", "/plots/value", "/plots/action", "/plots/action_prob/forward"]:
         assert rows[entity] == n and "Scalars:scalars" in columns[entity], entity
     assert "Boxes3D:centers" in columns["/world/target"]
+    assert _series_name(out, "/plots/value") == "value v_t (source)"
 
 
 def test_rollout_recording(tiny_source, tmp_path):
@@ -54,6 +55,13 @@ def test_rollout_recording(tiny_source, tmp_path):
     _verify(out)
     rows, _ = _read(out)
     assert result["episodes"] == [0, 1] and rows["/world/camera/rgb"] == result["steps"]
+    assert _series_name(out, "/plots/value") == "value v_t (agent)"  # the agent that flew labelled itself
+
+
+def _series_name(rrd, entity):
+    names = [chunk.to_record_batch().column("SeriesLines:names").to_pylist() for chunk in RrdReader(rrd).stream()
+             if chunk.entity_path == entity and chunk.is_static]
+    return np.ravel(names[0]).tolist()[0]
 
 
 def test_curves_png_has_one_line_per_run(tiny_source, tmp_path):

@@ -57,7 +57,13 @@ ACTION_COLORS = [[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40], [
 ACTION_LABEL = "action taken: " + ", ".join(f"{i} {name}" for i, name in enumerate(ACTION_NAMES))
 
 
-def blueprint(room_size: float, agent_hz: float, relabel: bool = False) -> rrb.Blueprint:
+def labeller(ds: Dataset) -> str:
+    """Whose logits and value a dataset logs: the source's (a collection, a relabel round) or, in a
+    rollout of any checkpoint (kind `eval`), the flying agent's own."""
+    return "agent" if ds.manifest.get("kind") == "eval" else "source"
+
+
+def blueprint(room_size: float, agent_hz: float, relabel: bool = False, labels: str = "source") -> rrb.Blueprint:
     """The 3D view opens above a corner of the room looking at its centre; the time panel on `frame`,
     which the viewer plays from the first episode's first frame at the agent's rate (real time).
     A relabel round (the target agent flew, the source labelled) adds the actor's probabilities
@@ -72,7 +78,7 @@ def blueprint(room_size: float, agent_hz: float, relabel: bool = False) -> rrb.B
                 rrb.Spatial2DView(name="depth", origin="world/camera/depth"),
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(name="source's action probabilities" + (" (the labels)" if relabel else ""),
+                rrb.TimeSeriesView(name=f"{labels}'s action probabilities" + (" (the labels)" if relabel else ""),
                                    origin="plots/action_prob", plot_legend=rrb.PlotLegend("LeftTop")),
                 *([rrb.TimeSeriesView(name="actor's action probabilities (it flew)", origin="plots/actor_prob",
                                       plot_legend=rrb.PlotLegend("LeftTop")),
@@ -95,7 +101,7 @@ def softmax(logits) -> np.ndarray:
     return p / p.sum()
 
 
-def _log_series_styles(rec: rr.RecordingStream, relabel: bool) -> None:
+def _log_series_styles(rec: rr.RecordingStream, relabel: bool, labels: str) -> None:
     for name, color in zip(ACTION_NAMES, ACTION_COLORS):
         rec.log(f"plots/action_prob/{name}", rr.SeriesLines(colors=[color], names=[f"P({name})"]), static=True)
         if relabel:
@@ -104,7 +110,7 @@ def _log_series_styles(rec: rr.RecordingStream, relabel: bool) -> None:
     if relabel:
         rec.log("plots/disagreement", rr.SeriesLines(colors=[[200, 0, 0]], names=[
             "total variation between the two: 0 the same, 1 no action in common"]), static=True)
-    rec.log("plots/value", rr.SeriesLines(colors=[[0, 0, 0]], names=["value v_t (source)"]), static=True)
+    rec.log("plots/value", rr.SeriesLines(colors=[[0, 0, 0]], names=[f"value v_t ({labels})"]), static=True)
     rec.log("plots/reward", rr.SeriesLines(colors=[[230, 159, 0]], names=["reward r_t"]), static=True)
     rec.log("plots/action", rr.SeriesPoints(colors=[[0, 114, 178]], names=[ACTION_LABEL], markers=["circle"],
                                             marker_sizes=[3.0]), static=True)
@@ -158,9 +164,10 @@ def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str
     tmp = out.with_name(out.name + ".tmp")
     rec.save(tmp)
     relabel = ds.manifest.get("kind") == "relabel"
-    rec.send_blueprint(blueprint(cfg.room_size, cfg.agent_hz, relabel))
+    labels = labeller(ds)
+    rec.send_blueprint(blueprint(cfg.room_size, cfg.agent_hz, relabel, labels))
     rec.send_recording_name(f"{ds.root.name}: episodes {', '.join(str(e.index) for e in episodes)}")
-    _log_series_styles(rec, relabel)
+    _log_series_styles(rec, relabel, labels)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     rec.log("world/drone/body", rr.Ellipsoids3D(half_sizes=[[0.15, 0.15, 0.05]], colors=[40, 40, 40],
                                                 fill_mode="solid"), static=True)
