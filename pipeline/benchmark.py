@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.config import DAGGER, FINETUNE_OVERRIDES, env_config, ppo_config, pretrain_config
-from pipeline.runinfo import read_json, sha256, write_json
+from pipeline.runinfo import CHECKPOINT, read_json, sha256, write_json
 
 BASELINE_TASKS = ("navigation", "search-depth", "search-rgbd", "search-rgb")
 METHODS = ("baseline", "proposed", "dagger")
@@ -52,10 +52,12 @@ def _revision(run_dir: Path) -> str:
     return (run_dir / "git_revision.txt").read_text().strip()
 
 
-def _fresh(path: Path) -> Path:
-    """A run folder without a summary is a half-finished run: start it again from nothing."""
+def _fresh(path: Path, resumable: bool = False) -> Path:
+    """A run folder without a summary is a half-finished run: a PPO run (`resumable`) with a
+    checkpoint goes on from it, anything else starts again from nothing."""
     if path.exists() and not (path / "summary.json").exists():
-        shutil.rmtree(path)
+        if not (resumable and (path / CHECKPOINT / "state.json").exists()):
+            shutil.rmtree(path)
     return path
 
 
@@ -115,16 +117,16 @@ def check_source(dataset: Path, source: Path) -> str:
 def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, max_steps: int | None) -> dict:
     from pipeline.train import train
 
-    out = _fresh(runs / "baseline" / task / f"s{seed}")
+    out = _fresh(runs / "baseline" / task / f"s{seed}", resumable=True)
     env, ppo = env_config(config), ppo_config(config, max_steps=max_steps)
     if (out / "summary.json").exists():
         check_settings(out, {"task": task, "seed": seed, "env": env.to_dict(), "ppo": ppo.to_dict()})
         s = read_json(out / "summary.json")
     else:
-        s = train(task, seed, out, env, ppo).summary
+        s = train(task, seed, out, env, ppo, resume=True).summary
     result = {"task": task, "method": "baseline", "seed": seed, "converged": s["converged"],
               "timesteps": s["timesteps"], "wall_seconds": s["wall_seconds"], "cpu_seconds": s.get("cpu_seconds"),
-              "iterations": s["iterations"],
+              "iterations": s["iterations"], "resumed": s.get("resumed", []),
               "config": config, "env": _world(out), "curve": _curve(out), "cpu_steal": s.get("cpu_steal"),
               "machine": s["machine"], "git_revision": _revision(out), "finished_utc": finished_utc(out)}
     write_json(result_path(results, "baseline", task, seed), result)
@@ -165,14 +167,14 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
         pre = pretrain_cell(runs / method, method, dataset, sensor, seed, config, workers, round0=str(pre))
     folders = runs if method == "proposed" else runs / method
     pre_summary, pre_config = read_json(pre / "summary.json"), read_json(pre / "config.json")
-    fine = _fresh(folders / "finetune" / sensor / f"s{seed}")
+    fine = _fresh(folders / "finetune" / sensor / f"s{seed}", resumable=True)
     ppo = ppo_config(config, **FINETUNE_OVERRIDES, max_steps=max_steps)
     aids = DAGGER["finetune"] if method == "dagger" else {"critic_warmup": 0}  # the paper's: none
     if (fine / "summary.json").exists():
         check_settings(fine, {"pretrained": str(pre), "seed": seed, "ppo": ppo.to_dict(), **aids})
         s = read_json(fine / "summary.json")
     else:
-        s = finetune(pre, seed, fine, ppo, **aids).summary
+        s = finetune(pre, seed, fine, ppo, **aids, resume=True).summary
     keys = ["converged", "collect_seconds", "pretrain_seconds", "finetune_seconds", "pretrain_epochs",
             "pretrain_policy_loss", "pretrain_value_loss", "pretrain_success_rate", "dataset_steps",
             "dataset_success_rate", "finetune_timesteps", "iterations"]
@@ -181,6 +183,7 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
               for r in pre_summary.get("rounds", [])[1:]]
     result = {"task": f"search-{sensor}", "method": method, "seed": seed, **{k: s[k] for k in keys},
               "relabel_steps": pre_summary.get("relabel_steps", 0), "rounds": rounds, **aids,
+              "resumed": s.get("resumed", []),
               **{k: s.get(k) for k in cpu_keys}, "timesteps": s["total_timesteps"], "wall_seconds": s["total_seconds"],
               "cpu_seconds": s.get("total_cpu_seconds"), "pretrain_best_epoch": pre_summary["best_epoch"],
               "pretrain_seconds_per_epoch": pre_summary.get("seconds_per_epoch"),

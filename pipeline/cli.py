@@ -75,7 +75,7 @@ def _train(args: argparse.Namespace) -> None:
     world = env_config(args.config, **_world_overrides(args.set))
     result = train(args.task, args.seed, out, world, ppo, arch=args.arch,
                    progress_bar=not args.no_progress and sys.stdout.isatty(), device=args.device,
-                   overwrite=args.overwrite)
+                   overwrite=args.overwrite, resume=args.resume, checkpoint_every=args.checkpoint_every)
     s = result.summary
     print(f"{args.task} seed {args.seed}: {'converged' if s['converged'] else 'NOT converged'} after "
           f"{s['timesteps']} steps, {s['iterations']} iterations, {s['wall_seconds']:.0f} s -> {result.run_dir}")
@@ -187,7 +187,7 @@ def _finetune(args: argparse.Namespace) -> None:
     s = finetune(args.pretrained, args.seed, out, ppo, sensor=args.sensor,
                  progress_bar=not args.no_progress and sys.stdout.isatty(), device=args.device,
                  overwrite=args.overwrite, critic_warmup=args.critic_warmup,
-                 distill=args.distill, distill_iterations=args.distill_iterations).summary
+                 distill=args.distill, distill_iterations=args.distill_iterations, resume=args.resume).summary
     print(f"{s['task']}: {'converged' if s['converged'] else 'NOT converged'}; "
           f"phase 1 {s['collect_seconds']:.0f} s ({s['dataset_steps']} steps), phase 2 {s['pretrain_seconds']:.0f} s "
           f"({s['pretrain_epochs']} epochs), phase 3 {s['finetune_seconds']:.0f} s ({s['finetune_timesteps']} steps); "
@@ -237,6 +237,8 @@ def _benchmark(args: argparse.Namespace) -> None:
 
 
 OVERWRITE_HELP = "replace the run already in --out (its folder is cleared first); without it, it is refused"
+RESUME_HELP = ("continue the killed run in --out from its last checkpoint (the same command again, "
+               "with --resume); a run without one starts over")
 DEVICE_HELP = "auto (a CUDA GPU for the CNNs where there is one, else the CPU), cpu or cuda[:N]"
 
 
@@ -270,6 +272,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="change PPOConfig fields, e.g. --ppo learning_rate=1e-4 (baselines keep the defaults)")
     t.add_argument("--device", default="auto", help=DEVICE_HELP)
     t.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
+    t.add_argument("--resume", action="store_true", help=RESUME_HELP)
+    t.add_argument("--checkpoint-every", type=int, default=1, metavar="N",
+                   help="save checkpoint/ every N iterations, to --resume from (0: never)")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
 
@@ -362,6 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="updates over which the distillation weight falls linearly to 0")
     f.add_argument("--device", default="auto", help=DEVICE_HELP)
     f.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
+    f.add_argument("--resume", action="store_true", help=RESUME_HELP)
     f.add_argument("--no-progress", action="store_true")
     f.set_defaults(func=_finetune)
 

@@ -39,6 +39,12 @@ def pretrained_run(path: str | Path, sensor: str | None = None) -> tuple[Any, di
     return model, meta, summary
 
 
+def iterations_done(model) -> int:
+    """Rollouts collected so far, the one about to train included; counted from the step count, which
+    a resumed run restores from its checkpoint, so the aids' schedules go on where they were."""
+    return model.num_timesteps // (model.n_steps * model.n_envs)
+
+
 class CriticWarmup(BaseCallback):
     """For the first `iterations` PPO updates only the critic learns; the actor is frozen (PIRLNav,
     Ramrakhya et al. 2023). Phase 2's value head fits the source's values, which belong to the
@@ -59,7 +65,7 @@ class CriticWarmup(BaseCallback):
         return [p for part in parts for p in part.parameters()]
 
     def _on_rollout_end(self) -> None:  # just before each update
-        self.updates += 1
+        self.updates = iterations_done(self.model)
         for p in self.actor_parameters():
             p.requires_grad_(self.updates > self.iterations)
 
@@ -104,7 +110,7 @@ class Distillation(BaseCallback):
         return True
 
     def _on_rollout_end(self) -> None:  # just before each update
-        self.updates += 1
+        self.updates = iterations_done(self.model)
         self.current = self.weight * max(0.0, 1 - (self.updates - 1) / self.iterations)
         # The rollout buffer flattens (step, env) rows env-major; so do the logits.
         self.targets = F.log_softmax(torch.as_tensor(self.logits.swapaxes(0, 1).reshape(-1, self.logits.shape[-1])), -1)
@@ -142,10 +148,11 @@ def pretrained_source(pre: dict[str, Any]):
 def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig | None = None,
              sensor: str | None = None, progress_bar: bool = False, callbacks=None, device: str = "auto",
              overwrite: bool = False, critic_warmup: int = 0, distill: float = 0.0,
-             distill_iterations: int = 10) -> RunResult:
+             distill_iterations: int = 10, resume: bool = False) -> RunResult:
     """Phase 3 from a Phase 2 run folder. `critic_warmup` N > 0 freezes the actor for the first N
     iterations (CriticWarmup); `distill` W > 0 adds the KL to the source, weighed W at first and
-    0 after `distill_iterations` (Distillation). 0 for both, the default, is the paper's fine-tuning."""
+    0 after `distill_iterations` (Distillation). 0 for both, the default, is the paper's fine-tuning.
+    `resume` continues a killed run in `out` from its checkpoint (train's `resume`)."""
     if not isinstance(critic_warmup, int) or isinstance(critic_warmup, bool) or critic_warmup < 0:
         raise ValueError(f"finetune critic_warmup must be a non-negative integer, got {critic_warmup!r}")
     check_number("finetune distill", distill, zero=True)
@@ -162,7 +169,7 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
     result = train(meta["task"], seed, out, cfg, ppo, arch=meta["arch"], init_from=model, progress_bar=progress_bar,
                    extra_config={"phase": "finetune", "pretrained": str(pretrained), **settings},
                    callbacks=[*aids, *(callbacks or [])], device=device, overwrite=overwrite,
-                   source_view=bool(distill))
+                   source_view=bool(distill), resume=resume)
     s = result.summary
     if distill:
         s["distill_kl"] = aids[-1].kl  # the term's mean KL in each update while it weighed

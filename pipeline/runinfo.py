@@ -9,6 +9,7 @@ import platform
 import shutil
 import subprocess
 import sys
+from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
@@ -100,6 +101,10 @@ def sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def utc_now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
 def write_json(path: str | Path, data: Any) -> None:
     """Written under a temporary name and renamed, so a reader never sees half a file."""
     path = Path(path)
@@ -118,6 +123,7 @@ def read_json(path: str | Path) -> Any:
         raise ValueError(f"{path}: not valid JSON ({err})") from None
 
 
+CHECKPOINT = "checkpoint"  # the run folder's sub-folder that a killed PPO run resumes from
 RUN_FILES = ("config.json", "command.txt", "git_revision.txt")  # what marks a folder as a run's
 
 

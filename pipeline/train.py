@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import csv
+import json
 import math
 import os
+import shutil
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -22,6 +24,7 @@ from pipeline.config import EnvConfig, PPOConfig, check_number, env_config
 from pipeline.env import TASKS, DroneEnv, check_task
 from pipeline.policies import policy_spec
 from pipeline.runinfo import (
+    CHECKPOINT,
     SEED_BASE,
     cpu_jiffies,
     cpu_seconds,
@@ -29,6 +32,7 @@ from pipeline.runinfo import (
     read_json,
     start_run,
     steal_fraction,
+    utc_now,
     write_json,
 )
 from pipeline.views import observation_space
@@ -66,23 +70,36 @@ class StoppingRule:
 
 
 class IterationCallback(BaseCallback):
-    """Counts episodes per rollout, writes one progress.csv row per iteration, applies the rule."""
+    """Counts episodes per rollout, writes one progress.csv row per iteration, applies the rule,
+    and every `checkpoint_every` iterations saves a checkpoint (`save_checkpoint`).
 
-    def __init__(self, run_dir: Path, rule: StoppingRule, stop_on_rule: bool = True) -> None:
+    `resumed` (a checkpoint's state) continues a killed run: its iterations, rows, streak and seconds
+    go on from the checkpoint, and progress.csv keeps only the rows up to it."""
+
+    def __init__(self, run_dir: Path, rule: StoppingRule, stop_on_rule: bool = True, checkpoint_every: int = 0,
+                 cpu_so_far=None, resumed: dict[str, Any] | None = None) -> None:
         super().__init__()
+        self.run_dir = run_dir
         self.path = run_dir / "progress.csv"
         self.rule = rule
         self.stop_on_rule = stop_on_rule
-        self.iteration = 0
+        self.checkpoint_every = checkpoint_every
+        self.cpu_so_far = cpu_so_far
+        self.resumed = resumed
+        self.iteration = resumed["iteration"] if resumed else 0
         self.pending: dict[str, Any] | None = None  # the last rollout's row, waiting for its losses
-        self.rows: list[dict[str, Any]] = []
+        self.rows: list[dict[str, Any]] = read_progress(self.path)[:self.iteration] if resumed else []
         self.converged_row: dict[str, Any] | None = None
+        if resumed:
+            rule.streak = resumed["streak"]
 
     def _on_training_start(self) -> None:
-        self.t0 = time.perf_counter()
+        self.t0 = time.perf_counter() - (self.resumed["wall_seconds"] if self.resumed else 0.0)
         self.jiffies0 = cpu_jiffies()
-        with open(self.path, "w", newline="") as f:
-            csv.writer(f).writerow(PROGRESS_COLUMNS)
+        with open(self.path, "w", newline="") as f:  # a resumed run: the rows up to its checkpoint
+            writer = csv.writer(f)
+            writer.writerow(PROGRESS_COLUMNS)
+            writer.writerows([row[c] for c in PROGRESS_COLUMNS] for row in self.rows)
 
     def _on_rollout_start(self) -> None:
         self._flush()
@@ -130,9 +147,49 @@ class IterationCallback(BaseCallback):
         if self.rule.met and self.converged_row is None:
             self.converged_row = row
         self.pending = None
+        if self.checkpoint_every and not self.rule.met and self.iteration % self.checkpoint_every == 0:
+            save_checkpoint(self.model, self.run_dir, {
+                "iteration": self.iteration, "timesteps": int(self.num_timesteps), "streak": self.rule.streak,
+                "wall_seconds": row["wall_seconds"], "cpu_seconds": round(self.cpu_so_far(), 3),
+                "resumed": (self.resumed or {}).get("resumed", [])})
 
     def _on_training_end(self) -> None:
         self._flush()
+
+
+def read_progress(path: Path) -> list[dict[str, Any]]:
+    """progress.csv's rows as numbers."""
+    with open(path, newline="") as f:
+        return [{k: None if v == "" else int(v) if k in ("iteration", "timesteps", "episodes") else float(v)
+                 for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+def save_checkpoint(model: PPO, run_dir: Path, state: dict[str, Any]) -> None:
+    """`checkpoint/model-ITERATION.zip` (weights, optimiser, step count) and then `state.json` naming
+    it (written by rename): a run killed at any moment leaves the last complete pair to resume from."""
+    folder = run_dir / CHECKPOINT
+    folder.mkdir(exist_ok=True)
+    name = f"model-{state['iteration']}.zip"
+    model.save(folder / name)
+    write_json(folder / "state.json", {**state, "model": name, "saved_utc": utc_now()})
+    for old in folder.glob("model-*.zip"):
+        if old.name != name:
+            old.unlink()
+
+
+def resume_state(run_dir: Path, config: dict[str, Any]) -> dict[str, Any] | None:
+    """The checkpoint to resume `run_dir` from, or None where it has none (the run starts over).
+    Refuses a finished run and one made with other settings, so that nothing of it is lost."""
+    recorded = run_dir / "config.json"
+    if not recorded.is_file():
+        return None
+    if (run_dir / "summary.json").is_file():
+        raise ValueError(f"{run_dir}: the run has finished (summary.json); nothing to resume")
+    if read_json(recorded) != json.loads(json.dumps(config, default=str)):
+        raise ValueError(f"{run_dir}: made with other settings than this command's (its config.json); "
+                         "resume it with its own command (command.txt) or choose another --out")
+    state = run_dir / CHECKPOINT / "state.json"
+    return read_json(state) if state.is_file() else None
 
 
 class SourceView(gym.Wrapper):
@@ -155,8 +212,9 @@ class SourceView(gym.Wrapper):
 
 
 def make_vec_env(task: str, cfg: EnvConfig, n_envs: int, seed: int, subprocess: bool | None = None,
-                 source_view: bool = False):
-    """n_envs envs (in subprocesses when there is more than one), each seeded in the training range;
+                 source_view: bool = False, offset: int = 0):
+    """n_envs envs (in subprocesses when there is more than one), each seeded in the training range
+    (`offset` further on: a resumed run's envs do not fly its first worlds again);
     `source_view` adds SourceView."""
     check_task(task)
     if source_view:
@@ -166,7 +224,7 @@ def make_vec_env(task: str, cfg: EnvConfig, n_envs: int, seed: int, subprocess: 
     if subprocess is None:
         subprocess = n_envs > 1
     vec = SubprocVecEnv(fns) if subprocess else DummyVecEnv(fns)
-    vec.seed(SEED_BASE["train"] + seed * 1000)
+    vec.seed(SEED_BASE["train"] + seed * 1000 + offset)
     return VecMonitor(vec)
 
 
@@ -209,28 +267,52 @@ class RunResult:
 def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOConfig, arch: str | None = None,
           init_from: PPO | None = None, progress_bar: bool = False, extra_config: dict | None = None,
           callbacks: list[BaseCallback] | None = None, device: str = "auto", overwrite: bool = False,
-          source_view: bool = False) -> RunResult:
+          source_view: bool = False, resume: bool = False, checkpoint_every: int = 1) -> RunResult:
     """PPO until the stopping rule is met or ppo.max_steps env steps; writes a complete run folder.
     `device` "auto" trains a CNN on CUDA where there is a GPU (model.zip still loads on a CPU).
-    `source_view`: every step's info carries the source's view too (SourceView)."""
+    `source_view`: every step's info carries the source's view too (SourceView).
+
+    Every `checkpoint_every` iterations (0: never) the run saves `checkpoint/`; `resume` continues
+    a killed run in `out` from it (the same settings, or it is refused), or starts it where it has
+    none. A resumed run goes on from the checkpoint's iteration, steps, streak and seconds; the
+    iterations flown after the checkpoint are dropped and flown again (the summary's `resumed`)."""
     check_task(task)
+    if not isinstance(checkpoint_every, int) or isinstance(checkpoint_every, bool) or checkpoint_every < 0:
+        raise ValueError(f"checkpoint_every must be a non-negative integer, got {checkpoint_every!r}")
     device = resolve_device(device, task)
-    out = start_run(out, {"task": task, "seed": seed, "arch": arch, "env": env_cfg.to_dict(),
-                          "ppo": ppo.to_dict(), "device": device, **(extra_config or {})}, overwrite=overwrite)
+    config = {"task": task, "seed": seed, "arch": arch, "env": env_cfg.to_dict(), "ppo": ppo.to_dict(),
+              "device": device, **(extra_config or {})}
+    state = resume_state(Path(out), config) if resume else None
+    if state is None:
+        out = start_run(out, config, overwrite=overwrite or (resume and Path(out, "config.json").is_file()))
+    else:
+        out = Path(out)
+        dropped = max(0, len(read_progress(out / "progress.csv")) - state["iteration"])
+        state["resumed"] = [*state["resumed"], {"iteration": state["iteration"], "timesteps": state["timesteps"],
+                                                "dropped_iterations": dropped, "utc": utc_now()}]
     torch.set_num_threads(max(1, os.cpu_count() or 1))
     t_start, cpu_start = time.perf_counter(), cpu_seconds()
-    env = make_vec_env(task, env_cfg, ppo.n_envs, seed, source_view=source_view)
+    cpu_before = state["cpu_seconds"] if state else 0.0
+    resumes = len(state["resumed"]) if state else 0
+    env = make_vec_env(task, env_cfg, ppo.n_envs, seed, source_view=source_view, offset=resumes * ppo.n_envs)
     try:
         model = build_model(task, env, ppo, seed, arch, tensorboard_log=str(out / "tb"), env_cfg=env_cfg,
                             device=device)
-        if init_from is not None:
+        if state is not None:  # weights, optimiser and step count of the checkpoint
+            meta = model.dronekt
+            model = PPO.load(out / CHECKPOINT / state["model"], env=env, device=device)
+            model.policy.to(memory_format=torch.channels_last)
+            model.dronekt = meta
+            model.set_random_seed(seed + resumes)
+        elif init_from is not None:
             model.policy.load_state_dict(init_from.policy.state_dict())
         rule = StoppingRule(ppo.success_threshold, ppo.patience)
-        callback = IterationCallback(out, rule)
-        model.learn(total_timesteps=ppo.max_steps, callback=[*(callbacks or []), callback], progress_bar=progress_bar,
-                    tb_log_name="ppo")
+        callback = IterationCallback(out, rule, checkpoint_every=checkpoint_every, resumed=state,
+                                     cpu_so_far=lambda: cpu_before + cpu_seconds() - cpu_start)
+        model.learn(total_timesteps=ppo.max_steps - model.num_timesteps, callback=[*(callbacks or []), callback],
+                    progress_bar=progress_bar, tb_log_name="ppo", reset_num_timesteps=state is None)
     finally:
-        run_cpu_seconds = cpu_seconds() - cpu_start  # before close: the env subprocesses still count
+        run_cpu_seconds = cpu_before + cpu_seconds() - cpu_start  # before close: the env subprocesses still count
         env.close()
     model.save(out / "model.zip")
     end = callback.converged_row or (callback.rows[-1] if callback.rows else
@@ -238,14 +320,16 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
     summary = {
         "task": task, "seed": seed, "arch": model.dronekt["arch"], "converged": callback.converged_row is not None,
         "wall_seconds": end["wall_seconds"], "timesteps": int(end["timesteps"]), "iterations": end["iteration"],
-        "total_wall_seconds": round(time.perf_counter() - t_start, 3),
+        "total_wall_seconds": round(time.perf_counter() - t_start + (state["wall_seconds"] if state else 0.0), 3),
         # The whole run's CPU, env subprocesses included: on a noisy host it moves far less than wall seconds.
         "cpu_seconds": round(run_cpu_seconds, 3), "device": device,
         "final_success_rate": callback.rows[-1]["success_rate"] if callback.rows else None,
         "cpu_steal": steal_fraction(callback.jiffies0, cpu_jiffies()),
+        "resumed": state["resumed"] if state else [],
         "machine": machine(),
     }
     write_json(out / "summary.json", summary)
+    shutil.rmtree(out / CHECKPOINT, ignore_errors=True)  # finished: model.zip is the run's checkpoint
     return RunResult(out, summary)
 
 

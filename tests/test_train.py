@@ -3,6 +3,10 @@
 import csv
 import json
 import multiprocessing
+import os
+import signal
+import subprocess
+import sys
 import time
 
 import numpy as np
@@ -99,6 +103,38 @@ def test_tiny_run_writes_every_file(tiny_run):
     assert summary["converged"] is True and summary["iterations"] == 5 and summary["timesteps"] == 5 * 128
     config = json.loads((out / "config.json").read_text())
     assert config["env"]["room_size"] == env_config("tiny").room_size
+    assert summary["resumed"] == [] and not (out / "checkpoint").exists()  # finished: model.zip is enough
+
+
+def test_a_killed_run_resumes_from_its_checkpoint_without_losing_or_repeating_an_iteration(tmp_path):
+    out, n = tmp_path / "killed", 12  # 12 iterations of 128 steps; the rule cannot end it first
+    args = ["train", "--task", "navigation", "--config", "tiny", "--max-steps", str(n * 128), "--ppo",
+            "patience=100", "--out", str(out), "--no-progress"]
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    state = out / "checkpoint" / "state.json"
+    deadline = time.time() + 600
+    while time.time() < deadline and not (state.exists() and json.loads(state.read_text())["iteration"] >= 3):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)  # mid-run: no summary, a checkpoint of a finished iteration
+    proc.wait()
+    saved = json.loads(state.read_text())
+    assert not (out / "summary.json").exists() and saved["iteration"] < n
+    assert main([*args[:-3], "--max-steps", "999", "--out", str(out), "--resume"]) == 2  # other settings
+    assert json.loads(state.read_text()) == saved  # refused, and nothing touched
+    assert main([*args, "--resume"]) == 0
+    rows = list(csv.DictReader(open(out / "progress.csv")))
+    assert [int(r["iteration"]) for r in rows] == list(range(1, n + 1))  # none lost, none twice
+    assert [int(r["timesteps"]) for r in rows] == [128 * k for k in range(1, n + 1)]
+    assert all(float(a["wall_seconds"]) < float(b["wall_seconds"]) for a, b in zip(rows, rows[1:]))
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["timesteps"] == n * 128 and summary["iterations"] == n and not summary["converged"]
+    (resumed,) = summary["resumed"]
+    assert resumed["iteration"] == saved["iteration"] and resumed["timesteps"] == 128 * saved["iteration"]
+    assert summary["cpu_seconds"] > saved["cpu_seconds"] and not (out / "checkpoint").exists()
+    with pytest.raises(ValueError, match="finished"):
+        train("navigation", 0, out, env_config("tiny"), ppo_config("tiny", max_steps=n * 128, patience=100),
+              resume=True)
 
 
 def test_step_budget_ends_a_run_not_converged(tmp_path):
