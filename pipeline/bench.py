@@ -73,8 +73,10 @@ def print_table(results: dict, as_json: bool) -> None:
             print(f"{name:20s}{row}")
 
 
-def bench_collect(source: str, episodes: int = 20, workers=(1, 2)) -> dict:
-    """Collection steps/s against the same env stepping with the same workers and no logging."""
+def bench_collect(source: str, episodes: int = 20, workers=(1, 2), ray: str | None = None) -> dict:
+    """Collection steps/s against the same env stepping with the same workers and no logging; with
+    `ray`, the same episodes (the same shards) as Ray tasks too, and Ray's overhead against the pool.
+    Ray's start-up is timed apart: a cluster pays it once, not per collection."""
     import tempfile
     from multiprocessing import get_context
 
@@ -82,9 +84,16 @@ def bench_collect(source: str, episodes: int = 20, workers=(1, 2)) -> dict:
 
     results = {}
     with tempfile.TemporaryDirectory(prefix="dronekt-bench-") as tmp:
-        for w in workers:
+        if ray:
+            from pipeline.cluster import connect
+
             t0 = time.perf_counter()
-            m = collect(source, episodes, f"{tmp}/w{w}", workers=w, episodes_per_shard=max(1, episodes // (2 * w)))
+            connect(ray)
+            results["ray_start_seconds"] = round(time.perf_counter() - t0, 2)
+        for w in workers:
+            per_shard = max(1, episodes // (2 * w))
+            t0 = time.perf_counter()
+            m = collect(source, episodes, f"{tmp}/w{w}", workers=w, episodes_per_shard=per_shard)
             seconds = time.perf_counter() - t0
             steps = m["counts"]["steps"]
             # The same episodes' steps without logging: the env rendering every view, the source acting.
@@ -95,6 +104,12 @@ def bench_collect(source: str, episodes: int = 20, workers=(1, 2)) -> dict:
             results[f"workers_{w}"] = {"steps": steps, "collect_steps_per_s": round(steps / seconds, 1),
                                        "unlogged_steps_per_s": round((steps // w) * w / bare, 1),
                                        "mb_per_1000_steps": round(m["bytes"] / 1e6 / steps * 1000, 3)}
+            if ray:
+                t0 = time.perf_counter()
+                collect(source, episodes, f"{tmp}/ray{w}", workers=w, episodes_per_shard=per_shard, ray=ray)
+                rate = steps / (time.perf_counter() - t0)
+                results[f"workers_{w}"].update(ray_steps_per_s=round(rate, 1), ray_overhead=round(
+                    1 - rate / results[f"workers_{w}"]["collect_steps_per_s"], 3))
     one, two = results.get("workers_1"), results.get("workers_2")
     if one and two:
         results["scaling_2_over_1"] = round(two["collect_steps_per_s"] / one["collect_steps_per_s"], 2)

@@ -15,7 +15,8 @@ def _bench(args: argparse.Namespace) -> None:
     if args.what == "env":
         results = bench.bench_env(args.config, args.steps)
     elif args.what == "collect":
-        results = bench.bench_collect(args.source or "runs/source/navigation-default-s0", args.episodes)
+        results = bench.bench_collect(args.source or "runs/source/navigation-default-s0", args.episodes,
+                                      ray=args.ray)
     elif args.what == "pretrain":
         results = bench.bench_pretrain(args.dataset or "datasets/navigation-default")
     elif args.what == "ppo":
@@ -117,7 +118,7 @@ def _collect(args: argparse.Namespace) -> None:
     cfg = env_config(args.config) if args.config else None
     m = collect(args.source, args.episodes, args.out, workers=args.workers, seed=args.seed, resume=args.resume,
                 env_cfg=cfg, progress=not args.no_progress and sys.stderr.isatty(), actor=args.actor,
-                round_index=args.round)
+                round_index=args.round, ray=args.ray)
     print(f"{args.out}: {m['counts']['episodes']} episodes, {m['counts']['steps']} steps, success rate "
           f"{m['success_rate']:.1%}, {m['bytes'] / 1e6:.1f} MB, {m['collect_seconds']:.1f} s")
 
@@ -297,6 +298,9 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--out", required=True, help="dataset folder")
     c.add_argument("--seed", type=int, default=0, help="selects the block of collection world seeds")
     c.add_argument("--resume", action="store_true", help="finish an interrupted collection")
+    c.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
+                   help="shards as Ray tasks, --workers at a time: alone, on a Ray instance started for this "
+                        "command; with auto or HOST:PORT, on that running cluster (`ray start --head`)")
     c.add_argument("--config", help="env preset (default: the source run's env config)")
     c.add_argument("--actor", help="a target-task run that flies instead, the source only labelling (a DAgger round)")
     c.add_argument("--round", type=int, default=0, help="with --actor: the relabel round K (1-9), its own world seeds")
@@ -412,6 +416,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--source", help="collect: the source run (default: make source's)")
     b.add_argument("--dataset", help="pretrain, viz: the dataset (default: make collect's)")
     b.add_argument("--episodes", type=int, default=20, help="collect: episodes per measurement")
+    b.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
+                   help="collect: the same episodes as Ray tasks too (local instance, or a cluster's address)")
     b.add_argument("--task", default="search-rgb", help="ppo: the task whose update is timed")
     b.add_argument("--config", default="default", help="env config preset")
     b.add_argument("--steps", type=int, default=2000)

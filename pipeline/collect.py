@@ -173,8 +173,11 @@ def _kept_shards(root: Path, old: dict[str, Any]) -> tuple[list[dict], list[dict
 def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1, seed: int = 0,
             resume: bool = False, env_cfg: EnvConfig | None = None, episodes_per_shard: int = EPISODES_PER_SHARD,
             progress: bool = False, deterministic: bool = False, kind: str = "collect",
-            actor: str | Path | None = None, round_index: int = 0) -> dict[str, Any]:
+            actor: str | Path | None = None, round_index: int = 0, ray: str | None = None) -> dict[str, Any]:
     """Collect `episodes` episodes with the source agent into the dataset folder `out`.
+
+    The shards are collected by `workers` processes of this machine, or with `ray` ("local", "auto"
+    or a cluster's HOST:PORT) by as many Ray tasks at a time (pipeline.cluster): the same bytes.
 
     With `actor` (a target-task run), that agent flies and the source only labels what it sees
     (kind "relabel": a DAgger round, Ross et al. 2011): the dataset then holds the states the
@@ -216,14 +219,14 @@ def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1
                            "wait for it to end or choose another --out") from None
     try:
         return _collect_locked(root, resume, description, cfg, source_zip, actor_zip, seed_base, episodes,
-                               episodes_per_shard, workers, progress, deterministic)
+                               episodes_per_shard, workers, progress, deterministic, ray)
     finally:
         lock.release()
 
 
 def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig, source_zip: Path,
                     actor_zip: Path | None, seed_base: int, episodes: int, episodes_per_shard: int, workers: int,
-                    progress: bool, deterministic: bool) -> dict[str, Any]:
+                    progress: bool, deterministic: bool, ray: str | None = None) -> dict[str, Any]:
     old: dict[str, Any] = {}
     if (root / MANIFEST).exists() or any(root.glob("*.mcap")):
         if not resume:
@@ -249,8 +252,13 @@ def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig,
              deterministic) for job in jobs]
     ctx = mp.get_context("forkserver")
     with ctx.Pool(min(workers, max(1, len(jobs))), initializer=_worker_init) if workers > 1 and len(jobs) > 1 \
-            else _Serial() as pool:
-        for entry, new in pool.imap_unordered(_collect_shard, args):
+            and ray is None else _Serial() as pool:
+        if ray is None:
+            finished = pool.imap_unordered(_collect_shard, args)
+        else:
+            from pipeline.cluster import collect_shards
+            finished = collect_shards(ray, root, args, workers)
+        for entry, new in finished:
             shards.append(entry)
             eps.extend(new)
             write_manifest(root, description, shards, eps, complete=False)  # progress survives a kill
@@ -265,7 +273,8 @@ def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig,
     seconds = time.perf_counter() - t0 + ((old.get("collect_seconds") or 0.0) if resumed else 0.0)
     cpu += (old.get("collect_cpu_seconds") or 0.0) if resumed else 0.0
     return write_manifest(root, {**description, "collect_seconds": round(seconds, 3),
-                                 "collect_cpu_seconds": round(cpu, 3), "workers": workers},
+                                 "collect_cpu_seconds": round(cpu, 3), "workers": workers,
+                                 **({"ray": ray} if ray else {})},
                           shards, eps, complete=True)
 
 

@@ -177,6 +177,34 @@ def test_runner_skips_finished_runs_and_redoes_half_finished_ones(tmp_path):
         run_grid(1, ("navigation",), runs=runs, results=results, config="huge")
 
 
+def test_the_grid_resumes_a_half_finished_ppo_run_from_its_checkpoint(tmp_path):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from pipeline.config import ppo_config
+    from pipeline.train import train
+
+    class Crash(BaseCallback):  # the process dies as iteration 3 starts: iteration 1 is checkpointed
+        starts = 0
+
+        def _on_rollout_start(self):
+            self.starts += 1
+            if self.starts == 3:
+                raise RuntimeError("killed")
+
+        def _on_step(self):
+            return True
+
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    half = runs / "baseline" / "navigation" / "s0"
+    with pytest.raises(RuntimeError, match="killed"):
+        train("navigation", 0, half, env_config("tiny"), ppo_config("tiny", max_steps=6 * 128), callbacks=[Crash()])
+    assert (half / "checkpoint" / "state.json").is_file() and not (half / "summary.json").exists()
+    [done] = run_grid(1, ("navigation",), runs=runs, results=results, config="tiny", max_steps=6 * 128,
+                      log=lambda _: None)
+    assert [r["iteration"] for r in done["resumed"]] == [1]
+    assert [c[0] for c in done["curve"]] == list(range(1, done["iterations"] + 1))
+
+
 def test_every_preset_sets_the_world_ppo_and_phase_2():
     # `--config NAME` picks one entry from each table; a name missing from one would fail mid-grid.
     assert set(PRESETS) == set(TRAIN_PRESETS) == set(PRETRAIN_PRESETS)

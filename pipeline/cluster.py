@@ -1,0 +1,108 @@
+"""Past one machine: Phase 1's shards as Ray tasks (`dronekt collect --ray [ADDRESS]`).
+
+Ray (the engine under RLlib and Ray Tune) schedules one task per shard, each on one CPU, on a
+local instance started for the command or on a running cluster (`ray start --head`). A worker on
+another machine cannot write to the driver's disk, so each task writes its shard in a temporary
+folder of its own and returns the file's bytes through Ray; the driver checks them against the
+shard's manifest entry and writes them under the same temporary-name-then-rename as a local
+collection. The source (and actor) checkpoints travel the other way, once, as bytes in Ray's
+object store. The shards are the bytes a local pool writes: the same episodes, seeds and labels.
+
+A task that fails (its worker killed, its node lost) is not retried: the collection stops with a
+DatasetError naming the shard, keeps the shards already written, and `--resume` collects the rest.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from pipeline.dataset import DatasetError
+from pipeline.runinfo import sha256
+
+LOCAL = "local"  # `--ray` without an address: a Ray instance on this machine, for this command only
+
+
+def connect(address: str) -> None:
+    """Start a local Ray instance (`local`) or join the cluster at `address` (`auto`, HOST:PORT)."""
+    import ray
+
+    if ray.is_initialized():
+        return
+    try:
+        ray.init(address=None if address == LOCAL else address, include_dashboard=False, log_to_driver=False,
+                 configure_logging=False)
+    except ConnectionError as err:
+        raise ValueError(f"--ray {address}: no Ray cluster there ({err}); start one with `ray start --head` "
+                         "or give --ray alone for a local instance") from None
+
+
+def _collect_shard_task(job, description: dict, cfg: dict, source: bytes, actor: bytes | None,
+                        deterministic: bool) -> tuple[dict, list[dict], bytes]:
+    """One shard on a Ray worker, in a folder of its own; its entry, episodes and file bytes."""
+    from pipeline.collect import _collect_shard, _worker_init
+
+    _worker_init()
+    with tempfile.TemporaryDirectory(prefix="dronekt-ray-") as tmp:
+        source_zip = Path(tmp, "source.zip")
+        source_zip.write_bytes(source)
+        actor_zip = None
+        if actor is not None:
+            actor_zip = Path(tmp, "actor.zip")
+            actor_zip.write_bytes(actor)
+        entry, episodes = _collect_shard((job, tmp, str(source_zip), actor_zip and str(actor_zip), cfg, description,
+                                          deterministic))
+        return entry, episodes, Path(tmp, job.shard).read_bytes()
+
+
+def write_shard(root: Path, entry: dict[str, Any], data: bytes) -> None:
+    """A shard's bytes from a worker, written as the local writer does: under `<name>.tmp`, synced,
+    checked against its entry, then renamed, so that no half file ever has a final name."""
+    path = root / entry["file"]
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        os.fsync(f.fileno())
+    if tmp.stat().st_size != entry["bytes"] or sha256(tmp) != entry["sha256"]:
+        tmp.unlink()
+        raise DatasetError(f"{path}: the bytes that came back through Ray are not the shard its worker wrote "
+                           f"({entry['bytes']} bytes, sha256 {entry['sha256'][:12]}...)")
+    os.replace(tmp, path)
+
+
+def collect_shards(address: str, root: Path, args: list[tuple], workers: int) -> Iterator[tuple[dict, list[dict]]]:
+    """Each shard job of `args` (collect's per-shard arguments) as a Ray task, at most `workers` at a
+    time; yields (entry, episodes) as shards finish, each already written under its final name."""
+    import ray
+
+    connect(address)
+    task = ray.remote(num_cpus=1, max_retries=0)(_collect_shard_task)
+    blobs: dict[str, Any] = {}
+
+    def blob(path: str | None):
+        if path is not None and path not in blobs:
+            blobs[path] = ray.put(Path(path).read_bytes())
+        return None if path is None else blobs[path]
+
+    pending, running = list(args), {}
+    while pending or running:
+        while pending and len(running) < workers:
+            job, _, source, actor, cfg, description, deterministic = pending.pop(0)
+            running[task.remote(job, description, cfg, blob(source), blob(actor), deterministic)] = job
+        (done,), _ = ray.wait(list(running), num_returns=1)
+        job = running.pop(done)
+        try:
+            entry, episodes, data = ray.get(done)
+        except ray.exceptions.RayError as err:
+            for ref in running:
+                ray.cancel(ref, force=True)
+            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+            raise DatasetError(f"{root / job.shard}: its Ray task failed ({type(err).__name__}: {first[:200]}); "
+                               "the shards written so far are kept, `dronekt collect --resume` collects the "
+                               "rest") from None
+        write_shard(root, entry, data)
+        yield entry, episodes
