@@ -169,7 +169,7 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
     result = train(meta["task"], seed, out, cfg, ppo, arch=meta["arch"], init_from=model, progress_bar=progress_bar,
                    extra_config={"phase": "finetune", "pretrained": str(pretrained), **settings},
                    callbacks=[*aids, *(callbacks or [])], device=device, overwrite=overwrite,
-                   source_view=bool(distill), resume=resume)
+                   source_view=bool(distill), resume=resume, trained_from=str(pretrained))
     s = result.summary
     if distill:
         s["distill_kl"] = aids[-1].kl  # the term's mean KL in each update while it weighed

@@ -429,11 +429,12 @@ def fly_round(model, temperature: float, source: Path, folder: Path, episodes: i
     """Round k's dataset: the current target agent (sampling at `temperature`) flies `episodes`
     episodes on round k's relabel seeds, the source labels every state from its own view."""
     from pipeline.collect import collect
+    from pipeline.train import save_agent
 
     state = {name: w.clone() for name, w in model.policy.state_dict().items()}
     sharpen(model.policy, temperature)
     folder.mkdir(parents=True, exist_ok=True)
-    model.save(folder / "actor.zip")
+    save_agent(model, folder / "actor.zip")
     model.policy.load_state_dict(state)
     collect(source, episodes, folder / "dataset", workers=workers, seed=seed, round_index=k, actor=folder / "actor.zip")
     return folder / "dataset"
@@ -538,8 +539,10 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
                         "seconds": round(time.perf_counter() - t_round, 3)})
     last = history[-1]
     sharpen(model.policy, temperature)
-    model.dronekt["pretrained_from"] = data
-    model.save(out / "model.zip")
+    model.dronekt["trained_from"] = data
+    from pipeline.train import save_agent
+
+    save_agent(model, out / "model.zip")
     train_seconds, train_cpu_seconds = time.perf_counter() - t0, cpu_seconds() - cpu0
     flown = dm.datasets[len(inputs):]
     summary: dict[str, Any] = {

@@ -9,6 +9,7 @@ import platform
 import shutil
 import subprocess
 import sys
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -99,6 +100,36 @@ def sha256(path: str | Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+CARD_FIELDS = ("task", "view", "arch", "share_features", "env_config", "trained_from")
+
+
+@dataclass(frozen=True)
+class Card:
+    """What a checkpoint is, written as `NAME.card.json` beside `NAME.zip` and read by every phase
+    (train.load_agent): the task and its view, the network, the world, and what it was trained from
+    (a dataset or a run; None from scratch). Checkpoints older than the card carry the same inside
+    the zip (`model.dronekt`), which is what load_agent reads where there is no card."""
+
+    task: str
+    view: str
+    arch: str
+    share_features: bool
+    env_config: dict[str, Any]
+    trained_from: str | list[str] | None = None
+
+    @classmethod
+    def read(cls, path: Path) -> Card:
+        data = read_json(path)
+        missing = [k for k in CARD_FIELDS[:5] if not isinstance(data, dict) or k not in data]
+        if missing:
+            raise ValueError(f"{path}: a checkpoint card without {', '.join(missing)}")
+        return cls(**{k: data.get(k) for k in CARD_FIELDS})
+
+
+def card_path(zip_path: str | Path) -> Path:
+    return Path(zip_path).with_suffix(".card.json")
 
 
 def utc_now() -> str:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import dataclasses
 import json
 import math
 import os
@@ -26,6 +27,8 @@ from pipeline.policies import policy_spec
 from pipeline.runinfo import (
     CHECKPOINT,
     SEED_BASE,
+    Card,
+    card_path,
     cpu_jiffies,
     cpu_seconds,
     machine,
@@ -267,10 +270,12 @@ class RunResult:
 def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOConfig, arch: str | None = None,
           init_from: PPO | None = None, progress_bar: bool = False, extra_config: dict | None = None,
           callbacks: list[BaseCallback] | None = None, device: str = "auto", overwrite: bool = False,
-          source_view: bool = False, resume: bool = False, checkpoint_every: int = 1) -> RunResult:
+          source_view: bool = False, resume: bool = False, checkpoint_every: int = 1,
+          trained_from: str | None = None) -> RunResult:
     """PPO until the stopping rule is met or ppo.max_steps env steps; writes a complete run folder.
     `device` "auto" trains a CNN on CUDA where there is a GPU (model.zip still loads on a CPU).
-    `source_view`: every step's info carries the source's view too (SourceView).
+    `source_view`: every step's info carries the source's view too (SourceView). `trained_from`
+    (the run it starts from, for the checkpoint's card) is None from scratch.
 
     Every `checkpoint_every` iterations (0: never) the run saves `checkpoint/`; `resume` continues
     a killed run in `out` from it (the same settings, or it is refused), or starts it where it has
@@ -298,6 +303,7 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
     try:
         model = build_model(task, env, ppo, seed, arch, tensorboard_log=str(out / "tb"), env_cfg=env_cfg,
                             device=device)
+        model.dronekt["trained_from"] = trained_from
         if state is not None:  # weights, optimiser and step count of the checkpoint
             meta = model.dronekt
             model = PPO.load(out / CHECKPOINT / state["model"], env=env, device=device)
@@ -314,7 +320,7 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
     finally:
         run_cpu_seconds = cpu_before + cpu_seconds() - cpu_start  # before close: the env subprocesses still count
         env.close()
-    model.save(out / "model.zip")
+    save_agent(model, out / "model.zip")
     end = callback.converged_row or (callback.rows[-1] if callback.rows else
                                      {"timesteps": 0, "wall_seconds": 0.0, "iteration": 0})
     summary = {
@@ -334,6 +340,15 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
 
 
 # ---- checkpoints and evaluation --------------------------------------------------------------
+def save_agent(model: PPO, zip_path: str | Path) -> None:
+    """The SB3 zip and, beside it, its card (runinfo.Card) from what the model records of itself."""
+    model.save(zip_path)
+    m = model.dronekt
+    card = Card(task=m["task"], view=m["view"], arch=m["arch"], share_features=bool(m.get("share_features")),
+                env_config=m["env_config"], trained_from=m.get("trained_from"))
+    write_json(card_path(zip_path), dataclasses.asdict(card))
+
+
 def model_path(path: str | Path) -> Path:
     """A run folder or a model.zip -> the model.zip, with a clear error if there is none."""
     path = Path(path)
@@ -352,7 +367,11 @@ def load_agent(path: str | Path, task: str | None = None, device: str = "cpu") -
     except Exception as err:  # a zip that is not an SB3 model: say which file
         raise ValueError(f"{zip_path}: not a readable SB3 PPO checkpoint ({err})") from err
     meta = getattr(model, "dronekt", None)
-    if meta is None:
+    card = card_path(zip_path)
+    if card.is_file():  # the card beside the zip; older zips carry the same inside (model.dronekt)
+        meta = {**(meta or {}), **dataclasses.asdict(Card.read(card))}
+        model.dronekt = meta
+    elif meta is None:
         run_cfg = zip_path.parent / "config.json"
         if not run_cfg.is_file():
             raise ValueError(f"{zip_path}: not a dronekt checkpoint (no task recorded, no config.json beside it)")

@@ -59,9 +59,13 @@ def test_finetuning_starts_from_the_pretrained_weights(pretrained, tmp_path):
     assert s["total_seconds"] == pytest.approx(s["collect_seconds"] + s["pretrain_seconds"] + s["finetune_seconds"],
                                                abs=0.01)
     assert s["total_timesteps"] == s["dataset_steps"] + s["finetune_timesteps"]
-    after, _ = load_agent(result.run_dir)
+    after, meta = load_agent(result.run_dir)
     with torch.no_grad():
         assert not np.allclose(logits_and_value(after.policy, obs)[0], expected[0])  # PPO did update it
+    # Each checkpoint's card says what it was trained from: the Phase 2 run, and that run's dataset.
+    assert meta["trained_from"] == str(pretrained) and meta["task"] == "search-rgb"
+    pre_card = json.loads((pretrained / "model.card.json").read_text())
+    assert pre_card["trained_from"] == json.loads((pretrained / "summary.json").read_text())["dataset"]
 
 
 def test_another_sensor_or_a_non_pretraining_run_is_refused(pretrained, tiny_source, tmp_path):

@@ -137,6 +137,19 @@ def test_a_killed_run_resumes_from_its_checkpoint_without_losing_or_repeating_an
               resume=True)
 
 
+def test_a_checkpoint_has_a_card_beside_it_and_older_zips_still_load(tiny_run, tmp_path):
+    card = json.loads((tiny_run.run_dir / "model.card.json").read_text())
+    assert card == {"task": "navigation", "view": "nav", "arch": "mlp", "share_features": False,
+                    "env_config": env_config("tiny").to_dict(), "trained_from": None}
+    old = tmp_path / "old.zip"  # a zip written before cards: its description is inside it
+    old.write_bytes((tiny_run.run_dir / "model.zip").read_bytes())
+    _, meta = load_agent(old)
+    assert meta["task"] == "navigation" and meta["env_config"] == card["env_config"]
+    (tmp_path / "old.card.json").write_text(json.dumps({"task": "navigation"}))
+    with pytest.raises(ValueError, match=r"old.card.json: a checkpoint card without view, arch"):
+        load_agent(old)
+
+
 def test_step_budget_ends_a_run_not_converged(tmp_path):
     result = train("navigation", 1, tmp_path / "r", env_config("tiny"), ppo_config("tiny", max_steps=256))
     assert result.summary["converged"] is False and result.summary["timesteps"] == 256
