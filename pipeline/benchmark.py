@@ -10,7 +10,6 @@ run folder (or phase) is reused only if its config.json has the settings the gri
 
 from __future__ import annotations
 
-import csv
 import inspect
 import json
 import shutil
@@ -19,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.config import DAGGER, FINETUNE_OVERRIDES, env_config, ppo_config, pretrain_config
-from pipeline.runinfo import CHECKPOINT, read_json, sha256, write_json
+from pipeline.runinfo import CHECKPOINT, read_json, read_progress, sha256, write_json
 
 BASELINE_TASKS = ("navigation", "search-depth", "search-rgbd", "search-rgb")
 METHODS = ("baseline", "proposed", "dagger")
@@ -38,8 +37,7 @@ def result_path(results: Path, method: str, task: str, seed: int) -> Path:
 
 
 def _curve(run_dir: Path) -> list[list[float]]:
-    rows = list(csv.DictReader(open(run_dir / "progress.csv")))
-    return [[int(r["iteration"]), int(r["timesteps"]), float(r["success_rate"])] for r in rows]
+    return [[r["iteration"], r["timesteps"], r["success_rate"]] for r in read_progress(run_dir / "progress.csv")]
 
 
 def _world(run_dir: Path) -> dict:

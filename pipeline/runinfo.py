@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import hashlib
 import json
 import os
@@ -152,6 +153,13 @@ def read_json(path: str | Path) -> Any:
         raise FileNotFoundError(f"{path}: no such file") from None
     except json.JSONDecodeError as err:
         raise ValueError(f"{path}: not valid JSON ({err})") from None
+
+
+def read_progress(path: str | Path) -> list[dict[str, Any]]:
+    """A PPO run's progress.csv (train.PROGRESS_COLUMNS), its rows as numbers (None where empty)."""
+    with open(path, newline="") as f:
+        return [{k: None if v == "" else int(v) if k in ("iteration", "timesteps", "episodes") else float(v)
+                 for k, v in row.items()} for row in csv.DictReader(f)]
 
 
 CHECKPOINT = "checkpoint"  # the run folder's sub-folder that a killed PPO run resumes from

@@ -33,6 +33,7 @@ from pipeline.runinfo import (
     cpu_seconds,
     machine,
     read_json,
+    read_progress,
     start_run,
     steal_fraction,
     utc_now,
@@ -158,13 +159,6 @@ class IterationCallback(BaseCallback):
 
     def _on_training_end(self) -> None:
         self._flush()
-
-
-def read_progress(path: Path) -> list[dict[str, Any]]:
-    """progress.csv's rows as numbers."""
-    with open(path, newline="") as f:
-        return [{k: None if v == "" else int(v) if k in ("iteration", "timesteps", "episodes") else float(v)
-                 for k, v in row.items()} for row in csv.DictReader(f)]
 
 
 def save_checkpoint(model: PPO, run_dir: Path, state: dict[str, Any]) -> None:

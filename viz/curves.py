@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import csv
 import json
 from pathlib import Path
 
@@ -11,6 +10,8 @@ import matplotlib
 matplotlib.use("Agg")  # headless
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
+
+from pipeline import runinfo  # noqa: E402
 
 
 def ema(values: list[float], alpha: float = 0.3) -> list[float]:
@@ -27,8 +28,8 @@ def read_progress(run: str | Path) -> tuple[list[int], list[float]]:
     path = Path(run) / "progress.csv"
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file (give run folders of train or finetune)")
-    rows = list(csv.DictReader(open(path)))
-    return [int(r["iteration"]) for r in rows], [float(r["success_rate"]) for r in rows]
+    rows = runinfo.read_progress(path)
+    return [r["iteration"] for r in rows], [r["success_rate"] for r in rows]
 
 
 def label(run: str | Path) -> str:
