@@ -162,7 +162,14 @@ PRESETS: dict[str, EnvConfig] = {
     "tiny": EnvConfig(room_size=4.0, n_pillars=1, n_distractors=0, n_partitions=0,
                       min_start_distance=1.2, max_steps=40),
     "default": EnvConfig(),
+    # The difficulty ladder (docs/ladder.md): what makes search hard for PPO from scratch (a larger
+    # room, the target farther from the start, more pillars and distractors, partitions that hide
+    # it), with the source still flying to the target from its distance and bearing.
+    "medium": EnvConfig(room_size=8.0, n_pillars=4, n_distractors=3, min_start_distance=3.0, max_steps=300),
+    "hard": EnvConfig(room_size=10.0, n_pillars=6, n_distractors=4, n_partitions=2, partition_length=3.0,
+                      min_start_distance=4.0, max_steps=400),
 }
+LADDER = ("default", "medium", "hard")  # the worlds of `dronekt benchmark ladder`, easiest first
 
 
 def env_config(preset: str | EnvConfig | dict | None = None, **overrides: Any) -> EnvConfig:
@@ -223,6 +230,8 @@ class PPOConfig:
 TRAIN_PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(n_envs=1, n_steps=128, batch_size=64, n_epochs=2, max_steps=256),
     "default": {},
+    "medium": {},
+    "hard": dict(max_steps=2_000_000),  # the budget within which PPO from scratch must meet the rule
 }
 
 
@@ -244,6 +253,8 @@ LR_SCHEDULE, LEARNING_RATE, WARMUP_EPOCHS, SCHEDULE_EPOCHS = "cosine", 5e-4, 1, 
 PRETRAIN_PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(max_epochs=2, eval_episodes=2, round_episodes=3, round_epochs=2),
     "default": {},
+    "medium": {},
+    "hard": {},
 }
 
 
@@ -277,7 +288,7 @@ def pretrain_config(preset: str = "default") -> dict[str, Any]:
     return dict(PRETRAIN_PRESETS[preset])
 
 
-__all__ = ["DAGGER", "ENV_IDS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "MIN_DELTA",
+__all__ = ["DAGGER", "ENV_IDS", "LADDER", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "MIN_DELTA",
            "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
            "SCHEDULE_EPOCHS", "PRESETS", "PRETRAIN_PRESETS", "check_count", "check_number", "env_config",
            "ppo_config", "pretrain_config"]
