@@ -144,21 +144,35 @@ def pretrain_cell(folders: Path, method: str, dataset: Path, sensor: str, seed: 
     return pre
 
 
-def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path, config: str,
-                 max_steps: int | None, episodes: int, workers: int) -> dict:
-    """One cell of a transfer method: "proposed" (the paper's three phases) or "dagger" (the same
-    dataset, then Phase 2's relabel rounds and Phase 3's critic warm-up: config.DAGGER), each in its
-    own run folders."""
-    from pipeline.collect import collect
-    from pipeline.finetune import finetune
+def source_dir(runs: Path) -> Path:
+    """The grid's source agent: the navigation baseline of seed 0."""
+    return runs / "baseline" / "navigation" / "s0"
 
-    source = runs / "baseline" / "navigation" / "s0"
+
+def dataset_cell(seed: int, runs: Path, results: Path, config: str, max_steps: int | None, episodes: int,
+                 workers: int) -> Path:
+    """Seed's dataset, flown by the source (trained first if it is not), serving all three sensors."""
+    from pipeline.collect import collect
+
+    source = source_dir(runs)
     if not (source / "summary.json").exists():
         run_baseline("navigation", 0, runs, results, config, max_steps)
     dataset = runs / "datasets" / f"s{seed}"
     manifest = read_json(dataset / "manifest.json") if (dataset / "manifest.json").exists() else {}
     if not manifest.get("complete"):
         collect(source, episodes, dataset, workers=workers, seed=seed, resume=dataset.exists())
+    return dataset
+
+
+def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path, config: str,
+                 max_steps: int | None, episodes: int, workers: int) -> dict:
+    """One cell of a transfer method: "proposed" (the paper's three phases) or "dagger" (the same
+    dataset, then Phase 2's relabel rounds and Phase 3's critic warm-up: config.DAGGER), each in its
+    own run folders."""
+    from pipeline.finetune import finetune
+
+    dataset = dataset_cell(seed, runs, results, config, max_steps, episodes, workers)
+    source = source_dir(runs)
     source_sha256 = check_source(dataset, source)
     pre = pretrain_cell(runs, "proposed", dataset, sensor, seed, config, workers)
     if method != "proposed":  # its round 0 is the proposed cell's Phase 2, whose seconds it counts
@@ -208,10 +222,59 @@ def plan(seeds: int, tasks: tuple[str, ...], methods: tuple[str, ...] = PAPER_ME
     return [job for job in jobs if job[0] in methods]
 
 
+Job = tuple[str, str, int]  # (method, task, seed); method "dataset" is Phase 1 of a seed
+
+
+def run_job(job: Job, runs: Path, results: Path, config: str, max_steps: int | None, episodes: int,
+            workers: int) -> dict | None:
+    """One job of the grid, here or on a Ray worker: its result (None for a dataset)."""
+    method, task, seed = job
+    if method == "baseline":
+        return run_baseline(task, seed, runs, results, config, max_steps)
+    if method == "dataset":
+        dataset_cell(seed, runs, results, config, max_steps, episodes, workers)
+        return None
+    return run_transfer(method, task.removeprefix("search-"), seed, runs, results, config, max_steps, episodes,
+                        workers)
+
+
+def dependencies(jobs: list[Job], runs: Path) -> dict[Job, tuple[Job, ...]]:
+    """What each job must wait for on a cluster, in an order that lists a job after what it needs:
+    a seed's dataset waits for the source agent, the transfer cells for their seed's dataset, and a
+    dagger cell for the proposed cell whose Phase 2 is its round 0 (they would fit it twice at once)."""
+    source: Job = ("baseline", "navigation", 0)
+    graph: dict[Job, tuple[Job, ...]] = {}
+    transfers = [job for job in jobs if job[0] != "baseline"]
+    needs_source = bool(transfers) and not (source_dir(runs) / "summary.json").exists()
+    if needs_source:
+        graph[source] = ()
+    for job in jobs:
+        method, task, seed = job
+        if method == "baseline":
+            graph.setdefault(job, ())
+            continue
+        dataset: Job = ("dataset", "datasets", seed)
+        graph.setdefault(dataset, (source,) if needs_source else ())
+        proposed: Job = ("proposed", task, seed)
+        graph[job] = (proposed,) if method == "dagger" and proposed in jobs else (dataset,)
+    return graph
+
+
+def job_cpus(job: Job, config: str, workers: int) -> int:
+    """The CPUs a job asks Ray for: Phase 1's workers, or PPO's environments (one process each)."""
+    return workers if job[0] == "dataset" else ppo_config(config).n_envs
+
+
+class GridError(ValueError):
+    """Runs of the grid failed (on Ray: after their retry); the finished ones kept their results."""
+
+
 def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str | Path = "runs/benchmark",
              results: str | Path = RESULTS, config: str = "default", max_steps: int | None = None,
              episodes: int = 300, workers: int = 2, methods: tuple[str, ...] = PAPER_METHODS,
-             log=print) -> list[dict[str, Any]]:
+             ray: str | None = None, log=print) -> list[dict[str, Any]]:
+    """The grid's runs not finished yet, one after another, or with `ray` ("local", "auto" or HOST:PORT)
+    as Ray tasks, as many at a time as the cluster's CPUs allow (pipeline.cluster.run_jobs)."""
     runs, results = Path(runs), Path(results)
     results.mkdir(parents=True, exist_ok=True)
     unknown = sorted(set(tasks) - set(BASELINE_TASKS))
@@ -221,20 +284,35 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
     if unknown:
         raise ValueError(f"unknown benchmark method(s) {unknown}; choose from {list(METHODS)}")
     env_config(config), ppo_config(config), pretrain_config(config)  # an unknown preset fails here, before any run
-    done = []
+    jobs = []
     for method, task, seed in plan(seeds, tasks, methods):
         path = result_path(results, method, task, seed)
         if path.exists():
             log(f"skip {method} {task} seed {seed}: {path} exists")
-            continue
-        log(f"run  {method} {task} seed {seed}")
-        if method == "baseline":
-            r = run_baseline(task, seed, runs, results, config, max_steps)
         else:
-            r = run_transfer(method, task.removeprefix("search-"), seed, runs, results, config, max_steps, episodes,
-                             workers)
-        log(f"done {method} {task} seed {seed}: converged={r['converged']} steps={r['timesteps']} "
-            f"seconds={r['wall_seconds']:.0f}")
+            jobs.append((method, task, seed))
+    settings = dict(runs=runs, results=results, config=config, max_steps=max_steps, episodes=episodes,
+                    workers=workers)
+    if ray is not None:
+        from pipeline.cluster import run_jobs
+
+        graph = dependencies(jobs, runs)
+        return run_jobs(ray, graph, settings, {job: job_cpus(job, config, workers) for job in graph}, log)
+    done = []
+    for job in jobs:
+        log(f"run  {describe(job)}")
+        r = run_job(job, **settings)
+        log(f"done {describe(job)}: {outcome(r)}")
         done.append(r)
     return done
 
+
+def describe(job: Job) -> str:
+    method, task, seed = job
+    return f"dataset seed {seed}" if method == "dataset" else f"{method} {task} seed {seed}"
+
+
+def outcome(result: dict | None) -> str:
+    if result is None:
+        return "collected"
+    return f"converged={result['converged']} steps={result['timesteps']} seconds={result['wall_seconds']:.0f}"

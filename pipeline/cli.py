@@ -229,7 +229,7 @@ def _benchmark(args: argparse.Namespace) -> None:
 
         run_grid(args.seeds, tuple(args.tasks), runs=args.runs, results=args.results, config=args.config,
                  max_steps=args.max_steps, episodes=args.episodes, workers=args.workers,
-                 methods=tuple(args.methods), log=lambda line: print(line, flush=True))
+                 methods=tuple(args.methods), ray=args.ray, log=lambda line: print(line, flush=True))
     else:
         from viz.report import build_report
 
@@ -408,6 +408,10 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="Phase 1 workers")
     bm.add_argument("--runs", default="runs/benchmark", help="where run folders go (not committed)")
     bm.add_argument("--results", default="reports/results", help="one JSON per finished run (committed)")
+    bm.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
+                    help="each run as a Ray task, as many at once as the CPUs allow: alone, on a Ray instance "
+                         "started for this command; with auto or HOST:PORT, on that cluster (--runs on storage "
+                         "every node mounts)")
     bm.add_argument("--out", default="reports/REPORT.md", help="report: the Markdown file to write")
     bm.set_defaults(func=_benchmark)
 

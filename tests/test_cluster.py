@@ -15,6 +15,7 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
+from pipeline.benchmark import GridError, run_grid  # noqa: E402
 from pipeline.collect import collect  # noqa: E402
 from pipeline.dataset import MANIFEST, Dataset  # noqa: E402
 
@@ -90,3 +91,65 @@ def test_a_killed_ray_task_leaves_no_half_file_and_is_reported(tiny_source, tmp_
     assert {p.name for p in out.glob("*.mcap")} == listed  # no half file under a final name
     resumed = collect(tiny_source, episodes=40, out=out, workers=1, resume=True)
     assert resumed["complete"] and resumed["counts"]["episodes"] == 40
+
+
+GRID_KEYS = ("converged", "timesteps", "iterations", "curve", "dataset_steps", "dataset_success_rate",
+             "pretrain_epochs", "pretrain_success_rate", "finetune_timesteps")
+
+
+def _grid(tmp: Path, source: Path, ray_address: str | None, lines: list) -> dict[str, dict]:
+    runs, results = tmp / "runs", tmp / "results"
+    shutil.copytree(source, runs / "baseline" / "navigation" / "s0")  # the grid's source: tiny, 256 steps
+    run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", episodes=4, workers=1,
+             ray=ray_address, log=lines.append)
+    return {p.name: json.loads(p.read_text()) for p in sorted(results.glob("*.json"))}
+
+
+def test_a_tiny_grid_through_ray_writes_the_same_result_files(tiny_source, tmp_path):
+    local, through_ray = [], []
+    expected = _grid(tmp_path / "local", tiny_source, None, local)
+    try:
+        got = _grid(tmp_path / "ray", tiny_source, "local", through_ray)
+    finally:
+        ray.shutdown()
+    assert set(got) == set(expected) == {"baseline-search-depth-s0.json", "proposed-search-depth-s0.json"}
+    for name, result in expected.items():
+        assert {k: got[name].get(k) for k in GRID_KEYS} == {k: result.get(k) for k in GRID_KEYS}, name
+    # Phase 1 of the seed ran as a task of its own, before the cell that needs it.
+    assert through_ray.index("run  dataset seed 0") < through_ray.index("run  proposed search-depth seed 0")
+    assert any(line.startswith("done dataset seed 0") for line in through_ray)
+
+
+def test_a_failed_grid_run_is_retried_once_then_reported_with_the_runs_that_need_it(
+        tiny_source, tiny_dataset, tmp_path):
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    shutil.copytree(tiny_source, runs / "baseline" / "navigation" / "s0")
+    shutil.copytree(tiny_dataset, runs / "datasets" / "s0")
+    manifest = json.loads((runs / "datasets" / "s0" / MANIFEST).read_text())
+    manifest["source"]["sha256"] = "0" * 64  # collected by another source: the proposed cell refuses it
+    (runs / "datasets" / "s0" / MANIFEST).write_text(json.dumps(manifest))
+    lines = []
+    try:
+        with pytest.raises(GridError, match=r"2 run\(s\).*proposed search-depth seed 0: ValueError: .*another "
+                                            r"source agent.*dagger search-depth seed 0: not run"):
+            run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", workers=1,
+                     methods=("baseline", "proposed", "dagger"), ray="local", log=lines.append)
+    finally:
+        ray.shutdown()
+    assert sum(line.startswith("run  proposed search-depth seed 0") for line in lines) == 2
+    assert any(line.startswith("retry proposed") for line in lines)
+    assert any(line.startswith("failed proposed search-depth seed 0 after 2 tries") for line in lines)
+    # The run that did not need it finished and kept its result; the failed ones left none.
+    assert [p.name for p in results.glob("*.json")] == ["baseline-search-depth-s0.json"]
+
+
+def test_a_grid_task_refuses_a_runs_folder_it_does_not_share_with_the_driver(tmp_path):
+    from pipeline.cluster import GRID_TOKEN, _grid_task
+
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    (runs / GRID_TOKEN).write_text("another driver's")
+    with pytest.raises(ValueError, match="storage every node mounts"):
+        _grid_task(str(tmp_path), "this driver's", ("baseline", "navigation", 0), {"runs": str(runs)})
+    with pytest.raises(ValueError, match="working directory is not on node"):
+        _grid_task(str(tmp_path / "gone"), "x", ("baseline", "navigation", 0), {"runs": "runs"})
