@@ -87,6 +87,30 @@ def test_report_gives_the_stopping_rules_floor(tmp_path):
     assert next(line for line in text.splitlines() if line.startswith("| depth | missing | missing | missing"))
 
 
+def test_the_ladder_plots_each_worlds_saving_and_a_baseline_out_of_budget_as_a_bound(tmp_path):
+    results, hard = tmp_path / "results", tmp_path / "ladder" / "hard"
+    _write(results, [_result("baseline", "search-rgb", 0, steps=55_000, seconds=1000),
+                     _result("proposed", "search-rgb", 0, steps=10_500, iterations=10, seconds=100)])
+    world = env_config("hard").to_dict()
+    _write(hard, [_result("baseline", "search-rgb", 0, converged=False, steps=2_000_000, seconds=20_000,
+                          cpu_seconds=40_000, env=world),
+                  _result("proposed", "search-rgb", 0, steps=50_000, iterations=10, seconds=900, env=world),
+                  _result("dagger", "search-rgb", 0, steps=40_000, iterations=10, seconds=500, cpu_seconds=800,
+                          env=world, **{k: v for k, v in _result("proposed", "x", 0).items()
+                                        if k.startswith(("dataset", "finetune", "pretrain", "collect"))})])
+    text = build_report(results, tmp_path / "REPORT.md").read_text()
+    rows = [line for line in text.splitlines() if line.startswith(("| default | rgb", "| hard | rgb"))]
+    # Default: 1 - 10,500 / 55,000 in steps, 1 - 100 / 1,000 in wall seconds (no CPU seconds recorded).
+    assert rows[0] == "| default | rgb | 1, 1 | 55,000 | proposed | 10,500 | 80.9 % | 90.0 % (wall) | 90.0 % |"
+    # Hard: dagger is the best method run; the baseline never met the rule, so both savings are bounds.
+    assert rows[1].startswith("| hard | rgb | 1, 1 | \u2265 2,000,000 | dagger | 40,000 | \u2265 98.0 % | "
+                              "\u2265 98.0 % (CPU) |")
+    assert (tmp_path / "fig5_ladder.png").stat().st_size > 10_000
+    _write(hard, [_result("baseline", "search-depth", 0, env=env_config("medium").to_dict())])
+    with pytest.raises(ValueError, match="different worlds"):
+        build_report(results, tmp_path / "REPORT.md")
+
+
 def test_report_rejects_a_broken_result_file(tmp_path):
     (tmp_path / "r").mkdir()
     (tmp_path / "r" / "baseline-x-s0.json").write_text(json.dumps({"task": "x"}))

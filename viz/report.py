@@ -1,4 +1,5 @@
-"""reports/REPORT.md: the paper's Tables 1-6 and Figs. 2-3, and a Fig. 4 of seconds, from reports/results/*.json.
+"""reports/REPORT.md: the paper's Tables 1-6 and Figs. 2-3, a Fig. 4 of seconds, from reports/results/*.json,
+and a Fig. 5 of the saving against difficulty, from those and reports/ladder/LEVEL/*.json.
 
 Nothing in the report is typed by hand: every figure comes from a result file, and a cell
 without a finished run says so.
@@ -18,7 +19,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-from pipeline.config import SENSORS, PPOConfig  # noqa: E402
+from pipeline.config import LADDER, SENSORS, PPOConfig  # noqa: E402
 from viz.curves import ema  # noqa: E402
 
 TRANSFER = ("proposed", "dagger")  # the paper's method; ours beyond it (relabel rounds, critic warm-up)
@@ -246,15 +247,15 @@ def fig4_seconds(runs, folder: Path) -> list[str]:
             "CPU seconds).", "", f"![{title}](fig4_seconds.png)", ""]
 
 
-def build_report(results: str | Path = "reports/results", out: str | Path = "reports/REPORT.md") -> Path:
-    rs = load_results(results)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-
+def grid_runs(rs: list[dict]):
+    """runs(method, task): that cell's result files, by seed."""
     def runs(method: str, task: str) -> list[dict]:
         return sorted((r for r in rs if r["method"] == method and r["task"] == task), key=lambda r: r["seed"])
+    return runs
 
-    # One report, one world: results of different worlds would average incomparable runs.
+
+def one_world(rs: list[dict], results: str | Path) -> str:
+    """The world the result files share, in words; a ValueError if they come from several."""
     worlds: dict[str, list[str]] = {}
     for r in rs:
         if "env" in r:
@@ -267,6 +268,11 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
     world = ", ".join(f"{k}={v}" for k, v in json.loads(next(iter(worlds))).items()) if worlds else "not recorded"
     if worlds and unrecorded:
         world += f" (not recorded in {', '.join(unrecorded)})"
+    return world
+
+
+def header(rs: list[dict], results: str | Path) -> list[str]:
+    world = one_world(rs, results)  # one report, one world: others would average incomparable runs
     machines = sorted({f"{r['machine'].get('cpu')} ({r['machine'].get('cores')} cores)" for r in rs if "machine" in r})
     revisions = sorted({r.get("git_revision", "?")[:12] for r in rs})
     lines = ["# dronekt benchmark report", "",
@@ -277,8 +283,12 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
              "as not converged, never dropped.", "",
              f"Machine: {', '.join(machines) or 'none'}. Code revisions: {', '.join(revisions) or 'none'}.", "",
              f"World (the resolved EnvConfig of the runs): {world}.", ""]
+    return lines
 
-    lines += ["## Table 1: training from scratch (baseline)", "",
+
+def table1(runs) -> list[str]:
+    """Table 1: PPO from scratch per task."""
+    lines = ["## Table 1: training from scratch (baseline)", "",
               "Reproduce: `dronekt benchmark run --tasks navigation search-depth search-rgbd search-rgb`.", "",
               "| task | seeds | wall seconds | env steps | per seed: s (CPU steal) | paper (s, RTX 8000, 6 workers) |",
               "|---|---|---|---|---|---|"]
@@ -291,19 +301,17 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
     lines += ["", "(* not converged within its step budget.) CPU steal: the share of the VM's CPU that the "
               "hypervisor gave to other guests while the run trained (- where not recorded); it slows "
               "a run and leaves its steps as they are, so compare seconds with it in mind.", ""]
+    return lines
 
-    lines += ["## Table 2: baseline against the proposed method (Phase 1 + 2 + 3)", "",
+
+def table2(rs, runs, transfer_rows) -> list[str]:
+    """Table 2: the seconds and steps of each transfer method against the baseline."""
+    lines = ["## Table 2: baseline against the proposed method (Phase 1 + 2 + 3)", "",
               "Reproduce: `dronekt benchmark run` (all cells).", "",
               "| sensor | baseline s | Phase 1 s | Phase 2 s | Phase 3 s | total s | reduction (time) | "
               "reduction (CPU s) | baseline steps | proposed steps (dataset + Phase 3) | reduction (steps) | "
               "paper reduction |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
-    shown = [m for m in TRANSFER if any(r["method"] == m for r in rs)] or ["proposed"]
-
-    # (sensor, row label, that method's runs): "depth" is the paper's method, "depth, dagger" ours.
-    transfer_rows = [(sensor, sensor if m == "proposed" else f"{sensor}, {m}", runs(m, f"search-{sensor}"))
-                     for sensor in SENSORS for m in shown]
-
     for sensor, name, p in transfer_rows:
         task = f"search-{sensor}"
         b = runs("baseline", task)
@@ -314,16 +322,20 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
     lines += ["", "Reduction (CPU s): the same over CPU seconds (user + system, every process of the run), which "
               "a slower or shared host changes far less than wall seconds; \"not recorded\" where a result "
               "file predates them. " + when(rs), ""]
-    if "dagger" in shown:
+    if any(r["method"] == "dagger" for r in rs):
         lines += ["Rows \"SENSOR, dagger\": the method beyond the paper (docs/dagger.md, settings in "
                   "`pipeline.config.DAGGER`): the same dataset and Phase 2 fit, then relabel rounds (the agent "
                   "flies, the source labels its states), the policy sharpened to a temperature, and Phase 3's "
                   "aids (a critic warm-up). Its steps count the rounds' flights, its Phase 2 seconds the fit's, "
                   "the rounds' flights and their fits, and Table 5 gives its agent after the last round.", ""]
+    return lines
 
+
+def floor_table(runs, transfer_rows) -> list[str]:
+    """The stopping rule's floor: the most a transfer can save in steps."""
     # The stopping rule needs RULE_ITERATIONS of fine-tuning even from a perfect pre-trained agent,
     # so the proposed method can never cost fewer steps than its dataset plus those rollouts.
-    lines += ["The stopping rule's floor: even a pre-trained agent that meets the rule at once fine-tunes for "
+    lines = ["The stopping rule's floor: even a pre-trained agent that meets the rule at once fine-tunes for "
               f"{RULE_ITERATIONS} iterations, so the proposed method costs at least its dataset plus "
               f"{RULE_ITERATIONS} rollouts; that caps its possible reduction in steps against the baseline.", "",
               f"| sensor | iteration (env steps) | floor: dataset + {RULE_ITERATIONS} iterations | "
@@ -340,8 +352,12 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
         most = f"{100 * (1 - floor / b[0]):.2f} %" if b else "missing (no converged baseline)"
         lines.append(f"| {name} | {iteration:,.0f} | {floor:,.0f} | {most} | {reduction(base, prop, 'timesteps')} |")
     lines += [""]
+    return lines
 
-    lines += ["## Table 3: Phase 1 datasets", "", "One dataset per seed serves all three sensors.", "",
+
+def table3(runs) -> list[str]:
+    """Table 3: the Phase 1 datasets."""
+    lines = ["## Table 3: Phase 1 datasets", "", "One dataset per seed serves all three sensors.", "",
               "| sensor | samples (steps) | success rate | collection s | paper samples / success / s |",
               "|---|---|---|---|---|"]
     for sensor in SENSORS:
@@ -351,8 +367,12 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
                      f"{fmt(stats([r['collect_seconds'] for r in p]), 1)} | {PAPER['dataset_steps'][sensor]:,} / "
                      f"{PAPER['dataset_success'][sensor]} % / {PAPER['collect_seconds'][sensor]} |")
     lines += [""]
+    return lines
 
-    lines += ["## Table 4: Phase 2 pre-training", "",
+
+def table4(runs) -> list[str]:
+    """Table 4: Phase 2, pre-training."""
+    lines = ["## Table 4: Phase 2 pre-training", "",
               "| sensor | epochs | seconds | CPU seconds | per seed: s per epoch, learning rate (code revision) | "
               "policy loss (eq. 2) | value loss (eq. 3) | paper epochs / s / L_pi / L_v |",
               "|---|---|---|---|---|---|---|---|"]
@@ -374,16 +394,24 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
               "logits (eq. 2's squared norm). Learning rate: constant is the paper's Adam at 5e-4; cosine warms "
               "up and anneals to 0 (`dronekt pretrain --lr-schedule`). Seconds exclude the 100 evaluation "
               "episodes.", ""]
+    return lines
 
-    lines += ["## Table 5: success rate of the pre-trained agent (100 episodes, before any RL)", "",
+
+def table5(transfer_rows) -> list[str]:
+    """Table 5: the pre-trained agents' success before any RL."""
+    lines = ["## Table 5: success rate of the pre-trained agent (100 episodes, before any RL)", "",
               "| sensor | per seed | mean ± sd | paper mean |", "|---|---|---|---|"]
     for sensor, name, p in transfer_rows:
         per = ", ".join(f"s{r['seed']}: {100 * r['pretrain_success_rate']:.0f} %" for r in p) or "missing"
         lines.append(f"| {name} | {per} | {fmt(stats([r['pretrain_success_rate'] for r in p]), 1, pct=True)} | "
                      f"{PAPER['pretrained_success'][sensor]} % |")
     lines += [""]
+    return lines
 
-    lines += ["## Table 6: Phase 3 fine-tuning", "",
+
+def table6(transfer_rows) -> list[str]:
+    """Table 6: Phase 3, fine-tuning."""
+    lines = ["## Table 6: Phase 3 fine-tuning", "",
               "| sensor | per seed: s (CPU steal) | mean s | mean env steps | paper mean s |", "|---|---|---|---|---|"]
     for sensor, name, p in transfer_rows:
         per = ", ".join(f"s{r['seed']}: {r['finetune_seconds']:,.0f}{'' if r['converged'] else '*'} ({steal(r)})"
@@ -391,7 +419,125 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
         lines.append(f"| {name} | {per or 'missing'} | {cell(p, 'finetune_seconds')} | "
                      f"{cell(p, 'finetune_timesteps')} | {PAPER['finetune_seconds'][sensor]:,} |")
     lines += [""]
+    return lines
 
-    lines += fig2_baseline(runs, out.parent) + fig3_transfer(runs, out.parent) + fig4_seconds(runs, out.parent)
+
+def ladder_point(level: str, sensor: str, runs) -> dict[str, Any] | None:
+    """What the best transfer method (dagger where it ran, else the paper's) saves against PPO from
+    scratch for one sensor of one world, or None without both. A baseline that never met the rule
+    within its budget gives a lower bound (`bound`): its steps and seconds are the least it would take."""
+    task = f"search-{sensor}"
+    base = runs("baseline", task)
+    method = "dagger" if runs("dagger", task) else "proposed"
+    moved = [r for r in runs(method, task) if r["converged"]]
+    if not base or not moved:
+        return None
+    done = [r for r in base if r["converged"]]
+    bound = not done
+    base = done or base
+    steps = statistics.fmean(r["timesteps"] for r in base)
+    # CPU seconds where both methods recorded them (a shared host changes them less), else wall seconds.
+    kind = "cpu_seconds" if all(r.get("cpu_seconds") for r in base + moved) else "wall_seconds"
+    seconds = statistics.fmean(r[kind] for r in base)
+    timed = [r for r in moved if r.get("iterations")]
+    floor = (statistics.fmean(r["dataset_steps"] + RULE_ITERATIONS * r["finetune_timesteps"] / r["iterations"]
+                              for r in timed) if timed else None)
+    return {"level": level, "sensor": sensor, "method": method, "bound": bound, "baseline_steps": steps,
+            "seeds": (len(base), len(moved)), "steps": statistics.fmean(r["timesteps"] for r in moved),
+            "steps_saved": 1 - statistics.fmean(r["timesteps"] for r in moved) / steps,
+            "seconds_saved": 1 - statistics.fmean(r[kind] for r in moved) / seconds,
+            "seconds_kind": "CPU" if kind == "cpu_seconds" else "wall",
+            "floor": floor, "floor_saved": None if floor is None else 1 - floor / steps}
+
+
+def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
+    """Saving against difficulty: one point per world of the ladder and sensor, the x axis the
+    baseline's env steps, with the stopping rule's floor as a curve (the most a transfer can save)."""
+    title = "Fig. 5: saving against difficulty (the ladder of worlds)"
+    points = [p for level, rs in levels.items() for sensor in SENSORS
+              if (p := ladder_point(level, sensor, grid_runs(rs)))]
+    lines = [f"## {title}", "", "Reproduce: `dronekt benchmark run --config LEVEL --results reports/ladder/LEVEL "
+             "--runs runs/ladder/LEVEL --methods baseline dagger` (the default world's cells are the tables "
+             "above). Per world and sensor: what the transfer (dagger where it ran, else the paper's) saves "
+             "against PPO from scratch, means of the converged seeds. \u2265: the baseline did not meet the rule "
+             "within its budget, so the saving is a lower bound. The floor: the most any transfer can save "
+             "(its dataset plus 5 fine-tuning iterations).", "",
+             "| world | sensor | seeds (baseline, transfer) | baseline env steps | method | transfer env steps | "
+             "steps saved | seconds saved (CPU, else wall) | the floor's saving |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    if not points:
+        return lines + ["| missing | | | | | | | | |", ""]
+    for p in points:
+        ge = "\u2265 " if p["bound"] else ""
+        lines.append(f"| {p['level']} | {p['sensor']} | {p['seeds'][0]}, {p['seeds'][1]} | "
+                     f"{ge}{p['baseline_steps']:,.0f} | {p['method']} | {p['steps']:,.0f} | "
+                     f"{ge}{100 * p['steps_saved']:.1f} % | {ge}{100 * p['seconds_saved']:.1f} % "
+                     f"({p['seconds_kind']}) | "
+                     + ("missing |" if p["floor"] is None else f"{100 * p['floor_saved']:.1f} % |"))
+    fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.8), dpi=110)
+    colors = {"depth": "tab:blue", "rgbd": "tab:purple", "rgb": "tab:red"}
+    shapes = dict(zip(levels, "osD^v"))
+    ticks = [50, 100, 200, 500, 1000, 2000, 5000]  # thousands of env steps: from world 3 up to the paper's
+    low, high = min(ticks[0], min(p["baseline_steps"] for p in points) / 1500), 3000
+    grid = [1000 * low * (high / low) ** (k / 50) for k in range(51)]
+    floors = [p["floor"] for p in points if p["floor"] is not None]
+    floor = statistics.fmean(floors) if floors else None
+    for ax, key, name in ((axes[0], "steps_saved", "env steps saved (%)"),
+                          (axes[1], "seconds_saved", "seconds saved (%): CPU (filled), wall (open)")):
+        if key == "steps_saved" and floor is not None:
+            ax.plot([x / 1000 for x in grid], [100 * max(0.0, 1 - floor / x) for x in grid], color="grey",
+                    linestyle="--", linewidth=1, label=f"the floor: {floor:,.0f} steps (mean)")
+        for p in points:
+            filled = key == "steps_saved" or p["seconds_kind"] == "CPU"
+            ax.scatter(p["baseline_steps"] / 1000, 100 * p[key], marker=shapes[p["level"]], s=36,
+                       facecolors=colors[p["sensor"]] if filled else "none", edgecolors=colors[p["sensor"]],
+                       label=f"{p['level']}, {p['sensor']}")
+            if p["bound"]:  # a lower bound: the true point lies up and to the right
+                ax.annotate("", xy=(p["baseline_steps"] / 1000 * 1.4, 100 * p[key] + 4),
+                            xytext=(p["baseline_steps"] / 1000, 100 * p[key]),
+                            arrowprops=dict(arrowstyle="->", color=colors[p["sensor"]]))
+        ax.axhline(95 if key == "steps_saved" else 90, color="black", linewidth=0.6, linestyle=":")
+        ax.set_xscale("log")
+        ax.set_xticks([t for t in ticks if low <= t <= high], [f"{t:,}" for t in ticks if low <= t <= high])
+        ax.minorticks_off()
+        ax.set_xlabel("PPO from scratch: env steps to the rule (thousands, log)")
+        ax.set_ylabel(name)
+        ax.set_ylim(0, 100)
+    axes[0].legend(fontsize=6, loc="lower right")
+    axes[0].set_title("env steps (dotted: 95 %)", fontsize=9)
+    axes[1].set_title("seconds (dotted: 90 %)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(folder / "fig5_ladder.png")
+    plt.close(fig)
+    return lines + ["", f"![{title}](fig5_ladder.png)", ""]
+
+
+def load_ladder(results: str | Path, ladder: str | Path) -> dict[str, list[dict]]:
+    """The ladder's result files by world: the default world's from `results`, each other level's from
+    `ladder/LEVEL/`, easiest first (config.LADDER); each folder must hold one world."""
+    levels = {"default": load_results(results)}
+    for level in LADDER[1:]:
+        if (Path(ladder) / level).is_dir():
+            levels[level] = load_results(Path(ladder) / level)
+            one_world(levels[level], Path(ladder) / level)
+    return levels
+
+
+def build_report(results: str | Path = "reports/results", out: str | Path = "reports/REPORT.md",
+                 ladder: str | Path | None = None) -> Path:
+    """The report of the grid in `results`, and the ladder of worlds from `ladder` (by default the
+    folder `ladder` beside `results`)."""
+    rs = load_results(results)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    runs = grid_runs(rs)
+    shown = [m for m in TRANSFER if any(r["method"] == m for r in rs)] or ["proposed"]
+    # (sensor, row label, that method's runs): "depth" is the paper's method, "depth, dagger" ours.
+    transfer_rows = [(sensor, sensor if m == "proposed" else f"{sensor}, {m}", runs(m, f"search-{sensor}"))
+                     for sensor in SENSORS for m in shown]
+    lines = (header(rs, results) + table1(runs) + table2(rs, runs, transfer_rows) + floor_table(runs, transfer_rows)
+             + table3(runs) + table4(runs) + table5(transfer_rows) + table6(transfer_rows)
+             + fig2_baseline(runs, out.parent) + fig3_transfer(runs, out.parent) + fig4_seconds(runs, out.parent)
+             + ladder_section(load_ladder(results, ladder or Path(results).parent / "ladder"), out.parent))
     out.write_text("\n".join(lines) + "\n")
     return out
