@@ -35,7 +35,7 @@ test-slow: install
 	$(BIN)/pytest -q -m slow
 
 lint: install
-	$(BIN)/ruff check pipeline viz tests
+	$(BIN)/ruff check .
 
 bench: install
 	$(DRONEKT) bench env --config $(CONFIG)

@@ -9,7 +9,7 @@ import time
 import numpy as np
 import pybullet as p
 
-from pipeline.views import NAV_GRID, VIEWS
+from dronekt.pipeline.views import NAV_GRID, VIEWS
 
 
 def _step_rate(env, steps: int, rng: np.random.Generator) -> tuple[float, float]:
@@ -39,7 +39,7 @@ def _step_rate(env, steps: int, rng: np.random.Generator) -> tuple[float, float]
 def bench_env(config: str = "default", steps: int = 2000, views=VIEWS) -> dict:
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
-    from pipeline.env import DroneEnv
+    from dronekt.pipeline.env import DroneEnv
 
     results = {}
     rng = np.random.default_rng(0)
@@ -80,12 +80,12 @@ def bench_collect(source: str, episodes: int = 20, workers=(1, 2), ray: str | No
     import tempfile
     from multiprocessing import get_context
 
-    from pipeline.collect import collect
+    from dronekt.pipeline.collect import collect
 
     results = {}
     with tempfile.TemporaryDirectory(prefix="dronekt-bench-") as tmp:
         if ray:
-            from pipeline.cluster import connect
+            from dronekt.pipeline.cluster import connect
 
             t0 = time.perf_counter()
             connect(ray)
@@ -119,9 +119,9 @@ def bench_collect(source: str, episodes: int = 20, workers=(1, 2), ray: str | No
 def _step_only(source: str, steps: int, seed: int) -> None:
     import torch
 
-    from pipeline.collect import logging_env, policy_outputs, sample_action
-    from pipeline.config import env_config
-    from pipeline.train import load_agent
+    from dronekt.pipeline.collect import logging_env, policy_outputs, sample_action
+    from dronekt.pipeline.config import env_config
+    from dronekt.pipeline.train import load_agent
 
     torch.set_num_threads(1)
     model, meta = load_agent(source)
@@ -152,9 +152,9 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs
     at the new rate. What an epoch costs, times the epochs early stopping runs, is Phase 2's seconds."""
     import torch
 
-    from pipeline.config import SENSORS
-    from pipeline.policies import ARCHS
-    from pipeline.pretrain import PretrainModule, TransferDataModule, build_policy
+    from dronekt.pipeline.config import SENSORS
+    from dronekt.pipeline.policies import ARCHS
+    from dronekt.pipeline.pretrain import PretrainModule, TransferDataModule, build_policy
 
     torch.set_num_threads(max(1, __import__("os").cpu_count() or 1))
     results: dict = {}
@@ -199,9 +199,9 @@ def bench_ppo(task: str = "search-rgb", config: str = "default", repeats: int = 
     import torch
     from stable_baselines3.common.policies import ActorCriticCnnPolicy
 
-    from pipeline.config import env_config, ppo_config
-    from pipeline.policies import TargetCnnPolicy
-    from pipeline.train import build_model, make_vec_env
+    from dronekt.pipeline.config import env_config, ppo_config
+    from dronekt.pipeline.policies import TargetCnnPolicy
+    from dronekt.pipeline.train import build_model, make_vec_env
 
     cfg, ppo = env_config(config), ppo_config(config)
     env = make_vec_env(task, cfg, ppo.n_envs, seed=0)
@@ -246,8 +246,8 @@ def bench_viz(dataset: str, episode: int = 0) -> dict:
     """Recording speed for a dataset episode against its collection speed, and .rrd size per 100 steps."""
     import tempfile
 
-    from pipeline.dataset import Dataset
-    from viz.rerun_viz import record_episodes
+    from dronekt.pipeline.dataset import Dataset
+    from dronekt.viz.rerun_viz import record_episodes
 
     ds = Dataset(dataset)
     with tempfile.TemporaryDirectory(prefix="dronekt-bench-") as tmp:

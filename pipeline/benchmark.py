@@ -17,8 +17,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import DAGGER, FINETUNE_OVERRIDES, env_config, ppo_config, pretrain_config
-from pipeline.runinfo import CHECKPOINT, read_json, read_progress, sha256, write_json
+from dronekt.pipeline.config import DAGGER, FINETUNE_OVERRIDES, env_config, ppo_config, pretrain_config
+from dronekt.pipeline.runinfo import CHECKPOINT, read_json, read_progress, sha256, write_json
 
 BASELINE_TASKS = ("navigation", "search-depth", "search-rgbd", "search-rgb")
 METHODS = ("baseline", "proposed", "dagger")
@@ -92,7 +92,7 @@ def pretrain_kwargs(config: str, method: str) -> dict[str, Any]:
 
 def pretrain_settings(config: str, method: str = "proposed") -> dict[str, Any]:
     """pretrain's defaults under the preset's and the method's overrides, as its config.json records them."""
-    from pipeline.pretrain import pretrain
+    from dronekt.pipeline.pretrain import pretrain
 
     params = inspect.signature(pretrain).parameters
     settings = {k: params[k].default for k in PRETRAIN_SETTINGS} | pretrain_kwargs(config, method)
@@ -102,7 +102,7 @@ def pretrain_settings(config: str, method: str = "proposed") -> dict[str, Any]:
 def check_source(dataset: Path, source: Path) -> str:
     """The source agent's sha256, if the dataset was collected with it: a dataset of a source agent
     since retrained (a lost runs/ folder) would mix two sources in one table."""
-    from pipeline.train import model_path
+    from dronekt.pipeline.train import model_path
 
     current = sha256(model_path(source))
     recorded = read_json(dataset / "manifest.json")["source"]["sha256"]
@@ -113,7 +113,7 @@ def check_source(dataset: Path, source: Path) -> str:
 
 
 def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, max_steps: int | None) -> dict:
-    from pipeline.train import train
+    from dronekt.pipeline.train import train
 
     out = _fresh(runs / "baseline" / task / f"s{seed}", resumable=True)
     env, ppo = env_config(config), ppo_config(config, max_steps=max_steps)
@@ -134,7 +134,7 @@ def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, m
 def pretrain_cell(folders: Path, method: str, dataset: Path, sensor: str, seed: int, config: str, workers: int,
                   **extra: Any) -> Path:
     """A method's Phase 2 folder for (sensor, seed): reused if finished under the same settings."""
-    from pipeline.pretrain import pretrain
+    from dronekt.pipeline.pretrain import pretrain
 
     pre = _fresh(folders / "pretrain" / sensor / f"s{seed}")
     if (pre / "summary.json").exists():
@@ -152,7 +152,7 @@ def source_dir(runs: Path) -> Path:
 def dataset_cell(seed: int, runs: Path, results: Path, config: str, max_steps: int | None, episodes: int,
                  workers: int) -> Path:
     """Seed's dataset, flown by the source (trained first if it is not), serving all three sensors."""
-    from pipeline.collect import collect
+    from dronekt.pipeline.collect import collect
 
     source = source_dir(runs)
     if not (source / "summary.json").exists():
@@ -169,7 +169,7 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
     """One cell of a transfer method: "proposed" (the paper's three phases) or "dagger" (the same
     dataset, then Phase 2's relabel rounds and Phase 3's critic warm-up: config.DAGGER), each in its
     own run folders."""
-    from pipeline.finetune import finetune
+    from dronekt.pipeline.finetune import finetune
 
     dataset = dataset_cell(seed, runs, results, config, max_steps, episodes, workers)
     source = source_dir(runs)
@@ -294,7 +294,7 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
     settings = dict(runs=runs, results=results, config=config, max_steps=max_steps, episodes=episodes,
                     workers=workers)
     if ray is not None:
-        from pipeline.cluster import run_jobs
+        from dronekt.pipeline.cluster import run_jobs
 
         graph = dependencies(jobs, runs)
         return run_jobs(ray, graph, settings, {job: job_cpus(job, config, workers) for job in graph}, log)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 
 def _bench(args: argparse.Namespace) -> None:
-    from pipeline import bench
+    from dronekt.pipeline import bench
 
     if args.what == "env":
         results = bench.bench_env(args.config, args.steps)
@@ -53,20 +53,20 @@ def _field_overrides(pairs: list[str], cls: type, flag: str) -> dict:
 
 
 def _world_overrides(pairs: list[str]) -> dict:
-    from pipeline.config import EnvConfig
+    from dronekt.pipeline.config import EnvConfig
 
     return _field_overrides(pairs, EnvConfig, "--set")
 
 
 def _ppo_overrides(pairs: list[str]) -> dict:
-    from pipeline.config import PPOConfig
+    from dronekt.pipeline.config import PPOConfig
 
     return _field_overrides(pairs, PPOConfig, "--ppo")
 
 
 def _train(args: argparse.Namespace) -> None:
-    from pipeline.config import env_config, ppo_config
-    from pipeline.train import train
+    from dronekt.pipeline.config import env_config, ppo_config
+    from dronekt.pipeline.train import train
 
     # replace(), not ppo_config(), takes --ppo: ppo_config drops None (an unset flag), --ppo target_kl=none is not
     ppo = dataclasses.replace(ppo_config(args.config, max_steps=args.max_steps, n_envs=args.workers),
@@ -86,13 +86,13 @@ def _evaluate(args: argparse.Namespace) -> None:
     import json
     from collections import Counter
 
-    from pipeline.train import evaluate, load_agent
+    from dronekt.pipeline.train import evaluate, load_agent
 
     if args.temperature != 1.0 and args.log:  # evaluate() refuses it with --deterministic
         raise ValueError("evaluate --temperature does not go with --log, which flies the policy as collect does")
     model, meta = load_agent(args.checkpoint, args.task, device=args.device)
     if args.log:  # the same flights, logged as a dataset
-        from pipeline.collect import collect
+        from dronekt.pipeline.collect import collect
 
         manifest = collect(args.checkpoint, args.episodes, args.log, workers=1, deterministic=args.deterministic,
                            kind="eval")
@@ -112,8 +112,8 @@ def _evaluate(args: argparse.Namespace) -> None:
 
 
 def _collect(args: argparse.Namespace) -> None:
-    from pipeline.collect import collect
-    from pipeline.config import env_config
+    from dronekt.pipeline.collect import collect
+    from dronekt.pipeline.config import env_config
 
     cfg = env_config(args.config) if args.config else None
     m = collect(args.source, args.episodes, args.out, workers=args.workers, seed=args.seed, resume=args.resume,
@@ -124,7 +124,7 @@ def _collect(args: argparse.Namespace) -> None:
 
 
 def _dataset(args: argparse.Namespace) -> None:
-    from pipeline.dataset import Dataset, export_npz
+    from dronekt.pipeline.dataset import Dataset, export_npz
 
     ds = Dataset(args.path)
     m = ds.manifest
@@ -156,8 +156,8 @@ def _dataset(args: argparse.Namespace) -> None:
 
 
 def _pretrain(args: argparse.Namespace) -> None:
-    from pipeline.config import env_config
-    from pipeline.pretrain import pretrain
+    from dronekt.pipeline.config import env_config
+    from dronekt.pipeline.pretrain import pretrain
 
     out = args.out or f"runs/pretrain/{args.sensor}-{args.arch}-s{args.seed}"
     s = pretrain(args.dataset, args.sensor, out, arch=args.arch, seed=args.seed, max_epochs=args.max_epochs,
@@ -178,8 +178,8 @@ def _pretrain(args: argparse.Namespace) -> None:
 
 
 def _finetune(args: argparse.Namespace) -> None:
-    from pipeline.config import FINETUNE_OVERRIDES, ppo_config
-    from pipeline.finetune import finetune
+    from dronekt.pipeline.config import FINETUNE_OVERRIDES, ppo_config
+    from dronekt.pipeline.finetune import finetune
 
     preset = "tiny" if args.config == "tiny" else "default"
     overrides = {**FINETUNE_OVERRIDES, "max_steps": args.max_steps, "n_envs": args.workers}
@@ -197,7 +197,7 @@ def _finetune(args: argparse.Namespace) -> None:
 
 def _viz(args: argparse.Namespace) -> None:
     if args.what == "curves":
-        from viz.curves import plot_curves
+        from dronekt.viz.curves import plot_curves
 
         if not args.inputs:
             raise ValueError("viz curves takes one or more run folders of train or finetune")
@@ -205,12 +205,12 @@ def _viz(args: argparse.Namespace) -> None:
         print(f"wrote {args.out} ({len(args.inputs)} runs)")
         return
     if args.what == "world":
-        from viz.world_figure import world_figure
+        from dronekt.viz.world_figure import world_figure
 
         world_figure(args.out, config=args.inputs[0] if args.inputs else "default")
         print(f"wrote {args.out}")
         return
-    from viz.rerun_viz import record_episodes, record_rollouts
+    from dronekt.viz.rerun_viz import record_episodes, record_rollouts
 
     if len(args.inputs) != 1:
         raise ValueError(f"viz {args.what} takes one dataset or checkpoint, got {len(args.inputs)}")
@@ -225,13 +225,13 @@ def _viz(args: argparse.Namespace) -> None:
 
 def _benchmark(args: argparse.Namespace) -> None:
     if args.action == "run":
-        from pipeline.benchmark import run_grid
+        from dronekt.pipeline.benchmark import run_grid
 
         run_grid(args.seeds, tuple(args.tasks), runs=args.runs, results=args.results, config=args.config,
                  max_steps=args.max_steps, episodes=args.episodes, workers=args.workers,
                  methods=tuple(args.methods), ray=args.ray, log=lambda line: print(line, flush=True))
     else:
-        from viz.report import build_report
+        from dronekt.viz.report import build_report
 
         path = build_report(args.results, args.out)
         print(f"wrote {path}")
@@ -247,7 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dronekt", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
-    from pipeline.config import (
+    from dronekt.pipeline.config import (
         LEARNING_RATE,
         LR_SCHEDULE,
         LR_SCHEDULES,
@@ -257,7 +257,7 @@ def build_parser() -> argparse.ArgumentParser:
         TASKS,
         WARMUP_EPOCHS,
     )
-    from pipeline.policies import ARCHS
+    from dronekt.pipeline.policies import ARCHS
 
     t = sub.add_parser("train", help="PPO from scratch until the stopping rule (source agent or baseline)")
     t.add_argument("--task", required=True, choices=list(TASKS))
@@ -394,7 +394,7 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--out", required=True, help="the .rrd or .png to write")
     v.set_defaults(func=_viz)
 
-    from pipeline.benchmark import BASELINE_TASKS, METHODS, PAPER_METHODS
+    from dronekt.pipeline.benchmark import BASELINE_TASKS, METHODS, PAPER_METHODS
 
     bm = sub.add_parser("benchmark", help="the paper's experiment grid (resumable) and its report")
     bm.add_argument("action", choices=["run", "report"])

@@ -29,8 +29,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from pipeline.dataset import DatasetError
-from pipeline.runinfo import sha256, write_json
+from dronekt.pipeline.dataset import DatasetError
+from dronekt.pipeline.runinfo import sha256, write_json
 
 LOCAL = "local"  # `--ray` without an address: a Ray instance on this machine, for this command only
 
@@ -52,7 +52,7 @@ def connect(address: str) -> None:
 def _collect_shard_task(job, description: dict, cfg: dict, source: bytes, actor: bytes | None,
                         deterministic: bool) -> tuple[dict, list[dict], bytes]:
     """One shard on a Ray worker, in a folder of its own; its entry, episodes and file bytes."""
-    from pipeline.collect import _collect_shard, _worker_init
+    from dronekt.pipeline.collect import _collect_shard, _worker_init
 
     _worker_init()
     with tempfile.TemporaryDirectory(prefix="dronekt-ray-") as tmp:
@@ -124,7 +124,7 @@ def _grid_task(cwd: str, token: str, job: tuple, settings: dict) -> dict | None:
     """One run of the grid on a Ray worker, in the driver's working directory where this node has
     it (so that relative paths, and those the run folders record, are the driver's); its result
     comes back to the driver, which writes the result file."""
-    from pipeline.benchmark import run_job
+    from dronekt.pipeline.benchmark import run_job
 
     here, runs = os.getcwd(), Path(settings["runs"])
     if os.path.isdir(cwd):
@@ -150,7 +150,7 @@ def run_jobs(address: str, graph: dict[tuple, tuple[tuple, ...]], settings: dict
     it and the jobs that need it are reported in a GridError, after every other job has run."""
     import ray
 
-    from pipeline.benchmark import GridError, describe, outcome, result_path
+    from dronekt.pipeline.benchmark import GridError, describe, outcome, result_path
 
     connect(address)
     node_cpus = max(int(node["Resources"].get("CPU", 1)) for node in ray.nodes() if node["Alive"])

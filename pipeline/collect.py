@@ -18,14 +18,14 @@ import numpy as np
 import torch
 from filelock import FileLock, Timeout
 
-from pipeline.config import EnvConfig, env_config, world_diff
-from pipeline.dataset import FORMAT_VERSION, LOCK, MANIFEST, DatasetError, ShardWriter, write_manifest
-from pipeline.env import ACTION_NAMES, DroneEnv
-from pipeline.policies import logits_and_value
-from pipeline.runinfo import SEED_BASE, cpu_seconds, git_revision, read_json, sha256
-from pipeline.train import load_agent, model_path
-from pipeline.views import IMAGE_VIEWS, NAV_DIM
-from schemas.dronekt_pb2 import Step
+from dronekt.pipeline.config import EnvConfig, env_config, world_diff
+from dronekt.pipeline.dataset import FORMAT_VERSION, LOCK, MANIFEST, DatasetError, ShardWriter, write_manifest
+from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
+from dronekt.pipeline.policies import logits_and_value
+from dronekt.pipeline.runinfo import SEED_BASE, cpu_seconds, git_revision, read_json, sha256
+from dronekt.pipeline.train import load_agent, model_path
+from dronekt.pipeline.views import IMAGE_VIEWS, NAV_DIM
+from dronekt.schemas.dronekt_pb2 import Step
 
 EPISODES_PER_SHARD = 10
 ROUND_SEEDS = 10_000  # episode seeds per relabel round: a seed's 100,000 hold ten rounds
@@ -256,7 +256,7 @@ def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig,
         if ray is None:
             finished = pool.imap_unordered(_collect_shard, args)
         else:
-            from pipeline.cluster import collect_shards
+            from dronekt.pipeline.cluster import collect_shards
             finished = collect_shards(ray, root, args, workers)
         for entry, new in finished:
             shards.append(entry)

@@ -22,10 +22,10 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.reader import make_reader
 from mcap_protobuf.writer import Writer
 
-from pipeline.config import EnvConfig, env_config
-from pipeline.runinfo import read_json, sha256, write_json
-from pipeline.views import IMAGE_VIEWS, image_view
-from schemas.dronekt_pb2 import Step
+from dronekt.pipeline.config import EnvConfig, env_config
+from dronekt.pipeline.runinfo import read_json, sha256, write_json
+from dronekt.pipeline.views import IMAGE_VIEWS, image_view
+from dronekt.schemas.dronekt_pb2 import Step
 
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"

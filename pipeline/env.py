@@ -9,10 +9,18 @@ import gymnasium as gym
 import numpy as np
 import pybullet as p
 
-from pipeline.config import TASKS, EnvConfig, env_config
-from pipeline.quadrotor import Quadrotor, QuadrotorParams
-from pipeline.views import NAV_GRID, camera_pose, check_view, image_view, nav_view, observation_space, quaternion_of
-from pipeline.world import Camera, Layout, World
+from dronekt.pipeline.config import TASKS, EnvConfig, env_config
+from dronekt.pipeline.quadrotor import Quadrotor, QuadrotorParams
+from dronekt.pipeline.views import (
+    NAV_GRID,
+    camera_pose,
+    check_view,
+    image_view,
+    nav_view,
+    observation_space,
+    quaternion_of,
+)
+from dronekt.pipeline.world import Camera, Layout, World
 
 # Discrete actions: (forward speed, yaw rate) as fractions of the config's forward_speed and yaw_rate.
 ACTIONS = (

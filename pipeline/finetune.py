@@ -14,12 +14,12 @@ import torch
 from stable_baselines3.common.callbacks import BaseCallback
 from torch.nn import functional as F
 
-from pipeline.config import FINETUNE_OVERRIDES, PPOConfig, check_count, check_number, env_config, ppo_config
-from pipeline.dataset import Dataset
-from pipeline.policies import logits_and_value
-from pipeline.pretrain import SENSORS, dataset_source
-from pipeline.runinfo import read_json, sum_or_none, write_json
-from pipeline.train import RunResult, load_agent, train
+from dronekt.pipeline.config import FINETUNE_OVERRIDES, PPOConfig, check_count, check_number, env_config, ppo_config
+from dronekt.pipeline.dataset import Dataset
+from dronekt.pipeline.policies import logits_and_value
+from dronekt.pipeline.pretrain import SENSORS, dataset_source
+from dronekt.pipeline.runinfo import read_json, sum_or_none, write_json
+from dronekt.pipeline.train import RunResult, load_agent, train
 
 
 def pretrained_run(path: str | Path, sensor: str | None = None) -> tuple[Any, dict[str, Any], dict[str, Any]]:

@@ -15,7 +15,7 @@ from stable_baselines3.common.preprocessing import is_image_space, preprocess_ob
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
 from torch import nn
 
-from pipeline.config import check_number
+from dronekt.pipeline.config import check_number
 
 ARCHS = ("nature_cnn", "impala")
 

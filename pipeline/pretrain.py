@@ -22,7 +22,7 @@ from lightning.pytorch.callbacks import Callback, EarlyStopping, LearningRateMon
 from lightning.pytorch.loggers import CSVLogger
 from torch.nn import functional as F
 
-from pipeline.config import (
+from dronekt.pipeline.config import (
     LEARNING_RATE,
     LR_SCHEDULE,
     LR_SCHEDULES,
@@ -37,11 +37,11 @@ from pipeline.config import (
     ppo_config,
     world_diff,
 )
-from pipeline.dataset import Dataset, DatasetError
-from pipeline.env import ACTION_NAMES, DroneEnv
-from pipeline.policies import logits_and_value, sharpen
-from pipeline.runinfo import cpu_seconds, machine, read_json, sha256, start_run, sum_or_none, write_json
-from pipeline.views import stack_index, target_in_view
+from dronekt.pipeline.dataset import Dataset, DatasetError
+from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
+from dronekt.pipeline.policies import logits_and_value, sharpen
+from dronekt.pipeline.runinfo import cpu_seconds, machine, read_json, sha256, start_run, sum_or_none, write_json
+from dronekt.pipeline.views import stack_index, target_in_view
 
 
 def check_sensor(sensor: str) -> str:
@@ -192,7 +192,7 @@ class TransferDataModule(L.LightningDataModule):
 
 def build_policy(task: str, cfg: EnvConfig, arch: str, seed: int, share_features: bool = False):
     """The target task's PPO model (the policy is what Phase 2 trains); uses a real env for its spaces."""
-    from pipeline.train import build_model
+    from dronekt.pipeline.train import build_model
 
     env = DroneEnv(task=task, config=cfg)
     try:
@@ -379,7 +379,7 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: FitSettings) -> dict[s
 
 def load_init(model, init: str | Path, task: str, cfg: EnvConfig) -> str:
     """Copy a Phase 2 run's weights (its fit, before any --temperature) into `model`."""
-    from pipeline.finetune import pretrained_run
+    from dronekt.pipeline.finetune import pretrained_run
 
     source, meta, summary = pretrained_run(init)
     if summary["task"] != task:
@@ -428,8 +428,8 @@ def fly_round(model, temperature: float, source: Path, folder: Path, episodes: i
               workers: int) -> Path:
     """Round k's dataset: the current target agent (sampling at `temperature`) flies `episodes`
     episodes on round k's relabel seeds, the source labels every state from its own view."""
-    from pipeline.collect import collect
-    from pipeline.train import save_agent
+    from dronekt.pipeline.collect import collect
+    from dronekt.pipeline.train import save_agent
 
     state = {name: w.clone() for name, w in model.policy.state_dict().items()}
     sharpen(model.policy, temperature)
@@ -540,7 +540,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     last = history[-1]
     sharpen(model.policy, temperature)
     model.dronekt["trained_from"] = data
-    from pipeline.train import save_agent
+    from dronekt.pipeline.train import save_agent
 
     save_agent(model, out / "model.zip")
     train_seconds, train_cpu_seconds = time.perf_counter() - t0, cpu_seconds() - cpu0
@@ -561,7 +561,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     }
     summary["dataset_steps"] += summary["relabel_steps"]
     if eval_episodes:
-        from pipeline.train import evaluate
+        from dronekt.pipeline.train import evaluate
 
         t1 = time.perf_counter()
         result = evaluate(model, model.dronekt, eval_episodes, env_cfg=cfg)

@@ -21,10 +21,10 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
-from pipeline.config import EnvConfig, PPOConfig, check_number, env_config
-from pipeline.env import TASKS, DroneEnv, check_task
-from pipeline.policies import policy_spec
-from pipeline.runinfo import (
+from dronekt.pipeline.config import EnvConfig, PPOConfig, check_number, env_config
+from dronekt.pipeline.env import TASKS, DroneEnv, check_task
+from dronekt.pipeline.policies import policy_spec
+from dronekt.pipeline.runinfo import (
     CHECKPOINT,
     SEED_BASE,
     Card,
@@ -39,7 +39,7 @@ from pipeline.runinfo import (
     utc_now,
     write_json,
 )
-from pipeline.views import observation_space
+from dronekt.pipeline.views import observation_space
 
 PROGRESS_COLUMNS = [
     "iteration", "timesteps", "wall_seconds", "success_rate", "episodes", "collision_rate", "ep_return_mean",

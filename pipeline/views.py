@@ -12,7 +12,7 @@ import math
 import numpy as np
 from gymnasium import spaces
 
-from pipeline.config import EnvConfig
+from dronekt.pipeline.config import EnvConfig
 
 IMAGE_VIEWS = ("depth", "rgb", "rgbd")
 VIEWS = ("nav",) + IMAGE_VIEWS

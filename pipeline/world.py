@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet as p
 
-from pipeline.config import EnvConfig
+from dronekt.pipeline.config import EnvConfig
 
 TARGET_RGBA = (0.85, 0.05, 0.05, 1.0)
 DISTRACTOR_RGBA = [(0.1, 0.6, 0.15, 1.0), (0.1, 0.25, 0.8, 1.0), (0.85, 0.75, 0.1, 1.0),

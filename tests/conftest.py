@@ -3,7 +3,7 @@ import os
 import numpy as np
 import pytest
 
-from pipeline.world import Layout
+from dronekt.pipeline.world import Layout
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")  # tests never phone home
 
@@ -22,8 +22,8 @@ def layout():
 @pytest.fixture(scope="session")
 def tiny_source(tmp_path_factory):
     """A navigation source agent on the tiny world (barely trained: labels need not be good here)."""
-    from pipeline.config import env_config, ppo_config
-    from pipeline.train import train
+    from dronekt.pipeline.config import env_config, ppo_config
+    from dronekt.pipeline.train import train
 
     out = tmp_path_factory.mktemp("source") / "navigation"
     return train("navigation", 0, out, env_config("tiny"), ppo_config("tiny", max_steps=256)).run_dir
@@ -31,7 +31,7 @@ def tiny_source(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_dataset(tiny_source, tmp_path_factory):
-    from pipeline.collect import collect
+    from dronekt.pipeline.collect import collect
 
     out = tmp_path_factory.mktemp("datasets") / "tiny"
     collect(tiny_source, episodes=6, out=out, workers=1, episodes_per_shard=3)

@@ -5,9 +5,9 @@ import shutil
 
 import pytest
 
-from pipeline.benchmark import check_source, plan, run_grid
-from pipeline.config import DAGGER, PRESETS, PRETRAIN_PRESETS, TRAIN_PRESETS, env_config, pretrain_config
-from viz.report import build_report, load_results, mean_seconds
+from dronekt.pipeline.benchmark import check_source, plan, run_grid
+from dronekt.pipeline.config import DAGGER, PRESETS, PRETRAIN_PRESETS, TRAIN_PRESETS, env_config, pretrain_config
+from dronekt.viz.report import build_report, load_results, mean_seconds
 
 
 def _result(method, task, seed, converged=True, seconds=100.0, steps=1000, **extra):
@@ -204,8 +204,8 @@ def test_runner_skips_finished_runs_and_redoes_half_finished_ones(tmp_path):
 def test_the_grid_resumes_a_half_finished_ppo_run_from_its_checkpoint(tmp_path):
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from pipeline.config import ppo_config
-    from pipeline.train import train
+    from dronekt.pipeline.config import ppo_config
+    from dronekt.pipeline.train import train
 
     class Crash(BaseCallback):  # the process dies as iteration 3 starts: iteration 1 is checkpointed
         starts = 0

@@ -15,9 +15,9 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from pipeline.benchmark import GridError, run_grid  # noqa: E402
-from pipeline.collect import collect  # noqa: E402
-from pipeline.dataset import MANIFEST, Dataset  # noqa: E402
+from dronekt.pipeline.benchmark import GridError, run_grid  # noqa: E402
+from dronekt.pipeline.collect import collect  # noqa: E402
+from dronekt.pipeline.dataset import MANIFEST, Dataset  # noqa: E402
 
 RAY_ENV = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
 
@@ -58,7 +58,7 @@ def test_the_same_through_a_head_node(tiny_source, local_dataset, tmp_path):
     assert head.returncode == 0, head.stderr
     try:
         out = tmp_path / "head"
-        cmd = [sys.executable, "-m", "pipeline.cli", "collect", "--source", str(tiny_source), "--episodes", "4",
+        cmd = [sys.executable, "-m", "dronekt.pipeline.cli", "collect", "--source", str(tiny_source), "--episodes", "4",
                "--workers", "2", "--out", str(out), "--no-progress", "--ray", f"127.0.0.1:{port}"]
         proc = subprocess.run(cmd, capture_output=True, text=True, env=RAY_ENV, timeout=600)
         assert proc.returncode == 0, proc.stderr
@@ -71,7 +71,7 @@ def test_the_same_through_a_head_node(tiny_source, local_dataset, tmp_path):
 
 def test_a_killed_ray_task_leaves_no_half_file_and_is_reported(tiny_source, tmp_path):
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "pipeline.cli", "collect", "--source", str(tiny_source), "--episodes", "40",
+    cmd = [sys.executable, "-m", "dronekt.pipeline.cli", "collect", "--source", str(tiny_source), "--episodes", "40",
            "--workers", "1", "--out", str(out), "--no-progress", "--ray"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=RAY_ENV)
     victim, deadline = None, time.time() + 600
@@ -144,7 +144,7 @@ def test_a_failed_grid_run_is_retried_once_then_reported_with_the_runs_that_need
 
 
 def test_a_grid_task_refuses_a_runs_folder_it_does_not_share_with_the_driver(tmp_path):
-    from pipeline.cluster import GRID_TOKEN, _grid_task
+    from dronekt.pipeline.cluster import GRID_TOKEN, _grid_task
 
     runs = tmp_path / "runs"
     runs.mkdir()

@@ -14,12 +14,12 @@ import torch
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
-from pipeline.cli import main
-from pipeline.collect import collect
-from pipeline.dataset import MANIFEST, Dataset, DatasetError
-from pipeline.env import DroneEnv
-from pipeline.policies import logits_and_value
-from pipeline.train import load_agent
+from dronekt.pipeline.cli import main
+from dronekt.pipeline.collect import collect
+from dronekt.pipeline.dataset import MANIFEST, Dataset, DatasetError
+from dronekt.pipeline.env import DroneEnv
+from dronekt.pipeline.policies import logits_and_value
+from dronekt.pipeline.train import load_agent
 
 
 def test_views_rebuilt_from_the_dataset_equal_the_env_bit_for_bit(tiny_dataset):
@@ -167,7 +167,7 @@ def test_existing_dataset_is_not_overwritten(tiny_dataset, tiny_source):
 
 def test_killed_collection_resumes_without_redoing_episodes(tiny_source, tmp_path):
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "pipeline.cli", "collect", "--source", str(tiny_source), "--episodes", "40",
+    cmd = [sys.executable, "-m", "dronekt.pipeline.cli", "collect", "--source", str(tiny_source), "--episodes", "40",
            "--workers", "1", "--out", str(out), "--no-progress"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
@@ -197,8 +197,8 @@ def test_evaluate_log_writes_a_dataset(tiny_source, tmp_path, capsys):
 
 
 def test_writer_refuses_frames_of_the_wrong_shape(tiny_dataset, tmp_path):
-    from pipeline.dataset import ShardWriter
-    from schemas.dronekt_pb2 import Step
+    from dronekt.pipeline.dataset import ShardWriter
+    from dronekt.schemas.dronekt_pb2 import Step
 
     cfg = Dataset(tiny_dataset).env_config
     writer = ShardWriter(tmp_path / "shard-00000.mcap", {"kind": "collect"}, cfg)
@@ -212,7 +212,7 @@ def test_writer_refuses_frames_of_the_wrong_shape(tiny_dataset, tmp_path):
 def test_each_step_places_the_camera_on_the_drone_for_foxglove_and_rerun(tiny_dataset):
     from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 
-    from pipeline.env import CAMERA_OFFSET
+    from dronekt.pipeline.env import CAMERA_OFFSET
 
     shard = tiny_dataset / "shard-00000.mcap"
     with open(shard, "rb") as f:

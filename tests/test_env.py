@@ -12,15 +12,15 @@ import pytest
 from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
-import pipeline
-from pipeline.config import EnvConfig, env_config
-from pipeline.env import DroneEnv
-from pipeline.views import depth_u8
+import dronekt
+from dronekt.pipeline.config import EnvConfig, env_config
+from dronekt.pipeline.env import DroneEnv
+from dronekt.pipeline.views import depth_u8
 
 EMPTY = env_config("default", n_pillars=0, n_distractors=0, room_size=8.0)  # the layouts below fit 8 m
 
 
-@pytest.mark.parametrize("env_id", sorted(pipeline.ENV_IDS.values()))
+@pytest.mark.parametrize("env_id", sorted(dronekt.ENV_IDS.values()))
 def test_check_env(env_id):
     env = gym.make(env_id, config="tiny")
     gym_check_env(env.unwrapped)
@@ -29,11 +29,21 @@ def test_check_env(env_id):
 
 
 def test_the_package_and_its_config_load_without_the_simulator_or_torch():
-    code = ("import sys, gymnasium, pipeline.config; print(sorted(m for m in ('pybullet', 'torch', "
+    # Run from another folder: the installed package, not the repository's folders on sys.path.
+    code = ("import sys, gymnasium, dronekt.pipeline.config; print(sorted(m for m in ('pybullet', 'torch', "
             "'stable_baselines3', 'lightning') if m in sys.modules), "
             "'dronekt/TargetSearch-RGB-v0' in gymnasium.registry)")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd="/").stdout
     assert out.split() == ["[]", "True"]
+
+
+def test_checkpoints_of_the_old_top_level_names_still_load():
+    # Zips written before the dronekt.* namespace pickle their policy classes as pipeline.policies.*.
+    code = ("import dronekt, importlib; old = importlib.import_module('pipeline.policies'); "
+            "from dronekt.pipeline import policies; print(old is policies)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd="/").stdout
+    assert out.split() == ["True"]
 
 
 def _rollout(seed, actions, view="rgbd"):
@@ -234,7 +244,7 @@ def test_200_envs_leave_no_client_connected():
 
 
 def test_bench_ppo_times_the_update_in_both_precisions_and_against_sb3s_policy(capsys):
-    from pipeline.cli import main
+    from dronekt.pipeline.cli import main
 
     assert main(["bench", "ppo", "--task", "search-depth", "--config", "tiny", "--json"]) == 0
     results = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -247,7 +257,7 @@ def test_bench_ppo_times_the_update_in_both_precisions_and_against_sb3s_policy(c
 
 
 def test_bench_env_json(capsys):
-    from pipeline.cli import main
+    from dronekt.pipeline.cli import main
 
     assert main(["bench", "env", "--config", "tiny", "--steps", "200", "--json"]) == 0
     results = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

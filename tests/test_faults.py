@@ -10,12 +10,12 @@ import time
 
 import pytest
 
-from pipeline.cli import main
-from pipeline.collect import collect
-from pipeline.config import env_config, ppo_config
-from pipeline.dataset import LOCK, MANIFEST, Dataset, DatasetError
-from pipeline.pretrain import pretrain
-from pipeline.train import train
+from dronekt.pipeline.cli import main
+from dronekt.pipeline.collect import collect
+from dronekt.pipeline.config import env_config, ppo_config
+from dronekt.pipeline.dataset import LOCK, MANIFEST, Dataset, DatasetError
+from dronekt.pipeline.pretrain import pretrain
+from dronekt.pipeline.train import train
 
 
 def _copy(src, tmp_path, name="ds"):
@@ -42,7 +42,7 @@ def _error(argv, capsys, match):
 # ---- 1. two writers into one dataset folder --------------------------------------------------
 def test_a_second_collection_into_a_folder_being_written_is_refused(tiny_source, tmp_path):
     out = tmp_path / "shared"
-    cmd = [sys.executable, "-m", "pipeline.cli", "collect", "--source", str(tiny_source), "--episodes", "100",
+    cmd = [sys.executable, "-m", "dronekt.pipeline.cli", "collect", "--source", str(tiny_source), "--episodes", "100",
            "--workers", "1", "--out", str(out), "--no-progress"]
     first = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:

@@ -11,13 +11,13 @@ import pytest
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-from pipeline.config import ppo_config
-from pipeline.dataset import Dataset
-from pipeline.env import DroneEnv
-from pipeline.finetune import finetune
-from pipeline.policies import logits_and_value
-from pipeline.pretrain import TransferDataModule, pretrain
-from pipeline.train import SourceView, load_agent
+from dronekt.pipeline.config import ppo_config
+from dronekt.pipeline.dataset import Dataset
+from dronekt.pipeline.env import DroneEnv
+from dronekt.pipeline.finetune import finetune
+from dronekt.pipeline.policies import logits_and_value
+from dronekt.pipeline.pretrain import TransferDataModule, pretrain
+from dronekt.pipeline.train import SourceView, load_agent
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -79,7 +79,7 @@ def test_another_sensor_or_a_non_pretraining_run_is_refused(pretrained, tiny_sou
 
 
 def test_finetune_cli_changes_ppo_fields_over_the_finetune_defaults(pretrained, tmp_path, capsys):
-    from pipeline.cli import main
+    from dronekt.pipeline.cli import main
 
     out = tmp_path / "plain-ppo"
     assert main(["finetune", "--pretrained", str(pretrained), "--config", "tiny", "--max-steps", "128", "--out",

@@ -9,12 +9,12 @@ import pytest
 import torch
 from stable_baselines3 import PPO
 
-from pipeline.config import env_config
-from pipeline.dataset import MANIFEST, DatasetError, ShardWriter, write_manifest
-from pipeline.env import DroneEnv
-from pipeline.policies import ARCHS, logits_and_value
-from pipeline.pretrain import PretrainModule, TransferDataModule, build_policy, pretrain
-from schemas.dronekt_pb2 import Step
+from dronekt.pipeline.config import env_config
+from dronekt.pipeline.dataset import MANIFEST, DatasetError, ShardWriter, write_manifest
+from dronekt.pipeline.env import DroneEnv
+from dronekt.pipeline.policies import ARCHS, logits_and_value
+from dronekt.pipeline.pretrain import PretrainModule, TransferDataModule, build_policy, pretrain
+from dronekt.schemas.dronekt_pb2 import Step
 
 
 @pytest.fixture(scope="module")
@@ -86,7 +86,7 @@ def test_one_dataset_serves_another_stack_depth(tiny_dataset, tiny_source, tmp_p
     model = PPO.load(tmp_path / "k1" / "model.zip")
     assert s["frame_stack"] == 1 and model.observation_space.shape == (3, 84, 84)
     assert model.dronekt["env_config"]["frame_stack"] == 1  # evaluation and fine-tuning build this env
-    from pipeline.collect import collect
+    from dronekt.pipeline.collect import collect
 
     m = collect(tiny_source, episodes=1, out=tmp_path / "relabel", actor=tmp_path / "k1")  # flies single frames
     assert m["env_config"]["frame_stack"] == 1 and m["counts"]["episodes"] == 1
@@ -196,9 +196,9 @@ def test_damaged_shard_is_refused_before_training(tiny_dataset, tmp_path):
 
 def test_relabel_round_flies_the_target_agent_and_keeps_source_labels(rgbd_run, tiny_source, tmp_path):
     """A DAgger round: the pre-trained target agent flies, the source labels each state it reaches."""
-    from pipeline.collect import collect, policy_outputs
-    from pipeline.dataset import Dataset
-    from pipeline.train import load_agent
+    from dronekt.pipeline.collect import collect, policy_outputs
+    from dronekt.pipeline.dataset import Dataset
+    from dronekt.pipeline.train import load_agent
 
     out = tmp_path / "relabel"
     m = collect(tiny_source, episodes=2, out=out, workers=1, actor=rgbd_run[0])
@@ -218,8 +218,8 @@ def test_relabel_round_flies_the_target_agent_and_keeps_source_labels(rgbd_run, 
         obs, *_ = env.step(step.action)
     env.close()
 
-    from pipeline.config import env_config, ppo_config
-    from pipeline.train import train
+    from dronekt.pipeline.config import env_config, ppo_config
+    from dronekt.pipeline.train import train
 
     other = train("navigation", 0, tmp_path / "other", env_config("tiny", room_size=5.0),
                   ppo_config("tiny", max_steps=128)).run_dir
@@ -230,8 +230,8 @@ def test_relabel_round_flies_the_target_agent_and_keeps_source_labels(rgbd_run, 
 
 def test_a_collection_and_its_relabel_round_train_together(rgbd_run, tiny_dataset, tiny_source, tmp_path):
     """DAgger's aggregation: two datasets pooled, each sample's frame stack from its own episode."""
-    from pipeline.collect import collect
-    from pipeline.dataset import Dataset
+    from dronekt.pipeline.collect import collect
+    from dronekt.pipeline.dataset import Dataset
 
     relabel = tmp_path / "relabel"
     collect(tiny_source, episodes=3, out=relabel, actor=rgbd_run[0])
@@ -274,7 +274,7 @@ def test_logits_and_value_are_sb3s_and_bf16_stays_close_to_float32():
 
 
 def test_lr_factor_warms_up_then_anneals_to_zero():
-    from pipeline.pretrain import lr_factor
+    from dronekt.pipeline.pretrain import lr_factor
 
     f = [lr_factor(step, warmup_steps=4, schedule_steps=20) for step in range(30)]
     assert f[:4] == [0.25, 0.5, 0.75, 1.0]
@@ -285,7 +285,7 @@ def test_lr_factor_warms_up_then_anneals_to_zero():
 
 @pytest.mark.parametrize("schedule", ["cosine", "constant"])
 def test_the_schedule_sets_adams_rate_at_every_step(tiny_dataset, tmp_path, schedule):
-    from pipeline.pretrain import lr_factor
+    from dronekt.pipeline.pretrain import lr_factor
 
     s = pretrain(tiny_dataset, "depth", tmp_path / "r", max_epochs=4, eval_episodes=0, batch_size=32,
                  learning_rate=2e-3, lr_schedule=schedule, warmup_epochs=1, schedule_epochs=3, patience=10)

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.dataset import Dataset
-from pipeline.finetune import pretrained_run
-from pipeline.policies import logits_and_value
-from pipeline.pretrain import PretrainModule, TransferDataModule, pretrain, val_losses
-from pipeline.runinfo import SEED_BASE
-from pipeline.train import load_agent
-from pipeline.views import target_in_view
+from dronekt.pipeline.dataset import Dataset
+from dronekt.pipeline.finetune import pretrained_run
+from dronekt.pipeline.policies import logits_and_value
+from dronekt.pipeline.pretrain import PretrainModule, TransferDataModule, pretrain, val_losses
+from dronekt.pipeline.runinfo import SEED_BASE
+from dronekt.pipeline.train import load_agent
+from dronekt.pipeline.views import target_in_view
 
 
 @pytest.fixture(scope="module")

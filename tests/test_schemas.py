@@ -6,7 +6,7 @@ from pathlib import Path
 
 from google.protobuf import descriptor_pb2
 
-from schemas import dronekt_pb2
+from dronekt.schemas import dronekt_pb2
 
 SCHEMAS = Path(__file__).resolve().parent.parent / "schemas"
 

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 from stable_baselines3 import PPO
 
-from pipeline.cli import main
-from pipeline.config import env_config, ppo_config
-from pipeline.env import DroneEnv
-from pipeline.runinfo import cpu_seconds, steal_fraction
-from pipeline.train import PROGRESS_COLUMNS, StoppingRule, act, evaluate, load_agent, resolve_device, train
+from dronekt.pipeline.cli import main
+from dronekt.pipeline.config import env_config, ppo_config
+from dronekt.pipeline.env import DroneEnv
+from dronekt.pipeline.runinfo import cpu_seconds, steal_fraction
+from dronekt.pipeline.train import PROGRESS_COLUMNS, StoppingRule, act, evaluate, load_agent, resolve_device, train
 
 
 @pytest.mark.parametrize("rates, met_at", [
@@ -110,7 +110,7 @@ def test_a_killed_run_resumes_from_its_checkpoint_without_losing_or_repeating_an
     out, n = tmp_path / "killed", 12  # 12 iterations of 128 steps; the rule cannot end it first
     args = ["train", "--task", "navigation", "--config", "tiny", "--max-steps", str(n * 128), "--ppo",
             "patience=100", "--out", str(out), "--no-progress"]
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", *args], stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen([sys.executable, "-m", "dronekt.pipeline.cli", *args], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     state = out / "checkpoint" / "state.json"
     deadline = time.time() + 600
@@ -235,8 +235,8 @@ def test_target_policy_computes_what_sb3s_cnn_policy_does_bit_for_bit(task, arch
     import torch
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from pipeline.policies import TargetCnnPolicy, policy_spec
-    from pipeline.train import build_model
+    from dronekt.pipeline.policies import TargetCnnPolicy, policy_spec
+    from dronekt.pipeline.train import build_model
 
     cfg, ppo = env_config("tiny"), ppo_config("tiny")
     env = DummyVecEnv([lambda: DroneEnv(task=task, config=cfg)])

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from rerun.chunk import RrdReader
 
-from pipeline.cli import main
-from pipeline.dataset import Dataset, DatasetError
-from viz.curves import plot_curves
-from viz.rerun_viz import layout_of, record_episodes, record_rollouts
+from dronekt.pipeline.cli import main
+from dronekt.pipeline.dataset import Dataset, DatasetError
+from dronekt.viz.curves import plot_curves
+from dronekt.viz.rerun_viz import layout_of, record_episodes, record_rollouts
 
 
 def _read(rrd):
@@ -133,9 +133,9 @@ def test_the_blueprint_opens_on_frame_above_the_room_and_ids_are_unique(tiny_dat
 
 
 def test_a_relabel_round_shows_the_actors_and_the_sources_probabilities(tiny_dataset, tiny_source, tmp_path):
-    from pipeline.collect import collect
-    from pipeline.pretrain import pretrain
-    from viz.rerun_viz import softmax
+    from dronekt.pipeline.collect import collect
+    from dronekt.pipeline.pretrain import pretrain
+    from dronekt.viz.rerun_viz import softmax
 
     pretrain(tiny_dataset, "depth", tmp_path / "agent", max_epochs=1, eval_episodes=0)
     collect(tiny_source, episodes=1, out=tmp_path / "round", actor=tmp_path / "agent", round_index=1)

@@ -11,7 +11,7 @@ matplotlib.use("Agg")  # headless
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-from pipeline import runinfo  # noqa: E402
+from dronekt.pipeline import runinfo  # noqa: E402
 
 
 def ema(values: list[float], alpha: float = 0.3) -> list[float]:

@@ -19,8 +19,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
-from pipeline.config import LADDER, SENSORS, PPOConfig  # noqa: E402
-from viz.curves import ema  # noqa: E402
+from dronekt.pipeline.config import LADDER, SENSORS, PPOConfig  # noqa: E402
+from dronekt.viz.curves import ema  # noqa: E402
 
 TRANSFER = ("proposed", "dagger")  # the paper's method; ours beyond it (relabel rounds, critic warm-up)
 RULE_ITERATIONS = PPOConfig().patience  # the stopping rule: success >= 90 % in 5 consecutive iterations
@@ -324,7 +324,7 @@ def table2(rs, runs, transfer_rows) -> list[str]:
               "file predates them. " + when(rs), ""]
     if any(r["method"] == "dagger" for r in rs):
         lines += ["Rows \"SENSOR, dagger\": the method beyond the paper (docs/dagger.md, settings in "
-                  "`pipeline.config.DAGGER`): the same dataset and Phase 2 fit, then relabel rounds (the agent "
+                  "`dronekt.pipeline.config.DAGGER`): the same dataset and Phase 2 fit, then relabel rounds (the agent "
                   "flies, the source labels its states), the policy sharpened to a temperature, and Phase 3's "
                   "aids (a critic warm-up). Its steps count the rounds' flights, its Phase 2 seconds the fit's, "
                   "the rounds' flights and their fits, and Table 5 gives its agent after the last round.", ""]

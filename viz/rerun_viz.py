@@ -20,10 +20,10 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from pipeline.dataset import Dataset
-from pipeline.env import ACTION_NAMES, CAMERA_OFFSET, DroneEnv
-from pipeline.views import camera_pose
-from pipeline.world import (
+from dronekt.pipeline.dataset import Dataset
+from dronekt.pipeline.env import ACTION_NAMES, CAMERA_OFFSET, DroneEnv
+from dronekt.pipeline.views import camera_pose
+from dronekt.pipeline.world import (
     DISTRACTOR_RGBA,
     FLOOR_RGBA,
     PARTITION_RGBA,
@@ -218,7 +218,7 @@ def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str
 def record_rollouts(checkpoint: str | Path, episodes: int, out: str | Path, deterministic: bool = False,
                     recording_id: str | None = None) -> dict:
     """Fly a checkpoint (logged as a dataset first, the same format as Phase 1) and record every episode."""
-    from pipeline.collect import collect
+    from dronekt.pipeline.collect import collect
 
     with tempfile.TemporaryDirectory(prefix="dronekt-rollout-") as tmp:
         collect(checkpoint, episodes, Path(tmp) / "log", workers=1, deterministic=deterministic, kind="eval")
