@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from dronekt.pipeline.config import DAGGER, FINETUNE_OVERRIDES, env_config, ppo_config, pretrain_config
+from dronekt.pipeline.errors import ConfigError, GridError
 from dronekt.pipeline.runinfo import CHECKPOINT, read_json, read_progress, sha256, write_json
 
 BASELINE_TASKS = ("navigation", "search-depth", "search-rgbd", "search-rgb")
@@ -75,7 +76,7 @@ def check_settings(run_dir: Path, expected: dict[str, Any]) -> None:
     diff = [f"{k} {recorded.get(k, 'not recorded')!r} (grid: {v!r})" for k, v in _flat(expected).items()
             if k not in recorded or recorded[k] != v]
     if diff:
-        raise ValueError(f"{run_dir}: finished under other settings than this grid's: {', '.join(diff)}; "
+        raise GridError(f"{run_dir}: finished under other settings than this grid's: {', '.join(diff)}; "
                          "move the folder away to run it again")
 
 
@@ -107,7 +108,7 @@ def check_source(dataset: Path, source: Path) -> str:
     current = sha256(model_path(source))
     recorded = read_json(dataset / "manifest.json")["source"]["sha256"]
     if recorded != current:
-        raise ValueError(f"{dataset}: collected with another source agent (sha256 {recorded[:12]}) than "
+        raise GridError(f"{dataset}: collected with another source agent (sha256 {recorded[:12]}) than "
                          f"{source} ({current[:12]}); move the dataset away to collect it again with this source")
     return current
 
@@ -265,10 +266,6 @@ def job_cpus(job: Job, config: str, workers: int) -> int:
     return workers if job[0] == "dataset" else ppo_config(config).n_envs
 
 
-class GridError(ValueError):
-    """Runs of the grid failed (on Ray: after their retry); the finished ones kept their results."""
-
-
 def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str | Path = "runs/benchmark",
              results: str | Path = RESULTS, config: str = "default", max_steps: int | None = None,
              episodes: int = 300, workers: int = 2, methods: tuple[str, ...] = PAPER_METHODS,
@@ -279,10 +276,10 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
     results.mkdir(parents=True, exist_ok=True)
     unknown = sorted(set(tasks) - set(BASELINE_TASKS))
     if unknown:
-        raise ValueError(f"unknown benchmark task(s) {unknown}; choose from {list(BASELINE_TASKS)}")
+        raise ConfigError(f"unknown benchmark task(s) {unknown}; choose from {list(BASELINE_TASKS)}")
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
-        raise ValueError(f"unknown benchmark method(s) {unknown}; choose from {list(METHODS)}")
+        raise ConfigError(f"unknown benchmark method(s) {unknown}; choose from {list(METHODS)}")
     env_config(config), ppo_config(config), pretrain_config(config)  # an unknown preset fails here, before any run
     jobs = []
     for method, task, seed in plan(seeds, tasks, methods):

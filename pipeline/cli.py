@@ -8,6 +8,8 @@ import os
 import sys
 from pathlib import Path
 
+from dronekt.pipeline.errors import ConfigError, DronektError
+
 
 def _bench(args: argparse.Namespace) -> None:
     from dronekt.pipeline import bench
@@ -34,20 +36,20 @@ def _field_overrides(pairs: list[str], cls: type, flag: str) -> dict:
     for pair in pairs:
         key, sep, value = pair.partition("=")
         if not sep or key not in fields:
-            raise ValueError(f"{flag} {pair!r}: expected FIELD=VALUE with FIELD one of {sorted(fields)}")
+            raise ConfigError(f"{flag} {pair!r}: expected FIELD=VALUE with FIELD one of {sorted(fields)}")
         default, optional = fields[key].default, "None" in str(fields[key].type)
         kind = float if default is None else type(default)
         if optional and value.lower() == "none":
             out[key] = None
         elif kind is bool:
             if value.lower() not in ("true", "false"):
-                raise ValueError(f"{flag} {pair!r}: {key} takes true or false, got {value!r}")
+                raise ConfigError(f"{flag} {pair!r}: {key} takes true or false, got {value!r}")
             out[key] = value.lower() == "true"
         else:
             try:
                 out[key] = kind(value)
             except ValueError:
-                raise ValueError(f"{flag} {pair!r}: {key} takes a {kind.__name__}"
+                raise ConfigError(f"{flag} {pair!r}: {key} takes a {kind.__name__}"
                                  f"{' or none' if optional else ''}, got {value!r}") from None
     return out
 
@@ -89,7 +91,7 @@ def _evaluate(args: argparse.Namespace) -> None:
     from dronekt.pipeline.train import evaluate, load_agent
 
     if args.temperature != 1.0 and args.log:  # evaluate() refuses it with --deterministic
-        raise ValueError("evaluate --temperature does not go with --log, which flies the policy as collect does")
+        raise ConfigError("evaluate --temperature does not go with --log, which flies the policy as collect does")
     model, meta = load_agent(args.checkpoint, args.task, device=args.device)
     if args.log:  # the same flights, logged as a dataset
         from dronekt.pipeline.collect import collect
@@ -149,7 +151,7 @@ def _dataset(args: argparse.Namespace) -> None:
         print(f"{ds.root}: valid ({len(ds.episodes)} episodes, {len(ds)} steps)")
     else:
         if not args.out:
-            raise ValueError("dataset export needs an output path: dronekt dataset export DIR OUT.npz")
+            raise ConfigError("dataset export needs an output path: dronekt dataset export DIR OUT.npz")
         for key, (shape, dtype) in export_npz(ds, args.out).items():
             print(f"  {key}: {shape} {dtype}")
         print(f"wrote {args.out}")
@@ -200,7 +202,7 @@ def _viz(args: argparse.Namespace) -> None:
         from dronekt.viz.curves import plot_curves
 
         if not args.inputs:
-            raise ValueError("viz curves takes one or more run folders of train or finetune")
+            raise ConfigError("viz curves takes one or more run folders of train or finetune")
         plot_curves(args.inputs, args.out, title=args.title)
         print(f"wrote {args.out} ({len(args.inputs)} runs)")
         return
@@ -213,7 +215,7 @@ def _viz(args: argparse.Namespace) -> None:
     from dronekt.viz.rerun_viz import record_episodes, record_rollouts
 
     if len(args.inputs) != 1:
-        raise ValueError(f"viz {args.what} takes one dataset or checkpoint, got {len(args.inputs)}")
+        raise ConfigError(f"viz {args.what} takes one dataset or checkpoint, got {len(args.inputs)}")
     if args.what == "episode":
         result = record_episodes(args.inputs[0], args.episode, args.out, recording_id=args.recording_id)
     else:
@@ -252,6 +254,7 @@ def build_parser() -> argparse.ArgumentParser:
         LR_SCHEDULE,
         LR_SCHEDULES,
         MIN_DELTA,
+        PRESETS,
         SCHEDULE_EPOCHS,
         SENSORS,
         TASKS,
@@ -263,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--task", required=True, choices=list(TASKS))
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--out", help="run folder (default runs/source|baseline/TASK-CONFIG-sSEED)")
-    t.add_argument("--config", default="default", help="env and PPO preset: default or tiny")
+    t.add_argument("--config", default="default", help=f"env and PPO preset: {', '.join(PRESETS)}")
     t.add_argument("--max-steps", type=int, help="step budget; a run that hits it is not converged")
     t.add_argument("--workers", type=int, help="envs in subprocesses (default: the preset's)")
     t.add_argument("--arch", choices=["mlp", *ARCHS], help="network (navigation: mlp; search: nature_cnn)")
@@ -358,7 +361,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--out", help="run folder (default runs/finetune/<pretrained run name>)")
     f.add_argument("--max-steps", type=int, help="step budget; a run that hits it is not converged")
     f.add_argument("--sensor", choices=list(SENSORS), help="refuse a run pre-trained for another sensor")
-    f.add_argument("--config", default="default", choices=["default", "tiny"], help="PPO preset")
+    f.add_argument("--config", default="default", choices=list(PRESETS), help="PPO preset")
     f.add_argument("--workers", type=int, help="envs in subprocesses")
     f.add_argument("--ppo", nargs="+", default=[], metavar="FIELD=VALUE",
                    help="change PPOConfig fields over FINETUNE_OVERRIDES, e.g. --ppo learning_rate=3e-4 target_kl=none")
@@ -402,7 +405,7 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--tasks", nargs="+", default=list(BASELINE_TASKS), choices=list(BASELINE_TASKS))
     bm.add_argument("--methods", nargs="+", default=list(PAPER_METHODS), choices=list(METHODS),
                     help="run only this part of the grid (baselines do not depend on the transfer method)")
-    bm.add_argument("--config", default="default", help="env and PPO preset")
+    bm.add_argument("--config", default="default", help=f"the world and its PPO settings: {', '.join(PRESETS)}")
     bm.add_argument("--max-steps", type=int, help="step budget per PPO run (default: the preset's)")
     bm.add_argument("--episodes", type=int, default=300, help="Phase 1 episodes per dataset")
     bm.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="Phase 1 workers")
@@ -434,8 +437,9 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         args.func(args)
-    except (ValueError, FileNotFoundError, KeyError, PermissionError, IsADirectoryError, NotADirectoryError) as err:
-        # bad input (a value, a file, a folder that cannot be written): one clear line, no traceback
+    except (DronektError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError) as err:
+        # bad input (a setting, a file, a folder that cannot be written): one clear line; anything
+        # else is a bug and shows its traceback
         print(f"dronekt {args.command}: error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -29,7 +29,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-from dronekt.pipeline.dataset import DatasetError
+from dronekt.pipeline.errors import ConfigError, DatasetError, GridError
 from dronekt.pipeline.runinfo import sha256, write_json
 
 LOCAL = "local"  # `--ray` without an address: a Ray instance on this machine, for this command only
@@ -45,7 +45,7 @@ def connect(address: str) -> None:
         ray.init(address=None if address == LOCAL else address, include_dashboard=False, log_to_driver=False,
                  configure_logging=False)
     except ConnectionError as err:
-        raise ValueError(f"--ray {address}: no Ray cluster there ({err}); start one with `ray start --head` "
+        raise ConfigError(f"--ray {address}: no Ray cluster there ({err}); start one with `ray start --head` "
                          "or give --ray alone for a local instance") from None
 
 
@@ -130,12 +130,12 @@ def _grid_task(cwd: str, token: str, job: tuple, settings: dict) -> dict | None:
     if os.path.isdir(cwd):
         os.chdir(cwd)
     elif not runs.is_absolute():
-        raise ValueError(f"{cwd}: the driver's working directory is not on node {socket.gethostname()}; give "
+        raise GridError(f"{cwd}: the driver's working directory is not on node {socket.gethostname()}; give "
                          "--runs as an absolute path on storage every node mounts")
     try:
         marker = runs / GRID_TOKEN
         if not marker.is_file() or marker.read_text() != token:
-            raise ValueError(f"{runs.resolve()}: not the driver's --runs folder on node {socket.gethostname()}; "
+            raise GridError(f"{runs.resolve()}: not the driver's --runs folder on node {socket.gethostname()}; "
                              "on a cluster --runs must be storage every node mounts")
         with tempfile.TemporaryDirectory(prefix="dronekt-results-") as results:
             return run_job(job, **{**settings, "results": Path(results)})
@@ -150,7 +150,7 @@ def run_jobs(address: str, graph: dict[tuple, tuple[tuple, ...]], settings: dict
     it and the jobs that need it are reported in a GridError, after every other job has run."""
     import ray
 
-    from dronekt.pipeline.benchmark import GridError, describe, outcome, result_path
+    from dronekt.pipeline.benchmark import describe, outcome, result_path
 
     connect(address)
     node_cpus = max(int(node["Resources"].get("CPU", 1)) for node in ray.nodes() if node["Alive"])

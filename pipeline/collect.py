@@ -19,8 +19,9 @@ import torch
 from filelock import FileLock, Timeout
 
 from dronekt.pipeline.config import EnvConfig, env_config, world_diff
-from dronekt.pipeline.dataset import FORMAT_VERSION, LOCK, MANIFEST, DatasetError, ShardWriter, write_manifest
+from dronekt.pipeline.dataset import FORMAT_VERSION, LOCK, MANIFEST, ShardWriter, write_manifest
 from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
+from dronekt.pipeline.errors import ConfigError, DatasetError, RunError
 from dronekt.pipeline.policies import logits_and_value
 from dronekt.pipeline.runinfo import SEED_BASE, cpu_seconds, git_revision, read_json, sha256
 from dronekt.pipeline.train import load_agent, model_path
@@ -187,7 +188,7 @@ def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1
     """
     for name, value in (("episodes", episodes), ("workers", workers)):
         if not isinstance(value, int) or value < 1:
-            raise ValueError(f"--{name} must be at least 1, got {value!r}")
+            raise ConfigError(f"--{name} must be at least 1, got {value!r}")
     source_zip = model_path(source)
     model, meta = load_agent(source_zip)
     cfg = env_cfg or env_config(meta["env_config"])
@@ -198,18 +199,18 @@ def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1
         actor_cfg = env_config(actor_meta["env_config"])
         diff = world_diff(actor_cfg, cfg)
         if diff:
-            raise ValueError(f"{actor_zip}: the actor was trained in another world than the source's: "
+            raise RunError(f"{actor_zip}: the actor was trained in another world than the source's: "
                              f"{ {k: f'actor {a} vs source {b}' for k, (a, b) in diff.items()} }")
         cfg = actor_cfg  # the world is the same; the env must show the actor the frame stacks it expects
         kind = "relabel"
     if not isinstance(round_index, int) or not 0 <= round_index < 10 or (round_index and episodes > ROUND_SEEDS):
-        raise ValueError(f"round {round_index!r} of {episodes} episodes: rounds are 0-9, of at most {ROUND_SEEDS:,}")
+        raise ConfigError(f"round {round_index!r} of {episodes} episodes: rounds are 0-9, of at most {ROUND_SEEDS:,}")
     seed_base = SEED_BASE[kind if kind in SEED_BASE else "collect"] + seed * 100_000 + round_index * ROUND_SEEDS
     description = describe(source_zip, meta, cfg, seed_base, kind, None if actor is None else (actor_zip, actor_meta),
                            deterministic=deterministic, episodes=episodes)
     root = Path(out)
     if root.exists() and not root.is_dir():
-        raise ValueError(f"{root}: a file, not a dataset folder; choose another --out")
+        raise DatasetError(f"{root}: a file, not a dataset folder; choose another --out")
     root.mkdir(parents=True, exist_ok=True)
     lock = FileLock(root / LOCK)
     try:
@@ -230,7 +231,7 @@ def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig,
     old: dict[str, Any] = {}
     if (root / MANIFEST).exists() or any(root.glob("*.mcap")):
         if not resume:
-            raise ValueError(f"{root}: a dataset is already there; use --resume to finish it or choose another --out")
+            raise DatasetError(f"{root}: a dataset is already there; use --resume to finish it or choose another --out")
         old = read_json(root / MANIFEST) if (root / MANIFEST).exists() else {"shards": [], "episodes": []}
         if not isinstance(old, dict):
             raise DatasetError(f"{root / MANIFEST}: not a dataset manifest (a JSON {type(old).__name__})")

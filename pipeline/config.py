@@ -7,6 +7,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from dronekt.pipeline.errors import ConfigError
+
 # The paper's tasks and the view each observes: target navigation (the source) and target search
 # with three cameras; SENSORS names a target task by its camera.
 TASKS = {"navigation": "nav", "search-depth": "depth", "search-rgbd": "rgbd", "search-rgb": "rgb"}
@@ -22,14 +24,14 @@ ENV_IDS = {
 def check_number(name: str, value: Any, zero: bool = False) -> Any:
     """`value` if it is a finite number above 0 (at least 0 with `zero`), else a ValueError naming it."""
     if not (isinstance(value, (int, float)) and math.isfinite(value) and (value >= 0 if zero else value > 0)):
-        raise ValueError(f"{name} must be a {'non-negative' if zero else 'positive'} number, got {value!r}")
+        raise ConfigError(f"{name} must be a {'non-negative' if zero else 'positive'} number, got {value!r}")
     return value
 
 
 def check_count(name: str, value: Any) -> int:
     """`value` if it is an integer of at least 1 (not a bool), else a ValueError naming it."""
     if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise ValueError(f"{name} must be a positive integer, got {value!r}")
+        raise ConfigError(f"{name} must be a positive integer, got {value!r}")
     return value
 
 
@@ -87,27 +89,27 @@ class EnvConfig:
         for name in ["n_pillars", "n_distractors", "n_partitions"]:
             value = getattr(self, name)
             if not isinstance(value, int) or value < 0:
-                raise ValueError(f"EnvConfig.{name} must be a non-negative integer, got {value!r}")
+                raise ConfigError(f"EnvConfig.{name} must be a non-negative integer, got {value!r}")
         for name in ["min_start_distance", "yaw_rate", "success_bonus", "collision_penalty",
                      "time_penalty", "progress_scale"]:
             check_number(f"EnvConfig.{name}", getattr(self, name), zero=True)
         if self.fov_deg >= 170:
-            raise ValueError(f"EnvConfig.fov_deg must be below 170, got {self.fov_deg}")
+            raise ConfigError(f"EnvConfig.fov_deg must be below 170, got {self.fov_deg}")
         if self.physics_hz % self.control_hz or self.control_hz % self.agent_hz:
-            raise ValueError(
+            raise ConfigError(
                 "EnvConfig.control_hz must divide physics_hz and agent_hz must divide control_hz, "
                 f"got physics_hz={self.physics_hz} control_hz={self.control_hz} agent_hz={self.agent_hz}"
             )
         # The drone may fly higher than the target (success is measured horizontally), never over obstacles.
         if self.altitude >= min(self.wall_height, self.distractor_height):
-            raise ValueError(
+            raise ConfigError(
                 f"EnvConfig.altitude ({self.altitude}) must be below wall_height and distractor_height"
             )
         if self.depth_range * 1000 > 65535:
-            raise ValueError(f"EnvConfig.depth_range must be at most 65.535 m (uint16 mm), got {self.depth_range}")
+            raise ConfigError(f"EnvConfig.depth_range must be at most 65.535 m (uint16 mm), got {self.depth_range}")
         check_count("EnvConfig.frame_stack", self.frame_stack)
         if self.image_size < 36:
-            raise ValueError(f"EnvConfig.image_size must be at least 36 (NatureCNN), got {self.image_size}")
+            raise ConfigError(f"EnvConfig.image_size must be at least 36 (NatureCNN), got {self.image_size}")
         # Every object claims a disc of its footprint plus half the clearance between neighbours
         # (0.6 m); half the floor is the most they may take, or rejection sampling stalls.
         clearance = 0.3
@@ -120,17 +122,17 @@ class EnvConfig:
         target = math.pi * (self.target_size / math.sqrt(2) + clearance) ** 2
         if sum(discs.values()) + target > 0.5 * free:
             worst = max(discs, key=discs.get)
-            raise ValueError(
+            raise ConfigError(
                 f"EnvConfig.{worst}: the obstacles ({self.n_pillars} pillars, {self.n_distractors} "
                 f"distractors, {self.n_partitions} partitions) do not fit a {self.room_size} m room"
             )
         if self.min_start_distance > 0.8 * (self.room_size - 1.0):
-            raise ValueError(
+            raise ConfigError(
                 f"EnvConfig.min_start_distance ({self.min_start_distance}) does not fit a "
                 f"{self.room_size} m room"
             )
         if self.partition_length > self.room_size - 2.0 and self.n_partitions:
-            raise ValueError(f"EnvConfig.partition_length ({self.partition_length}) does not fit the room")
+            raise ConfigError(f"EnvConfig.partition_length ({self.partition_length}) does not fit the room")
 
     @property
     def far_mm(self) -> int:
@@ -144,7 +146,7 @@ class EnvConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
-            raise ValueError(f"EnvConfig: unknown field(s) {unknown}")
+            raise ConfigError(f"EnvConfig: unknown field(s) {unknown}")
         if "distractor_height" not in data:  # written before distractors grew (up to revision 9fe78e8)
             data = {**data, "distractor_height": data.get("box_height", cls.box_height)}
         return cls(**data)
@@ -183,7 +185,7 @@ def env_config(preset: str | EnvConfig | dict | None = None, **overrides: Any) -
     elif preset in PRESETS:
         base = PRESETS[preset]
     else:
-        raise ValueError(f"unknown env config preset {preset!r}; choose from {sorted(PRESETS)}")
+        raise ConfigError(f"unknown env config preset {preset!r}; choose from {sorted(PRESETS)}")
     if overrides:
         base = dataclasses.replace(base, **overrides)
     return base
@@ -219,7 +221,7 @@ class PPOConfig:
             check_number(f"PPOConfig.{name}", getattr(self, name), zero=True)
         for name in ("gamma", "gae_lambda", "success_threshold"):  # a threshold of 0: every iteration counts
             if not (check_number(f"PPOConfig.{name}", getattr(self, name), zero=name == "success_threshold") <= 1):
-                raise ValueError(f"PPOConfig.{name} must be at most 1, got {getattr(self, name)!r}")
+                raise ConfigError(f"PPOConfig.{name} must be at most 1, got {getattr(self, name)!r}")
         if self.target_kl is not None:
             check_number("PPOConfig.target_kl", self.target_kl)
 
@@ -276,7 +278,7 @@ DAGGER: dict[str, Any] = {"pretrain": dict(temperature=0.5, rounds=1, round_epis
 
 def ppo_config(preset: str = "default", **overrides: Any) -> PPOConfig:
     if preset not in TRAIN_PRESETS:
-        raise ValueError(f"unknown training preset {preset!r}; choose from {sorted(TRAIN_PRESETS)}")
+        raise ConfigError(f"unknown training preset {preset!r}; choose from {sorted(TRAIN_PRESETS)}")
     values = {**TRAIN_PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
     return PPOConfig(**values)
 
@@ -284,7 +286,7 @@ def ppo_config(preset: str = "default", **overrides: Any) -> PPOConfig:
 def pretrain_config(preset: str = "default") -> dict[str, Any]:
     """Phase 2's keyword arguments for `pretrain` under a preset."""
     if preset not in PRETRAIN_PRESETS:
-        raise ValueError(f"unknown pre-training preset {preset!r}; choose from {sorted(PRETRAIN_PRESETS)}")
+        raise ConfigError(f"unknown pre-training preset {preset!r}; choose from {sorted(PRETRAIN_PRESETS)}")
     return dict(PRETRAIN_PRESETS[preset])
 
 

@@ -23,6 +23,7 @@ from mcap.reader import make_reader
 from mcap_protobuf.writer import Writer
 
 from dronekt.pipeline.config import EnvConfig, env_config
+from dronekt.pipeline.errors import DatasetError
 from dronekt.pipeline.runinfo import read_json, sha256, write_json
 from dronekt.pipeline.views import IMAGE_VIEWS, image_view
 from dronekt.schemas.dronekt_pb2 import Step
@@ -42,10 +43,6 @@ FRAME_WORLD = "world"
 FRAME_DRONE = "drone"
 FRAME_CAMERA = "camera"
 METADATA_NAME = "dronekt"
-
-
-class DatasetError(ValueError):
-    """A dataset or shard that cannot be used; the message names the file and what is wrong."""
 
 
 def _ns(seconds: float) -> int:

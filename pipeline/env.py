@@ -10,6 +10,7 @@ import numpy as np
 import pybullet as p
 
 from dronekt.pipeline.config import TASKS, EnvConfig, env_config
+from dronekt.pipeline.errors import ConfigError
 from dronekt.pipeline.quadrotor import Quadrotor, QuadrotorParams
 from dronekt.pipeline.views import (
     NAV_GRID,
@@ -39,7 +40,7 @@ MAX_ALTITUDE_ERROR = 0.4
 
 def check_task(task: str) -> str:
     if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; choose from {list(TASKS)}")
+        raise ConfigError(f"unknown task {task!r}; choose from {list(TASKS)}")
     return task
 
 
@@ -94,7 +95,7 @@ class DroneEnv(gym.Env):
             if name not in RAW_SENSORS:
                 check_view(name)
         if render_mode not in (None, "rgb_array"):
-            raise ValueError(f"unknown render_mode {render_mode!r}")
+            raise ConfigError(f"unknown render_mode {render_mode!r}")
         self.render_mode = render_mode
         self.task = task
         self.cfg = env_config(config)
@@ -186,7 +187,7 @@ class DroneEnv(gym.Env):
         if layout is None:
             layout = self.world.sample_layout(self.np_random, self.params.radius)
         if not isinstance(layout, Layout):
-            raise ValueError(f"options['layout'] must be a pipeline.world.Layout, got {type(layout).__name__}")
+            raise ConfigError(f"options['layout'] must be a pipeline.world.Layout, got {type(layout).__name__}")
         self.world.apply_layout(layout)
         self.drone.reset(np.array([*layout.start, self.cfg.altitude]), layout.start_yaw)
         self.steps = 0

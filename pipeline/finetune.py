@@ -16,6 +16,7 @@ from torch.nn import functional as F
 
 from dronekt.pipeline.config import FINETUNE_OVERRIDES, PPOConfig, check_count, check_number, env_config, ppo_config
 from dronekt.pipeline.dataset import Dataset
+from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.policies import logits_and_value
 from dronekt.pipeline.pretrain import SENSORS, dataset_source
 from dronekt.pipeline.runinfo import read_json, sum_or_none, write_json
@@ -30,10 +31,10 @@ def pretrained_run(path: str | Path, sensor: str | None = None) -> tuple[Any, di
         raise FileNotFoundError(f"{summary_path}: no such file (give a `dronekt pretrain` run folder)")
     summary = read_json(summary_path)
     if summary.get("phase") != "pretrain":
-        raise ValueError(f"{path}: not a pre-training run (its summary says task {summary.get('task')!r}, "
+        raise RunError(f"{path}: not a pre-training run (its summary says task {summary.get('task')!r}, "
                          f"phase {summary.get('phase')!r}); fine-tuning starts from `dronekt pretrain` output")
     if sensor is not None and summary["sensor"] != sensor:
-        raise ValueError(f"{path}: pre-trained for sensor {summary['sensor']!r} (task {summary['task']}), "
+        raise RunError(f"{path}: pre-trained for sensor {summary['sensor']!r} (task {summary['task']}), "
                          f"not {sensor!r}")
     model, meta = load_agent(path, task=summary["task"])
     return model, meta, summary
@@ -154,12 +155,12 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
     0 after `distill_iterations` (Distillation). 0 for both, the default, is the paper's fine-tuning.
     `resume` continues a killed run in `out` from its checkpoint (train's `resume`)."""
     if not isinstance(critic_warmup, int) or isinstance(critic_warmup, bool) or critic_warmup < 0:
-        raise ValueError(f"finetune critic_warmup must be a non-negative integer, got {critic_warmup!r}")
+        raise ConfigError(f"finetune critic_warmup must be a non-negative integer, got {critic_warmup!r}")
     check_number("finetune distill", distill, zero=True)
     check_count("finetune distill_iterations", distill_iterations)
     model, meta, pre = pretrained_run(pretrained, sensor)
     if sensor is not None and SENSORS[sensor] != meta["task"]:
-        raise ValueError(f"{pretrained}: a checkpoint of task {meta['task']}, not {SENSORS[sensor]}")
+        raise RunError(f"{pretrained}: a checkpoint of task {meta['task']}, not {SENSORS[sensor]}")
     cfg = env_config(meta["env_config"])
     ppo = ppo or ppo_config("default", **FINETUNE_OVERRIDES)
     aids = [CriticWarmup(critic_warmup)] if critic_warmup else []

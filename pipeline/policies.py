@@ -16,6 +16,7 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureC
 from torch import nn
 
 from dronekt.pipeline.config import check_number
+from dronekt.pipeline.errors import ConfigError
 
 ARCHS = ("nature_cnn", "impala")
 
@@ -68,11 +69,11 @@ def policy_spec(task: str, arch: str | None = None,
     2x256; target search: TargetCnnPolicy."""
     if task == "navigation":
         if arch not in (None, "mlp"):
-            raise ValueError(f"the navigation task uses the 'mlp' architecture, got arch={arch!r}")
+            raise ConfigError(f"the navigation task uses the 'mlp' architecture, got arch={arch!r}")
         return "MlpPolicy", {"net_arch": {"pi": [256, 256], "vf": [256, 256]}}
     arch = arch or "nature_cnn"
     if arch not in ARCHS:
-        raise ValueError(f"unknown architecture {arch!r}; choose from {list(ARCHS)}")
+        raise ConfigError(f"unknown architecture {arch!r}; choose from {list(ARCHS)}")
     extractor = NatureCNNChannelsLast if arch == "nature_cnn" else ImpalaCNN
     return TargetCnnPolicy, {"features_extractor_class": extractor,
                          "features_extractor_kwargs": {"features_dim": 256},

@@ -39,6 +39,7 @@ from dronekt.pipeline.config import (
 )
 from dronekt.pipeline.dataset import Dataset, DatasetError
 from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
+from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.policies import logits_and_value, sharpen
 from dronekt.pipeline.runinfo import cpu_seconds, machine, read_json, sha256, start_run, sum_or_none, write_json
 from dronekt.pipeline.views import stack_index, target_in_view
@@ -46,7 +47,7 @@ from dronekt.pipeline.views import stack_index, target_in_view
 
 def check_sensor(sensor: str) -> str:
     if sensor not in SENSORS:
-        raise ValueError(f"unknown sensor {sensor!r}; choose from {list(SENSORS)}")
+        raise ConfigError(f"unknown sensor {sensor!r}; choose from {list(SENSORS)}")
     return sensor
 
 
@@ -90,11 +91,11 @@ class TransferDataModule(L.LightningDataModule):
         super().__init__()
         self.paths = [Path(datasets)] if isinstance(datasets, (str, Path)) else [Path(d) for d in datasets]
         if not self.paths:
-            raise ValueError("no dataset given")
+            raise ConfigError("no dataset given")
         resolved = [p.resolve() for p in self.paths]
         twice = sorted({str(p) for p in self.paths if resolved.count(p.resolve()) > 1})
         if twice:  # its episodes would be in training and validation at once
-            raise ValueError(f"dataset {', '.join(twice)} given twice")
+            raise ConfigError(f"dataset {', '.join(twice)} given twice")
         self.sensor = check_sensor(sensor)
         self.batch_size = batch_size
         self.val_fraction = val_fraction
@@ -230,7 +231,7 @@ class PretrainModule(L.LightningModule):
                  steps_per_epoch: int = 1) -> None:
         super().__init__()
         if lr_schedule not in LR_SCHEDULES:
-            raise ValueError(f"unknown lr_schedule {lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
+            raise ConfigError(f"unknown lr_schedule {lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
         self.policy = policy
         self.learning_rate = learning_rate
         self.lr_schedule = lr_schedule
@@ -383,14 +384,14 @@ def load_init(model, init: str | Path, task: str, cfg: EnvConfig) -> str:
 
     source, meta, summary = pretrained_run(init)
     if summary["task"] != task:
-        raise ValueError(f"{init}: pre-trained for {summary['task']}, not {task}")
+        raise RunError(f"{init}: pre-trained for {summary['task']}, not {task}")
     diff = world_diff(env_config(meta["env_config"]), cfg)
     if diff:
         raise DatasetError(f"{init}: pre-trained in another world than the dataset's: {diff}")
     try:
         model.policy.load_state_dict(source.policy.state_dict())
     except RuntimeError as err:  # another architecture or frame stack
-        raise ValueError(f"{init}: its network does not fit this run's ({str(err).splitlines()[0]})") from None
+        raise RunError(f"{init}: its network does not fit this run's ({str(err).splitlines()[0]})") from None
     sharpen(model.policy, 1 / summary.get("temperature", 1.0))  # back to the fit's own logits
     return str(init)
 
@@ -399,7 +400,7 @@ def check_round0(run: str | Path, dm: TransferDataModule, seed: int) -> dict[str
     """The summary of a finished Phase 2 run (rounds 0) of this dataset and seed, to be round 0."""
     summary = read_json(Path(run) / "summary.json")
     if summary.get("rounds", [{}])[1:] or summary["seed"] != seed or summary["dataset"] != str(dm.paths[0]):
-        raise ValueError(f"{run}: not round 0 of this run (dataset {summary['dataset']}, seed {summary['seed']}, "
+        raise RunError(f"{run}: not round 0 of this run (dataset {summary['dataset']}, seed {summary['seed']}, "
                          f"{len(summary.get('rounds', [{}])) - 1} rounds; this run: {dm.paths[0]}, seed {seed})")
     return summary
 
@@ -447,13 +448,13 @@ def check_pretrain_settings(temperature: float, rounds: int, warmup_epochs: int,
     for name, value in counts.items():
         check_count(f"pretrain {name}", value)
     if not isinstance(rounds, int) or isinstance(rounds, bool) or not 0 <= rounds <= 9:
-        raise ValueError(f"pretrain rounds must be an integer from 0 to 9, got {rounds!r}")
+        raise ConfigError(f"pretrain rounds must be an integer from 0 to 9, got {rounds!r}")
     limit = min(counts["schedule_epochs"], counts["round_epochs"])
     if not isinstance(warmup_epochs, int) or not 0 <= warmup_epochs < limit:
-        raise ValueError(f"pretrain warmup_epochs must be an integer below schedule_epochs and round_epochs "
+        raise ConfigError(f"pretrain warmup_epochs must be an integer below schedule_epochs and round_epochs "
                          f"({limit}), got {warmup_epochs!r}")
     if lr_schedule not in LR_SCHEDULES:
-        raise ValueError(f"unknown lr_schedule {lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
+        raise ConfigError(f"unknown lr_schedule {lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
 
 
 def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str | Path, arch: str = "nature_cnn",
@@ -501,7 +502,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
         raise DatasetError(f"{dm.paths[0]}: collected in another env config than the target task's: "
                            f"{ {k: f'task {a} vs dataset {b}' for k, (a, b) in diff.items()} }")
     if round0 is not None and init is not None:
-        raise ValueError("pretrain round0 does not go with init: round0 is the fit that init would start from")
+        raise ConfigError("pretrain round0 does not go with init: round0 is the fit that init would start from")
     earlier = check_round0(round0, dm, seed) if round0 is not None else {}
     source = dataset_source(dm.datasets[0]) if rounds else None
     names = [str(p) for p in dm.paths]

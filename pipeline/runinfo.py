@@ -15,6 +15,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from dronekt.pipeline.errors import RunError
+
 # Disjoint ranges of world seeds.
 SEED_BASE = {"train": 0, "collect": 1_000_000, "eval": 2_000_000, "relabel": 3_000_000}
 
@@ -125,7 +127,7 @@ class Card:
         data = read_json(path)
         missing = [k for k in CARD_FIELDS[:5] if not isinstance(data, dict) or k not in data]
         if missing:
-            raise ValueError(f"{path}: a checkpoint card without {', '.join(missing)}")
+            raise RunError(f"{path}: a checkpoint card without {', '.join(missing)}")
         return cls(**{k: data.get(k) for k in CARD_FIELDS})
 
 
@@ -152,7 +154,7 @@ def read_json(path: str | Path) -> Any:
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: no such file") from None
     except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON ({err})") from None
+        raise RunError(f"{path}: not valid JSON ({err})") from None
 
 
 def read_progress(path: str | Path) -> list[dict[str, Any]]:
@@ -172,12 +174,12 @@ def start_run(out: str | Path, config: dict[str, Any], overwrite: bool = False) 
     cleared first, so that no file of the old run (a checkpoint, its logs) stays beside the new."""
     out = Path(out)
     if out.exists() and not out.is_dir():
-        raise ValueError(f"{out}: a file, not a run folder; choose another --out")
+        raise RunError(f"{out}: a file, not a run folder; choose another --out")
     if out.is_dir() and any(out.iterdir()):
         if not any((out / name).is_file() for name in RUN_FILES):
-            raise ValueError(f"{out}: not empty and not a run folder; choose another --out (nothing was changed)")
+            raise RunError(f"{out}: not empty and not a run folder; choose another --out (nothing was changed)")
         if not overwrite:
-            raise ValueError(f"{out}: holds another run; give --overwrite to replace it or choose another --out")
+            raise RunError(f"{out}: holds another run; give --overwrite to replace it or choose another --out")
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     write_json(out / "config.json", config)

@@ -23,6 +23,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMoni
 
 from dronekt.pipeline.config import EnvConfig, PPOConfig, check_number, env_config
 from dronekt.pipeline.env import TASKS, DroneEnv, check_task
+from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.policies import policy_spec
 from dronekt.pipeline.runinfo import (
     CHECKPOINT,
@@ -181,9 +182,9 @@ def resume_state(run_dir: Path, config: dict[str, Any]) -> dict[str, Any] | None
     if not recorded.is_file():
         return None
     if (run_dir / "summary.json").is_file():
-        raise ValueError(f"{run_dir}: the run has finished (summary.json); nothing to resume")
+        raise RunError(f"{run_dir}: the run has finished (summary.json); nothing to resume")
     if read_json(recorded) != json.loads(json.dumps(config, default=str)):
-        raise ValueError(f"{run_dir}: made with other settings than this command's (its config.json); "
+        raise RunError(f"{run_dir}: made with other settings than this command's (its config.json); "
                          "resume it with its own command (command.txt) or choose another --out")
     state = run_dir / CHECKPOINT / "state.json"
     return read_json(state) if state.is_file() else None
@@ -231,9 +232,9 @@ def resolve_device(device: str, task: str) -> str:
     if device == "auto":
         return "cuda" if task != "navigation" and torch.cuda.is_available() else "cpu"
     if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ValueError(f"device {device!r}: no CUDA GPU on this machine (use auto or cpu)")
+        raise ConfigError(f"device {device!r}: no CUDA GPU on this machine (use auto or cpu)")
     if not (device == "cpu" or device.startswith("cuda")):
-        raise ValueError(f"device {device!r}: choose auto, cpu or cuda[:N]")
+        raise ConfigError(f"device {device!r}: choose auto, cpu or cuda[:N]")
     return device
 
 
@@ -277,7 +278,7 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
     iterations flown after the checkpoint are dropped and flown again (the summary's `resumed`)."""
     check_task(task)
     if not isinstance(checkpoint_every, int) or isinstance(checkpoint_every, bool) or checkpoint_every < 0:
-        raise ValueError(f"checkpoint_every must be a non-negative integer, got {checkpoint_every!r}")
+        raise ConfigError(f"checkpoint_every must be a non-negative integer, got {checkpoint_every!r}")
     device = resolve_device(device, task)
     config = {"task": task, "seed": seed, "arch": arch, "env": env_cfg.to_dict(), "ppo": ppo.to_dict(),
               "device": device, **(extra_config or {})}
@@ -359,7 +360,7 @@ def load_agent(path: str | Path, task: str | None = None, device: str = "cpu") -
     try:
         model = PPO.load(zip_path, device="cpu")
     except Exception as err:  # a zip that is not an SB3 model: say which file
-        raise ValueError(f"{zip_path}: not a readable SB3 PPO checkpoint ({err})") from err
+        raise RunError(f"{zip_path}: not a readable SB3 PPO checkpoint ({err})") from err
     meta = getattr(model, "dronekt", None)
     card = card_path(zip_path)
     if card.is_file():  # the card beside the zip; older zips carry the same inside (model.dronekt)
@@ -368,7 +369,7 @@ def load_agent(path: str | Path, task: str | None = None, device: str = "cpu") -
     elif meta is None:
         run_cfg = zip_path.parent / "config.json"
         if not run_cfg.is_file():
-            raise ValueError(f"{zip_path}: not a dronekt checkpoint (no task recorded, no config.json beside it)")
+            raise RunError(f"{zip_path}: not a dronekt checkpoint (no task recorded, no config.json beside it)")
         cfg = read_json(run_cfg)
         meta = {"task": cfg["task"], "view": TASKS[cfg["task"]], "arch": cfg.get("arch"), "env_config": cfg["env"]}
         model.dronekt = meta  # callers (Phase 1, fine-tuning) read the description from the model
@@ -377,10 +378,10 @@ def load_agent(path: str | Path, task: str | None = None, device: str = "cpu") -
         expected = observation_space(TASKS[task], env_config(meta["env_config"])).shape
         got = model.observation_space.shape
         if got not in (expected, expected[-1:] + expected[:-1]):  # SB3 keeps images channels-first
-            raise ValueError(f"{zip_path}: a {meta['task']} checkpoint with observations {got}; "
+            raise RunError(f"{zip_path}: a {meta['task']} checkpoint with observations {got}; "
                              f"task {task} needs {expected}")
         if meta["task"] != task:
-            raise ValueError(f"{zip_path}: a checkpoint of task {meta['task']}, not {task}")
+            raise RunError(f"{zip_path}: a checkpoint of task {meta['task']}, not {task}")
     device = resolve_device(device, meta["task"])
     if device != "cpu":
         model.policy.to(device)
@@ -392,7 +393,7 @@ def check_sampling(deterministic: bool, temperature: float) -> None:
     """A temperature changes sampled actions only: with argmax it would be recorded but never used."""
     check_number("temperature", temperature)
     if deterministic and temperature != 1.0:
-        raise ValueError(f"temperature {temperature}: a temperature samples actions, so it does not go "
+        raise ConfigError(f"temperature {temperature}: a temperature samples actions, so it does not go "
                          "with deterministic (argmax) actions")
 
 
@@ -414,7 +415,7 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
     samples a sharper policy: the one `pretrain --temperature T` saves (`policies.sharpen`)."""
     check_sampling(deterministic, temperature)
     if not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"evaluate: episodes must be at least 1, got {episodes!r}")
+        raise ConfigError(f"evaluate: episodes must be at least 1, got {episodes!r}")
     cfg = env_cfg or env_config(meta["env_config"])
     env = DroneEnv(task=meta["task"], config=cfg)
     successes, returns, lengths, outcomes = [], [], [], []

@@ -13,6 +13,7 @@ import numpy as np
 from gymnasium import spaces
 
 from dronekt.pipeline.config import EnvConfig
+from dronekt.pipeline.errors import ConfigError
 
 IMAGE_VIEWS = ("depth", "rgb", "rgbd")
 VIEWS = ("nav",) + IMAGE_VIEWS
@@ -23,7 +24,7 @@ CHANNELS = {"depth": 1, "rgb": 3, "rgbd": 4}
 
 def check_view(view: str) -> str:
     if view not in VIEWS:
-        raise ValueError(f"unknown view {view!r}; choose from {list(VIEWS)}")
+        raise ConfigError(f"unknown view {view!r}; choose from {list(VIEWS)}")
     return view
 
 
@@ -79,7 +80,7 @@ def image_view(view: str, rgb: np.ndarray, depth_mm: np.ndarray, far_mm: int) ->
         return depth_u8(depth_mm, far_mm)
     if view == "rgbd":
         return np.concatenate([rgb, depth_u8(depth_mm, far_mm)], axis=-1)
-    raise ValueError(f"{view!r} is not an image view; choose from {list(IMAGE_VIEWS)}")
+    raise ConfigError(f"{view!r} is not an image view; choose from {list(IMAGE_VIEWS)}")
 
 
 def nav_view(depth_mm_grid: np.ndarray, far_mm: int, distance: float, bearing: float,

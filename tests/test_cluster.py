@@ -15,9 +15,10 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from dronekt.pipeline.benchmark import GridError, run_grid  # noqa: E402
+from dronekt.pipeline.benchmark import run_grid  # noqa: E402
 from dronekt.pipeline.collect import collect  # noqa: E402
 from dronekt.pipeline.dataset import MANIFEST, Dataset  # noqa: E402
+from dronekt.pipeline.errors import GridError  # noqa: E402
 
 RAY_ENV = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
 
@@ -130,7 +131,7 @@ def test_a_failed_grid_run_is_retried_once_then_reported_with_the_runs_that_need
     (runs / "datasets" / "s0" / MANIFEST).write_text(json.dumps(manifest))
     lines = []
     try:
-        with pytest.raises(GridError, match=r"2 run\(s\).*proposed search-depth seed 0: ValueError: .*another "
+        with pytest.raises(GridError, match=r"2 run\(s\).*proposed search-depth seed 0: GridError: .*another "
                                             r"source agent.*dagger search-depth seed 0: not run"):
             run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", workers=1,
                      methods=("baseline", "proposed", "dagger"), ray="local", log=lines.append)

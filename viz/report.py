@@ -20,6 +20,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from dronekt.pipeline.config import LADDER, SENSORS, PPOConfig  # noqa: E402
+from dronekt.pipeline.errors import GridError
 from dronekt.viz.curves import ema  # noqa: E402
 
 TRANSFER = ("proposed", "dagger")  # the paper's method; ours beyond it (relabel rounds, critic warm-up)
@@ -51,10 +52,10 @@ def load_results(results: str | Path) -> list[dict[str, Any]]:
         try:
             r = json.loads(path.read_text())
         except json.JSONDecodeError as err:
-            raise ValueError(f"{path}: not valid JSON ({err})") from None
+            raise GridError(f"{path}: not valid JSON ({err})") from None
         for key in ("task", "method", "seed", "converged", "timesteps", "wall_seconds"):
             if key not in r:
-                raise ValueError(f"{path}: result without {key!r}")
+                raise GridError(f"{path}: result without {key!r}")
         r["_file"] = path.name
         out.append(r)
     return out
@@ -262,7 +263,7 @@ def one_world(rs: list[dict], results: str | Path) -> str:
             worlds.setdefault(json.dumps(r["env"], sort_keys=True), []).append(r["_file"])
     if len(worlds) > 1:
         groups = "; ".join(", ".join(files) for files in worlds.values())
-        raise ValueError(f"{results}: result files of {len(worlds)} different worlds (env configs): {groups}; "
+        raise GridError(f"{results}: result files of {len(worlds)} different worlds (env configs): {groups}; "
                          "move the older ones to an archive folder")
     unrecorded = [r["_file"] for r in rs if "env" not in r]
     world = ", ".join(f"{k}={v}" for k, v in json.loads(next(iter(worlds))).items()) if worlds else "not recorded"
