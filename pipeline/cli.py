@@ -183,9 +183,8 @@ def _finetune(args: argparse.Namespace) -> None:
     from dronekt.pipeline.config import FINETUNE_OVERRIDES, ppo_config
     from dronekt.pipeline.finetune import finetune
 
-    preset = "tiny" if args.config == "tiny" else "default"
     overrides = {**FINETUNE_OVERRIDES, "max_steps": args.max_steps, "n_envs": args.workers}
-    ppo = dataclasses.replace(ppo_config(preset, **overrides), **_ppo_overrides(args.ppo))
+    ppo = dataclasses.replace(ppo_config(args.config, **overrides), **_ppo_overrides(args.ppo))
     out = args.out or f"runs/finetune/{Path(args.pretrained).name}"
     s = finetune(args.pretrained, args.seed, out, ppo, sensor=args.sensor,
                  progress_bar=not args.no_progress and sys.stdout.isatty(), device=args.device,
@@ -223,6 +222,15 @@ def _viz(args: argparse.Namespace) -> None:
                                  recording_id=args.recording_id)
     print(f"wrote {result['file']}: episodes {result['episodes']}, {result['steps']} steps, "
           f"{result['bytes'] / 1e6:.1f} MB; open it with `rerun {result['file']}`")
+
+
+def _rerun(args: argparse.Namespace) -> None:
+    from dronekt.pipeline.rerun import rerun
+
+    s = rerun(args.run, args.out, overwrite=args.overwrite, progress=not args.no_progress and sys.stdout.isatty())
+    steps = s.get("total_timesteps", s.get("timesteps", s.get("samples")))
+    print(f"reran {args.run} ({s.get('phase', 'train')}, {s['task']}): {steps} steps, "
+          f"{s['wall_seconds']:.0f} s -> {args.out}")
 
 
 def _benchmark(args: argparse.Namespace) -> None:
@@ -398,6 +406,13 @@ def build_parser() -> argparse.ArgumentParser:
     v.set_defaults(func=_viz)
 
     from dronekt.pipeline.benchmark import BASELINE_TASKS, METHODS, PAPER_METHODS
+
+    rr = sub.add_parser("rerun", help="a train, pretrain or finetune run again, with the settings of its config.json")
+    rr.add_argument("run", help="the run folder to repeat")
+    rr.add_argument("--out", required=True, help="the new run folder")
+    rr.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
+    rr.add_argument("--no-progress", action="store_true")
+    rr.set_defaults(func=_rerun)
 
     bm = sub.add_parser("benchmark", help="the paper's experiment grid (resumable) and its report")
     bm.add_argument("action", choices=["run", "report"])

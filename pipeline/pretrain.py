@@ -513,7 +513,8 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
                           "temperature": temperature, "lr_schedule": lr_schedule, "warmup_epochs": warmup_epochs,
                           "schedule_epochs": schedule_epochs, "accelerator": accelerator, "init": init and str(init),
                           "rounds": rounds, "round_episodes": round_episodes, "round_epochs": round_epochs,
-                          "gap_weight": gap_weight, "round0": round0 and str(round0), "env": cfg.to_dict(),
+                          "gap_weight": gap_weight, "round0": round0 and str(round0), "eval_episodes": eval_episodes,
+                          "frame_stack": dm.frame_stack, "env": cfg.to_dict(),
                           "train_episodes": dm.train_episodes, "val_episodes": dm.val_episodes}, overwrite=overwrite)
     L.seed_everything(seed, verbose=False)
     model = build_policy(task, cfg, arch, seed)

@@ -1,0 +1,64 @@
+"""`dronekt rerun`: a run folder's config.json alone runs its phase again, to the same result."""
+
+import json
+
+import pytest
+
+from dronekt.pipeline.cli import main
+from dronekt.pipeline.errors import RunError
+from dronekt.pipeline.finetune import finetune
+from dronekt.pipeline.pretrain import pretrain
+from dronekt.pipeline.rerun import rerun
+from dronekt.pipeline.runinfo import read_progress
+
+SUCCESS = ("iteration", "timesteps", "success_rate", "episodes", "collision_rate")
+
+
+def _curve(run):
+    return [{k: row[k] for k in SUCCESS} for row in read_progress(run / "progress.csv")]
+
+
+def test_a_rerun_of_ppo_from_scratch_is_the_same_run(tiny_source, tmp_path, capsys):
+    assert main(["rerun", str(tiny_source), "--out", str(tmp_path / "again"), "--no-progress"]) == 0
+    assert "reran" in capsys.readouterr().out
+    first, again = (json.loads((d / "summary.json").read_text()) for d in (tiny_source, tmp_path / "again"))
+    assert again["timesteps"] == first["timesteps"] and again["iterations"] == first["iterations"]
+    assert _curve(tmp_path / "again") == _curve(tiny_source)
+    assert json.loads((tmp_path / "again" / "config.json").read_text()) == json.loads(
+        (tiny_source / "config.json").read_text())
+
+
+def test_a_rerun_of_pretrain_and_finetune_repeats_their_settings_and_results(tiny_dataset, tmp_path):
+    pre = tmp_path / "pre"
+    first = pretrain(tiny_dataset, "depth", pre, max_epochs=2, eval_episodes=2, learning_rate=1e-3,
+                     temperature=0.5)
+    again = rerun(pre, tmp_path / "pre-again")
+    config = json.loads((tmp_path / "pre-again" / "config.json").read_text())
+    assert config["learning_rate"] == 1e-3 and config["temperature"] == 0.5 and config["eval_episodes"] == 2
+    assert (again["epochs"], again["samples"]) == (first["epochs"], first["samples"])
+    assert again["val_policy_loss"] == pytest.approx(first["val_policy_loss"], rel=1e-3)
+    fine = finetune(pre, 0, tmp_path / "fine", _tiny_ppo(), critic_warmup=1).summary
+    fine_again = rerun(tmp_path / "fine", tmp_path / "fine-again")
+    assert json.loads((tmp_path / "fine-again" / "config.json").read_text())["critic_warmup"] == 1
+    assert fine_again["finetune_timesteps"] == fine["finetune_timesteps"]
+    assert _curve(tmp_path / "fine-again") == _curve(tmp_path / "fine")
+
+
+def _tiny_ppo():
+    from dronekt.pipeline.config import ppo_config
+
+    return ppo_config("tiny", max_steps=256)
+
+
+def test_a_folder_that_is_no_run_is_refused_by_name(tiny_dataset, tmp_path):
+    with pytest.raises(FileNotFoundError, match="config.json"):
+        rerun(tiny_dataset, tmp_path / "x")
+    odd = tmp_path / "odd"
+    odd.mkdir()
+    (odd / "config.json").write_text(json.dumps({"phase": "collect"}))
+    with pytest.raises(RunError, match="not the config of a train, pretrain or finetune run"):
+        rerun(odd, tmp_path / "y")
+    (odd / "config.json").write_text(json.dumps({"phase": "finetune", "seed": 0}))
+    with pytest.raises(RunError, match="cannot rerun this finetune run.*pretrained"):
+        rerun(odd, tmp_path / "z")
+    assert not (tmp_path / "x").exists() and not (tmp_path / "z").exists()
