@@ -8,6 +8,17 @@ import os
 import sys
 from pathlib import Path
 
+from dronekt.pipeline.config import (
+    LEARNING_RATE,
+    LR_SCHEDULE,
+    LR_SCHEDULES,
+    MIN_DELTA,
+    PRESETS,
+    SCHEDULE_EPOCHS,
+    SENSORS,
+    TASKS,
+    WARMUP_EPOCHS,
+)
 from dronekt.pipeline.errors import ConfigError, DronektError
 
 
@@ -253,21 +264,7 @@ RESUME_HELP = ("continue the killed run in --out from its last checkpoint (the s
 DEVICE_HELP = "auto (a CUDA GPU for the CNNs where there is one, else the CPU), cpu or cuda[:N]"
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="dronekt", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True)
-
-    from dronekt.pipeline.config import (
-        LEARNING_RATE,
-        LR_SCHEDULE,
-        LR_SCHEDULES,
-        MIN_DELTA,
-        PRESETS,
-        SCHEDULE_EPOCHS,
-        SENSORS,
-        TASKS,
-        WARMUP_EPOCHS,
-    )
+def _train_parser(sub) -> None:
     from dronekt.pipeline.policies import ARCHS
 
     t = sub.add_parser("train", help="PPO from scratch until the stopping rule (source agent or baseline)")
@@ -290,6 +287,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.set_defaults(func=_train)
 
+
+def _evaluate_parser(sub) -> None:
     e = sub.add_parser("evaluate", help="success rate and mean return on fresh worlds")
     e.add_argument("checkpoint", help="a run folder or a model.zip")
     e.add_argument("--episodes", type=int, default=100)
@@ -302,6 +301,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--device", default="auto", help=DEVICE_HELP)
     e.set_defaults(func=_evaluate)
 
+
+def _collect_parser(sub) -> None:
     c = sub.add_parser("collect", help="Phase 1: the source agent flies, every step is logged to MCAP")
     c.add_argument("--source", required=True, help="the source run folder or model.zip")
     c.add_argument("--episodes", type=int, default=300)
@@ -317,6 +318,10 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--round", type=int, default=0, help="with --actor: the relabel round K (1-9), its own world seeds")
     c.add_argument("--no-progress", action="store_true")
     c.set_defaults(func=_collect)
+
+
+def _pretrain_parser(sub) -> None:
+    from dronekt.pipeline.policies import ARCHS
 
     pt = sub.add_parser("pretrain", help="Phase 2: supervised pre-training of the target agent")
     pt.add_argument("--dataset", required=True, nargs="+",
@@ -363,6 +368,8 @@ def build_parser() -> argparse.ArgumentParser:
     pt.add_argument("--no-progress", action="store_true")
     pt.set_defaults(func=_pretrain)
 
+
+def _finetune_parser(sub) -> None:
     f = sub.add_parser("finetune", help="Phase 3: PPO from the pre-trained policy and value networks")
     f.add_argument("--pretrained", required=True, help="a `dronekt pretrain` run folder")
     f.add_argument("--seed", type=int, default=0)
@@ -386,12 +393,16 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--no-progress", action="store_true")
     f.set_defaults(func=_finetune)
 
+
+def _dataset_parser(sub) -> None:
     d = sub.add_parser("dataset", help="inspect, check or export a dataset")
     d.add_argument("action", choices=["info", "validate", "export"])
     d.add_argument("path", help="dataset folder")
     d.add_argument("out", nargs="?", help="export: the .npz to write")
     d.set_defaults(func=_dataset)
 
+
+def _viz_parser(sub) -> None:
     v = sub.add_parser("viz", help="Rerun recordings (.rrd) and training curves (.png), headless")
     v.add_argument("what", choices=["episode", "rollout", "curves", "world"])
     v.add_argument("inputs", nargs="*", help="episode: a dataset; rollout: a run or model.zip; curves: run folders; "
@@ -405,14 +416,18 @@ def build_parser() -> argparse.ArgumentParser:
     v.add_argument("--out", required=True, help="the .rrd or .png to write")
     v.set_defaults(func=_viz)
 
-    from dronekt.pipeline.benchmark import BASELINE_TASKS, METHODS, PAPER_METHODS
 
+def _rerun_parser(sub) -> None:
     rr = sub.add_parser("rerun", help="a train, pretrain or finetune run again, with the settings of its config.json")
     rr.add_argument("run", help="the run folder to repeat")
     rr.add_argument("--out", required=True, help="the new run folder")
     rr.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     rr.add_argument("--no-progress", action="store_true")
     rr.set_defaults(func=_rerun)
+
+
+def _benchmark_parser(sub) -> None:
+    from dronekt.pipeline.benchmark import BASELINE_TASKS, METHODS, PAPER_METHODS
 
     bm = sub.add_parser("benchmark", help="the paper's experiment grid (resumable) and its report")
     bm.add_argument("action", choices=["run", "report"])
@@ -433,6 +448,8 @@ def build_parser() -> argparse.ArgumentParser:
     bm.add_argument("--out", default="reports/REPORT.md", help="report: the Markdown file to write")
     bm.set_defaults(func=_benchmark)
 
+
+def _bench_parser(sub) -> None:
     b = sub.add_parser("bench", help="print speed figures")
     b.add_argument("what", choices=["env", "collect", "pretrain", "ppo", "viz"])
     b.add_argument("--source", help="collect: the source run (default: make source's)")
@@ -445,6 +462,14 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--steps", type=int, default=2000)
     b.add_argument("--json", action="store_true", help="print one JSON object")
     b.set_defaults(func=_bench)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="dronekt", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    for add in (_train_parser, _evaluate_parser, _collect_parser, _pretrain_parser, _finetune_parser,
+                _dataset_parser, _viz_parser, _rerun_parser, _benchmark_parser, _bench_parser):
+        add(sub)
     return parser
 
 

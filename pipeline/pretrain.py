@@ -457,6 +457,22 @@ def check_pretrain_settings(temperature: float, rounds: int, warmup_epochs: int,
         raise ConfigError(f"unknown lr_schedule {lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
 
 
+def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: FitSettings, temperature: float, source,
+                  episodes: int, seed: int, workers: int) -> tuple[TransferDataModule, dict[str, Any]]:
+    """Round k (DAgger): the agent flies `episodes` episodes, the source labels them, and the fit goes
+    on from the current weights over all data so far; the data so far and the round's record."""
+    t_round = time.perf_counter()
+    folder = out / f"round-{k}"
+    flown = Dataset(fly_round(model, temperature, source, folder, episodes, seed, k, workers))
+    dm = TransferDataModule([*dm.paths, flown.root], dm.sensor, batch_size=dm.batch_size, seed=seed,
+                            frame_stack=dm.frame_stack, gap_weight=dm.gap_weight)
+    fitted = fit(model.policy, dm, folder, fs)
+    return dm, {"round": k, "dataset": str(flown.root), "episodes": len(flown.episodes), "steps": len(flown),
+                "flight_success_rate": flown.manifest["success_rate"],
+                "flight_seconds": flown.manifest["collect_seconds"], **fitted,
+                "seconds": round(time.perf_counter() - t_round, 3)}
+
+
 def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str | Path, arch: str = "nature_cnn",
              seed: int = 0, max_epochs: int = 1000, patience: int = 30, min_delta: float = MIN_DELTA,
              learning_rate: float = LEARNING_RATE, batch_size: int = 256, eval_episodes: int = 100,
@@ -529,16 +545,9 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
         load_init(model, round0, task, cfg)
         history = [round0_record(round0, earlier)]
     for k in range(1, rounds + 1):
-        t_round = time.perf_counter()
-        folder = out / f"round-{k}"
-        flown = Dataset(fly_round(model, temperature, source, folder, round_episodes, seed, k, workers))
-        dm = TransferDataModule([*dm.paths, flown.root], sensor, batch_size=batch_size, seed=seed,
-                                frame_stack=frame_stack, gap_weight=gap_weight)
-        fitted = fit(model.policy, dm, folder, dataclasses.replace(fs, schedule_epochs=round_epochs))
-        history.append({"round": k, "dataset": str(flown.root), "episodes": len(flown.episodes), "steps": len(flown),
-                        "flight_success_rate": flown.manifest["success_rate"],
-                        "flight_seconds": flown.manifest["collect_seconds"], **fitted,
-                        "seconds": round(time.perf_counter() - t_round, 3)})
+        dm, record = relabel_round(k, model, dm, out, dataclasses.replace(fs, schedule_epochs=round_epochs),
+                                   temperature, source, round_episodes, seed, workers)
+        history.append(record)
     last = history[-1]
     sharpen(model.policy, temperature)
     model.dronekt["trained_from"] = data
