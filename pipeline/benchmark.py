@@ -17,7 +17,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from dronekt.pipeline.config import DAGGER, FINETUNE_OVERRIDES, env_config, ppo_config, pretrain_config
+from dronekt.pipeline.config import DAGGER, FINETUNE_OVERRIDES, WORKERS, env_config, ppo_config, pretrain_config
 from dronekt.pipeline.errors import ConfigError, GridError
 from dronekt.pipeline.runinfo import CHECKPOINT, read_json, read_progress, sha256, write_json
 
@@ -268,7 +268,7 @@ def job_cpus(job: Job, config: str, workers: int) -> int:
 
 def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str | Path = "runs/benchmark",
              results: str | Path = RESULTS, config: str = "default", max_steps: int | None = None,
-             episodes: int = 300, workers: int = 2, methods: tuple[str, ...] = PAPER_METHODS,
+             episodes: int = 300, workers: int = WORKERS, methods: tuple[str, ...] = PAPER_METHODS,
              ray: str | None = None, log=print) -> list[dict[str, Any]]:
     """The grid's runs not finished yet, one after another, or with `ray` ("local", "auto" or HOST:PORT)
     as Ray tasks, as many at a time as the cluster's CPUs allow (pipeline.cluster.run_jobs)."""

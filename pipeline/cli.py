@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
 import sys
 from pathlib import Path
 
@@ -18,6 +17,7 @@ from dronekt.pipeline.config import (
     SENSORS,
     TASKS,
     WARMUP_EPOCHS,
+    WORKERS,
 )
 from dronekt.pipeline.errors import ConfigError, DronektError
 
@@ -306,7 +306,7 @@ def _collect_parser(sub) -> None:
     c = sub.add_parser("collect", help="Phase 1: the source agent flies, every step is logged to MCAP")
     c.add_argument("--source", required=True, help="the source run folder or model.zip")
     c.add_argument("--episodes", type=int, default=300)
-    c.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    c.add_argument("--workers", type=int, default=WORKERS)
     c.add_argument("--out", required=True, help="dataset folder")
     c.add_argument("--seed", type=int, default=0, help="selects the block of collection world seeds")
     c.add_argument("--resume", action="store_true", help="finish an interrupted collection")
@@ -363,7 +363,7 @@ def _pretrain_parser(sub) -> None:
     pt.add_argument("--round-epochs", type=int, default=10, help="each round's cosine schedule, in epochs")
     pt.add_argument("--gap-weight", type=float, default=1.0,
                     help="policy-loss weight of relabelled states whose frames never show the target")
-    pt.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes flying each round")
+    pt.add_argument("--workers", type=int, default=WORKERS, help="processes flying each round")
     pt.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     pt.add_argument("--no-progress", action="store_true")
     pt.set_defaults(func=_pretrain)
@@ -438,7 +438,7 @@ def _benchmark_parser(sub) -> None:
     bm.add_argument("--config", default="default", help=f"the world and its PPO settings: {', '.join(PRESETS)}")
     bm.add_argument("--max-steps", type=int, help="step budget per PPO run (default: the preset's)")
     bm.add_argument("--episodes", type=int, default=300, help="Phase 1 episodes per dataset")
-    bm.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="Phase 1 workers")
+    bm.add_argument("--workers", type=int, default=WORKERS, help="Phase 1 workers")
     bm.add_argument("--runs", default="runs/benchmark", help="where run folders go (not committed)")
     bm.add_argument("--results", default="reports/results", help="one JSON per finished run (committed)")
     bm.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",

@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from filelock import FileLock, Timeout
 
-from dronekt.pipeline.config import EnvConfig, env_config, world_diff
+from dronekt.pipeline.config import WORKERS, EnvConfig, env_config, world_diff
 from dronekt.pipeline.dataset import FORMAT_VERSION, LOCK, MANIFEST, ShardWriter, write_manifest
 from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
 from dronekt.pipeline.errors import ConfigError, DatasetError, RunError
@@ -171,7 +171,7 @@ def _kept_shards(root: Path, old: dict[str, Any]) -> tuple[list[dict], list[dict
     return list(kept.values()), [e for e in old.get("episodes", []) if e["shard"] in kept]
 
 
-def collect(source: str | Path, episodes: int, out: str | Path, workers: int = 1, seed: int = 0,
+def collect(source: str | Path, episodes: int, out: str | Path, workers: int = WORKERS, seed: int = 0,
             resume: bool = False, env_cfg: EnvConfig | None = None, episodes_per_shard: int = EPISODES_PER_SHARD,
             progress: bool = False, deterministic: bool = False, kind: str = "collect",
             actor: str | Path | None = None, round_index: int = 0, ray: str | None = None) -> dict[str, Any]:

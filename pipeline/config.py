@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,6 +20,11 @@ ENV_IDS = {
     "search-rgbd": "dronekt/TargetSearch-RGBD-v0",
     "search-rgb": "dronekt/TargetSearch-RGB-v0",
 }
+
+
+# Processes that fly episodes (Phase 1, a relabel round): one per core. The bytes of a dataset do
+# not depend on it (every episode has its own world seed).
+WORKERS = os.cpu_count() or 1
 
 
 def check_number(name: str, value: Any, zero: bool = False) -> Any:
@@ -290,7 +296,7 @@ def pretrain_config(preset: str = "default") -> dict[str, Any]:
     return dict(PRETRAIN_PRESETS[preset])
 
 
-__all__ = ["DAGGER", "ENV_IDS", "LADDER", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "MIN_DELTA",
+__all__ = ["DAGGER", "ENV_IDS", "LADDER", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "MIN_DELTA",
            "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
            "SCHEDULE_EPOCHS", "PRESETS", "PRETRAIN_PRESETS", "check_count", "check_number", "env_config",
            "ppo_config", "pretrain_config"]

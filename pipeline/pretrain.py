@@ -30,6 +30,7 @@ from dronekt.pipeline.config import (
     SCHEDULE_EPOCHS,
     SENSORS,
     WARMUP_EPOCHS,
+    WORKERS,
     EnvConfig,
     check_count,
     check_number,
@@ -481,7 +482,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
              warmup_epochs: int = WARMUP_EPOCHS, schedule_epochs: int = SCHEDULE_EPOCHS,
              accelerator: str = "auto", overwrite: bool = False, init: str | Path | None = None,
              rounds: int = 0, round_episodes: int = 100, round_epochs: int = 10, gap_weight: float = 1.0,
-             workers: int = 2, round0: str | Path | None = None) -> dict[str, Any]:
+             workers: int = WORKERS, round0: str | Path | None = None) -> dict[str, Any]:
     """Phase 2 into a run folder: Lightning checkpoint, model.zip (SB3 PPO), metrics CSV, summary.json.
 
     `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on
