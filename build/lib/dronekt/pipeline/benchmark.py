@@ -1,0 +1,315 @@
+"""The paper's experiment grid, resumable: one result file per finished run under reports/results/.
+
+Cells: PPO from scratch (baseline) for navigation and the three target-search sensors
+(Table 1), and the proposed method for the three sensors (Tables 2-6): the navigation
+baseline of seed 0 is the source; each seed collects one dataset that serves all three
+sensors; each (sensor, seed) pre-trains and fine-tunes. A finished run leaves its result
+file and is skipped on a re-run; a run interrupted half-way is deleted and redone; a finished
+run folder (or phase) is reused only if its config.json has the settings the grid asks for.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import shutil
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from dronekt.pipeline.config import DAGGER, FINETUNE_OVERRIDES, WORKERS, env_config, ppo_config, pretrain_config
+from dronekt.pipeline.errors import ConfigError, GridError
+from dronekt.pipeline.runinfo import CHECKPOINT, read_json, read_progress, sha256, write_json
+
+BASELINE_TASKS = ("navigation", "search-depth", "search-rgbd", "search-rgb")
+METHODS = ("baseline", "proposed", "dagger")
+PAPER_METHODS = ("baseline", "proposed")  # the grid by default: "dagger" goes beyond the paper
+RESULTS = Path("reports/results")
+
+
+def finished_utc(run_dir: Path) -> str:
+    """When a run finished (its summary's time): the report says which runs were timed back to back."""
+    mtime = (run_dir / "summary.json").stat().st_mtime
+    return datetime.fromtimestamp(mtime, timezone.utc).isoformat(timespec="seconds")
+
+
+def result_path(results: Path, method: str, task: str, seed: int) -> Path:
+    return results / f"{method}-{task}-s{seed}.json"
+
+
+def _curve(run_dir: Path) -> list[list[float]]:
+    return [[r["iteration"], r["timesteps"], r["success_rate"]] for r in read_progress(run_dir / "progress.csv")]
+
+
+def _world(run_dir: Path) -> dict:
+    """The resolved world a run flew in (config.json's env), so that a result file says it itself."""
+    return read_json(run_dir / "config.json")["env"]
+
+
+def _revision(run_dir: Path) -> str:
+    """The code a run ran, as its folder recorded it (a resumed grid mixes revisions)."""
+    return (run_dir / "git_revision.txt").read_text().strip()
+
+
+def _fresh(path: Path, resumable: bool = False) -> Path:
+    """A run folder without a summary is a half-finished run: a PPO run (`resumable`) with a
+    checkpoint goes on from it, anything else starts again from nothing."""
+    if path.exists() and not (path / "summary.json").exists():
+        if not (resumable and (path / CHECKPOINT / "state.json").exists()):
+            shutil.rmtree(path)
+    return path
+
+
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """{"ppo": {"max_steps": 5}} -> {"ppo.max_steps": 5}."""
+    out = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+def check_settings(run_dir: Path, expected: dict[str, Any]) -> None:
+    """A finished run folder is reused only if its config.json has the settings this grid asks for:
+    a default changed since (e.g. Phase 2's min_delta) would otherwise mix two settings in one table."""
+    recorded = _flat(read_json(run_dir / "config.json"))
+    expected = json.loads(json.dumps(expected))  # as config.json holds it: tuples become lists
+    diff = [f"{k} {recorded.get(k, 'not recorded')!r} (grid: {v!r})" for k, v in _flat(expected).items()
+            if k not in recorded or recorded[k] != v]
+    if diff:
+        raise GridError(f"{run_dir}: finished under other settings than this grid's: {', '.join(diff)}; "
+                         "move the folder away to run it again")
+
+
+# The Phase 2 settings a pre-training folder records in its config.json.
+PRETRAIN_SETTINGS = ("arch", "max_epochs", "patience", "min_delta", "learning_rate", "batch_size", "precision",
+                     "temperature", "lr_schedule", "warmup_epochs", "schedule_epochs", "init", "rounds",
+                     "round_episodes", "round_epochs", "gap_weight")
+
+
+def pretrain_kwargs(config: str, method: str) -> dict[str, Any]:
+    """pretrain's keyword arguments for a method's cells: dagger's rounds, then the preset's."""
+    return (DAGGER["pretrain"] if method == "dagger" else {}) | pretrain_config(config)  # tiny keeps rounds tiny
+
+
+def pretrain_settings(config: str, method: str = "proposed") -> dict[str, Any]:
+    """pretrain's defaults under the preset's and the method's overrides, as its config.json records them."""
+    from dronekt.pipeline.pretrain import pretrain
+
+    params = inspect.signature(pretrain).parameters
+    settings = {k: params[k].default for k in PRETRAIN_SETTINGS} | pretrain_kwargs(config, method)
+    return {k: settings[k] for k in PRETRAIN_SETTINGS}
+
+
+def check_source(dataset: Path, source: Path) -> str:
+    """The source agent's sha256, if the dataset was collected with it: a dataset of a source agent
+    since retrained (a lost runs/ folder) would mix two sources in one table."""
+    from dronekt.pipeline.train import model_path
+
+    current = sha256(model_path(source))
+    recorded = read_json(dataset / "manifest.json")["source"]["sha256"]
+    if recorded != current:
+        raise GridError(f"{dataset}: collected with another source agent (sha256 {recorded[:12]}) than "
+                         f"{source} ({current[:12]}); move the dataset away to collect it again with this source")
+    return current
+
+
+def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, max_steps: int | None) -> dict:
+    from dronekt.pipeline.train import train
+
+    out = _fresh(runs / "baseline" / task / f"s{seed}", resumable=True)
+    env, ppo = env_config(config), ppo_config(config, max_steps=max_steps)
+    if (out / "summary.json").exists():
+        check_settings(out, {"task": task, "seed": seed, "env": env.to_dict(), "ppo": ppo.to_dict()})
+        s = read_json(out / "summary.json")
+    else:
+        s = train(task, seed, out, env, ppo, resume=True).summary
+    result = {"task": task, "method": "baseline", "seed": seed, "converged": s["converged"],
+              "timesteps": s["timesteps"], "wall_seconds": s["wall_seconds"], "cpu_seconds": s.get("cpu_seconds"),
+              "iterations": s["iterations"], "resumed": s.get("resumed", []),
+              "config": config, "env": _world(out), "curve": _curve(out), "cpu_steal": s.get("cpu_steal"),
+              "machine": s["machine"], "git_revision": _revision(out), "finished_utc": finished_utc(out)}
+    write_json(result_path(results, "baseline", task, seed), result)
+    return result
+
+
+def pretrain_cell(folders: Path, method: str, dataset: Path, sensor: str, seed: int, config: str, workers: int,
+                  **extra: Any) -> Path:
+    """A method's Phase 2 folder for (sensor, seed): reused if finished under the same settings."""
+    from dronekt.pipeline.pretrain import pretrain
+
+    pre = _fresh(folders / "pretrain" / sensor / f"s{seed}")
+    if (pre / "summary.json").exists():
+        check_settings(pre, {"sensor": sensor, "seed": seed, **pretrain_settings(config, method), **extra})
+    else:
+        pretrain(dataset, sensor, pre, seed=seed, workers=workers, **pretrain_kwargs(config, method), **extra)
+    return pre
+
+
+def source_dir(runs: Path) -> Path:
+    """The grid's source agent: the navigation baseline of seed 0."""
+    return runs / "baseline" / "navigation" / "s0"
+
+
+def dataset_cell(seed: int, runs: Path, results: Path, config: str, max_steps: int | None, episodes: int,
+                 workers: int) -> Path:
+    """Seed's dataset, flown by the source (trained first if it is not), serving all three sensors."""
+    from dronekt.pipeline.collect import collect
+
+    source = source_dir(runs)
+    if not (source / "summary.json").exists():
+        run_baseline("navigation", 0, runs, results, config, max_steps)
+    dataset = runs / "datasets" / f"s{seed}"
+    manifest = read_json(dataset / "manifest.json") if (dataset / "manifest.json").exists() else {}
+    if not manifest.get("complete"):
+        collect(source, episodes, dataset, workers=workers, seed=seed, resume=dataset.exists())
+    return dataset
+
+
+def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path, config: str,
+                 max_steps: int | None, episodes: int, workers: int) -> dict:
+    """One cell of a transfer method: "proposed" (the paper's three phases) or "dagger" (the same
+    dataset, then Phase 2's relabel rounds and Phase 3's critic warm-up: config.DAGGER), each in its
+    own run folders."""
+    from dronekt.pipeline.finetune import finetune
+
+    dataset = dataset_cell(seed, runs, results, config, max_steps, episodes, workers)
+    source = source_dir(runs)
+    source_sha256 = check_source(dataset, source)
+    pre = pretrain_cell(runs, "proposed", dataset, sensor, seed, config, workers)
+    if method != "proposed":  # its round 0 is the proposed cell's Phase 2, whose seconds it counts
+        pre = pretrain_cell(runs / method, method, dataset, sensor, seed, config, workers, round0=str(pre))
+    folders = runs if method == "proposed" else runs / method
+    pre_summary, pre_config = read_json(pre / "summary.json"), read_json(pre / "config.json")
+    fine = _fresh(folders / "finetune" / sensor / f"s{seed}", resumable=True)
+    ppo = ppo_config(config, **FINETUNE_OVERRIDES, max_steps=max_steps)
+    aids = DAGGER["finetune"] if method == "dagger" else {"critic_warmup": 0}  # the paper's: none
+    if (fine / "summary.json").exists():
+        check_settings(fine, {"pretrained": str(pre), "seed": seed, "ppo": ppo.to_dict(), **aids})
+        s = read_json(fine / "summary.json")
+    else:
+        s = finetune(pre, seed, fine, ppo, **aids, resume=True).summary
+    keys = ["converged", "collect_seconds", "pretrain_seconds", "finetune_seconds", "pretrain_epochs",
+            "pretrain_policy_loss", "pretrain_value_loss", "pretrain_success_rate", "dataset_steps",
+            "dataset_success_rate", "finetune_timesteps", "iterations"]
+    cpu_keys = ["collect_cpu_seconds", "pretrain_cpu_seconds", "finetune_cpu_seconds"]  # None in older runs
+    rounds = [{k: r.get(k) for k in ("round", "steps", "flight_success_rate", "epochs", "seconds")}
+              for r in pre_summary.get("rounds", [])[1:]]
+    result = {"task": f"search-{sensor}", "method": method, "seed": seed, **{k: s[k] for k in keys},
+              "relabel_steps": pre_summary.get("relabel_steps", 0), "rounds": rounds, **aids,
+              "resumed": s.get("resumed", []),
+              **{k: s.get(k) for k in cpu_keys}, "timesteps": s["total_timesteps"], "wall_seconds": s["total_seconds"],
+              "cpu_seconds": s.get("total_cpu_seconds"), "pretrain_best_epoch": pre_summary["best_epoch"],
+              "pretrain_seconds_per_epoch": pre_summary.get("seconds_per_epoch"),
+              "pretrain_lr_schedule": pre_config.get("lr_schedule", "constant"),
+              "pretrain_temperature": pre_config.get("temperature", 1.0), "config": config,
+              "env": _world(fine), "curve": _curve(fine), "cpu_steal": s.get("cpu_steal"), "machine": s["machine"],
+              "git_revision": _revision(fine), "pretrain_git_revision": _revision(pre), "source_sha256": source_sha256,
+              "finished_utc": finished_utc(fine)}
+    write_json(result_path(results, method, f"search-{sensor}", seed), result)
+    return result
+
+
+def plan(seeds: int, tasks: tuple[str, ...], methods: tuple[str, ...] = PAPER_METHODS) -> list[tuple[str, str, int]]:
+    """(method, task, seed), in the order of `tasks`, every seed completing its comparisons before the next.
+
+    `methods` picks a part of the grid, e.g. only the baselines, which do not depend on the transfer method."""
+    jobs = []
+    for seed in range(seeds):
+        for task in tasks:
+            if task == "navigation":
+                jobs.append(("baseline", task, seed))
+            else:
+                jobs += [("proposed", task, seed), ("dagger", task, seed), ("baseline", task, seed)]
+    return [job for job in jobs if job[0] in methods]
+
+
+Job = tuple[str, str, int]  # (method, task, seed); method "dataset" is Phase 1 of a seed
+
+
+def run_job(job: Job, runs: Path, results: Path, config: str, max_steps: int | None, episodes: int,
+            workers: int) -> dict | None:
+    """One job of the grid, here or on a Ray worker: its result (None for a dataset)."""
+    method, task, seed = job
+    if method == "baseline":
+        return run_baseline(task, seed, runs, results, config, max_steps)
+    if method == "dataset":
+        dataset_cell(seed, runs, results, config, max_steps, episodes, workers)
+        return None
+    return run_transfer(method, task.removeprefix("search-"), seed, runs, results, config, max_steps, episodes,
+                        workers)
+
+
+def dependencies(jobs: list[Job], runs: Path) -> dict[Job, tuple[Job, ...]]:
+    """What each job must wait for on a cluster, in an order that lists a job after what it needs:
+    a seed's dataset waits for the source agent, the transfer cells for their seed's dataset, and a
+    dagger cell for the proposed cell whose Phase 2 is its round 0 (they would fit it twice at once)."""
+    source: Job = ("baseline", "navigation", 0)
+    graph: dict[Job, tuple[Job, ...]] = {}
+    transfers = [job for job in jobs if job[0] != "baseline"]
+    needs_source = bool(transfers) and not (source_dir(runs) / "summary.json").exists()
+    if needs_source:
+        graph[source] = ()
+    for job in jobs:
+        method, task, seed = job
+        if method == "baseline":
+            graph.setdefault(job, ())
+            continue
+        dataset: Job = ("dataset", "datasets", seed)
+        graph.setdefault(dataset, (source,) if needs_source else ())
+        proposed: Job = ("proposed", task, seed)
+        graph[job] = (proposed,) if method == "dagger" and proposed in jobs else (dataset,)
+    return graph
+
+
+def job_cpus(job: Job, config: str, workers: int) -> int:
+    """The CPUs a job asks Ray for: Phase 1's workers, or PPO's environments (one process each)."""
+    return workers if job[0] == "dataset" else ppo_config(config).n_envs
+
+
+def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str | Path = "runs/benchmark",
+             results: str | Path = RESULTS, config: str = "default", max_steps: int | None = None,
+             episodes: int = 300, workers: int = WORKERS, methods: tuple[str, ...] = PAPER_METHODS,
+             ray: str | None = None, log=print) -> list[dict[str, Any]]:
+    """The grid's runs not finished yet, one after another, or with `ray` ("local", "auto" or HOST:PORT)
+    as Ray tasks, as many at a time as the cluster's CPUs allow (pipeline.cluster.run_jobs)."""
+    runs, results = Path(runs), Path(results)
+    results.mkdir(parents=True, exist_ok=True)
+    unknown = sorted(set(tasks) - set(BASELINE_TASKS))
+    if unknown:
+        raise ConfigError(f"unknown benchmark task(s) {unknown}; choose from {list(BASELINE_TASKS)}")
+    unknown = sorted(set(methods) - set(METHODS))
+    if unknown:
+        raise ConfigError(f"unknown benchmark method(s) {unknown}; choose from {list(METHODS)}")
+    env_config(config), ppo_config(config), pretrain_config(config)  # an unknown preset fails here, before any run
+    jobs = []
+    for method, task, seed in plan(seeds, tasks, methods):
+        path = result_path(results, method, task, seed)
+        if path.exists():
+            log(f"skip {method} {task} seed {seed}: {path} exists")
+        else:
+            jobs.append((method, task, seed))
+    settings = dict(runs=runs, results=results, config=config, max_steps=max_steps, episodes=episodes,
+                    workers=workers)
+    if ray is not None:
+        from dronekt.pipeline.cluster import run_jobs
+
+        graph = dependencies(jobs, runs)
+        return run_jobs(ray, graph, settings, {job: job_cpus(job, config, workers) for job in graph}, log)
+    done = []
+    for job in jobs:
+        log(f"run  {describe(job)}")
+        r = run_job(job, **settings)
+        log(f"done {describe(job)}: {outcome(r)}")
+        done.append(r)
+    return done
+
+
+def describe(job: Job) -> str:
+    method, task, seed = job
+    return f"dataset seed {seed}" if method == "dataset" else f"{method} {task} seed {seed}"
+
+
+def outcome(result: dict | None) -> str:
+    if result is None:
+        return "collected"
+    return f"converged={result['converged']} steps={result['timesteps']} seconds={result['wall_seconds']:.0f}"

@@ -1,0 +1,293 @@
+"""Phase 1: the source agent flies; every step is logged with the target's views (section 2.1).
+
+For every step t the shard stores o_t^T (rgb8 and depth in mm, from which every target view
+derives), the source observation o_t^S, y_t = pi_psi(o_t^S) (raw logits), v_t = V_phi(o_t^S),
+the action a_t ~ Softmax(y_t), the reward, the episode end, the drone's pose and the target.
+The same writer logs evaluation flights (`dronekt evaluate --log`).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from filelock import FileLock, Timeout
+
+from dronekt.pipeline.config import WORKERS, EnvConfig, env_config, world_diff
+from dronekt.pipeline.dataset import FORMAT_VERSION, LOCK, MANIFEST, ShardWriter, write_manifest
+from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
+from dronekt.pipeline.errors import ConfigError, DatasetError, RunError
+from dronekt.pipeline.policies import logits_and_value
+from dronekt.pipeline.runinfo import SEED_BASE, cpu_seconds, git_revision, read_json, sha256
+from dronekt.pipeline.train import load_agent, model_path
+from dronekt.pipeline.views import IMAGE_VIEWS, NAV_DIM
+from dronekt.schemas.dronekt_pb2 import Step
+
+EPISODES_PER_SHARD = 10
+ROUND_SEEDS = 10_000  # episode seeds per relabel round: a seed's 100,000 hold ten rounds
+
+
+def policy_outputs(model, obs: np.ndarray) -> tuple[np.ndarray, float]:
+    """Raw logits and value of one observation."""
+    with torch.no_grad():
+        tensor, _ = model.policy.obs_to_tensor(obs)
+        logits, value = logits_and_value(model.policy, tensor)
+    return logits[0].numpy().astype(np.float32), float(value[0])
+
+
+def sample_action(logits: np.ndarray, rng: np.random.Generator) -> int:
+    z = logits.astype(np.float64) - logits.max()
+    probs = np.exp(z) / np.exp(z).sum()
+    return int(rng.choice(len(probs), p=probs))
+
+
+def fly_episode(env: DroneEnv, writer: ShardWriter, index: int, seed: int, actor, labeller=None,
+                actor_name: str = "source", deterministic: bool = False) -> dict[str, Any]:
+    """One episode into `writer`. `actor` flies; `labeller` (default: the actor) labels each state
+    from its own view of it (its logits and value become the training labels)."""
+    labeller = labeller or actor
+    actor_view = actor.dronekt["view"]
+    label_view = labeller.dronekt["view"]
+    obs, info = env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    t0 = writer.next_episode_ns()
+    target = env.target_position().tolist()
+    total, t, done, start_ns = 0.0, 0, False, None
+    while not done:
+        views = {env.view: obs, **info["views"]}
+        position, quaternion = env.pose()
+        camera = env.camera_pose()  # where the frames in `views` were taken, before the step
+        ns = t0 + int(round(env.sim_time * 1e9))
+        start_ns = ns if start_ns is None else start_ns
+        y, v = policy_outputs(labeller, views[label_view])
+        if labeller is actor:
+            act_logits = y
+        else:
+            act_logits, _ = policy_outputs(actor, views[actor_view])
+        action = int(np.argmax(act_logits)) if deterministic else sample_action(act_logits, rng)
+        obs, reward, terminated, truncated, info = env.step(action)
+        done = terminated or truncated
+        total += reward
+        step = Step(episode=index, step=t, source_obs=np.asarray(views.get("nav", []), np.float32).tolist(),
+                    logits=y.tolist(), value=v, action=action, reward=reward, terminated=terminated,
+                    truncated=truncated, outcome=info.get("outcome", ""), actor=actor_name,
+                    actor_logits=[] if labeller is actor else act_logits.tolist(), target_position=target)
+        writer.write_step(ns, step, views["rgb8"], views["depth_mm"], position, quaternion, camera=camera)
+        t += 1
+    entry = {"index": index, "shard": writer.path.name, "seed": seed, "length": t, "return": round(total, 6),
+             "success": bool(info["is_success"]), "outcome": info["outcome"], "start_ns": start_ns,
+             "end_ns": writer.last_ns}
+    writer.end_episode(entry)
+    return entry
+
+
+@dataclass(frozen=True)
+class ShardJob:
+    shard: str
+    episodes: tuple[int, ...]
+    seed_base: int
+
+
+def _worker_init() -> None:
+    torch.set_num_threads(1)  # one core per worker: the renderer, not the network, is the cost
+
+
+def logging_env(task: str, cfg: EnvConfig) -> DroneEnv:
+    """An env that also returns the raw camera data and the navigation view at every step."""
+    extra = ("rgb8", "depth_mm") + (() if task == "navigation" else ("nav",))
+    return DroneEnv(task=task, config=cfg, extra_views=extra)
+
+
+def _collect_shard(args: tuple) -> tuple[dict, list[dict]]:
+    job, root, source_zip, actor_zip, cfg_dict, description, deterministic = args
+    model, _ = load_agent(source_zip)
+    actor = load_agent(actor_zip)[0] if actor_zip else model
+    cfg = env_config(cfg_dict)
+    env = logging_env(actor.dronekt["task"], cfg)
+    writer = ShardWriter(Path(root) / job.shard, description, cfg)
+    try:
+        name = {"collect": "source", "relabel": "target"}.get(description["kind"], "policy")
+        episodes = [fly_episode(env, writer, i, job.seed_base + i, actor, labeller=model, actor_name=name,
+                                deterministic=deterministic) for i in job.episodes]
+        entry = writer.close()
+    except BaseException:
+        writer.abort()
+        raise
+    finally:
+        env.close()
+    return entry, episodes
+
+
+def describe(source_zip: Path, meta: dict, cfg: EnvConfig, seed_base: int, kind: str,
+             actor: tuple[Path, dict] | None = None, deterministic: bool = False, episodes: int | None = None
+             ) -> dict[str, Any]:
+    extra = {} if actor is None else {"actor": {"path": str(actor[0]), "sha256": sha256(actor[0]),
+                                                 "task": actor[1]["task"], "arch": actor[1].get("arch")}}
+    return {"kind": kind, "env_config": cfg.to_dict(), "source": {"path": str(source_zip), "sha256": sha256(source_zip),
+            "task": meta["task"], "arch": meta.get("arch")}, **extra,
+            "seed_base": seed_base, "n_actions": len(ACTION_NAMES), "action_names": list(ACTION_NAMES),
+            "views": list(IMAGE_VIEWS), "source_obs_dim": NAV_DIM, "agent_hz": cfg.agent_hz,
+            "deterministic": deterministic, "target_episodes": episodes, "code_revision": git_revision()}
+
+
+def _identity(d: dict[str, Any]) -> dict[str, Any]:
+    """What makes two collections one dataset; None where an older manifest did not record it."""
+    return {"format_version": d.get("format_version", FORMAT_VERSION), "kind": d.get("kind"),
+            "env_config": d.get("env_config"), "seed_base": d.get("seed_base"),
+            "source sha256": (d.get("source") or {}).get("sha256"),
+            "actor sha256": (d.get("actor") or {}).get("sha256"),
+            "deterministic": d.get("deterministic"), "episodes": d.get("target_episodes")}
+
+
+def _check_resume(root: Path, old: dict[str, Any], description: dict[str, Any]) -> None:
+    """--resume finishes the very collection that started: anything of its identity that differs is refused."""
+    was, now = _identity(old), _identity(description)
+    unrecorded_ok = ("deterministic", "episodes")  # absent from manifests written before they were recorded
+    diff = [f"{k}: {was[k]!r} there, {now[k]!r} now" for k in now
+            if was[k] != now[k] and not (was[k] is None and k in unrecorded_ok)]
+    if diff:
+        raise DatasetError(f"{root / MANIFEST}: --resume would mix two collections; "
+                           f"{'; '.join(d if len(d) < 200 else d[:200] + '...' for d in diff)}")
+
+
+def _kept_shards(root: Path, old: dict[str, Any]) -> tuple[list[dict], list[dict]]:
+    """The shards (and their episodes) of an interrupted collection that are whole: the manifest's size
+    and sha256. Everything else in the folder is removed here and collected again."""
+    for stale in root.glob("*.tmp"):  # a killed collection's half shard
+        stale.unlink()
+    kept = {}
+    for entry in old.get("shards", []):
+        path = root / entry["file"]
+        if path.is_file() and path.stat().st_size == entry["bytes"] and sha256(path) == entry["sha256"]:
+            kept[entry["file"]] = entry
+    for path in root.glob("*.mcap"):
+        if path.name not in kept:  # damaged, or complete on disk but never entered in the manifest
+            path.unlink()
+    return list(kept.values()), [e for e in old.get("episodes", []) if e["shard"] in kept]
+
+
+def collect(source: str | Path, episodes: int, out: str | Path, workers: int = WORKERS, seed: int = 0,
+            resume: bool = False, env_cfg: EnvConfig | None = None, episodes_per_shard: int = EPISODES_PER_SHARD,
+            progress: bool = False, deterministic: bool = False, kind: str = "collect",
+            actor: str | Path | None = None, round_index: int = 0, ray: str | None = None) -> dict[str, Any]:
+    """Collect `episodes` episodes with the source agent into the dataset folder `out`.
+
+    The shards are collected by `workers` processes of this machine, or with `ray` ("local", "auto"
+    or a cluster's HOST:PORT) by as many Ray tasks at a time (pipeline.cluster): the same bytes.
+
+    With `actor` (a target-task run), that agent flies and the source only labels what it sees
+    (kind "relabel": a DAgger round, Ross et al. 2011): the dataset then holds the states the
+    pre-trained target agent really reaches, with the source's logits and value for each.
+    `round_index` k > 0 flies round k's own seeds (of the seed's relabel range; Phase 2's rounds).
+    The folder is locked while it is written (a second writer is refused; a killed one lets go).
+    """
+    for name, value in (("episodes", episodes), ("workers", workers)):
+        if not isinstance(value, int) or value < 1:
+            raise ConfigError(f"--{name} must be at least 1, got {value!r}")
+    source_zip = model_path(source)
+    model, meta = load_agent(source_zip)
+    cfg = env_cfg or env_config(meta["env_config"])
+    actor_zip, actor_meta = None, None
+    if actor is not None:
+        actor_zip = model_path(actor)
+        _, actor_meta = load_agent(actor_zip)
+        actor_cfg = env_config(actor_meta["env_config"])
+        diff = world_diff(actor_cfg, cfg)
+        if diff:
+            raise RunError(f"{actor_zip}: the actor was trained in another world than the source's: "
+                             f"{ {k: f'actor {a} vs source {b}' for k, (a, b) in diff.items()} }")
+        cfg = actor_cfg  # the world is the same; the env must show the actor the frame stacks it expects
+        kind = "relabel"
+    if not isinstance(round_index, int) or not 0 <= round_index < 10 or (round_index and episodes > ROUND_SEEDS):
+        raise ConfigError(f"round {round_index!r} of {episodes} episodes: rounds are 0-9, of at most {ROUND_SEEDS:,}")
+    seed_base = SEED_BASE[kind if kind in SEED_BASE else "collect"] + seed * 100_000 + round_index * ROUND_SEEDS
+    description = describe(source_zip, meta, cfg, seed_base, kind, None if actor is None else (actor_zip, actor_meta),
+                           deterministic=deterministic, episodes=episodes)
+    root = Path(out)
+    if root.exists() and not root.is_dir():
+        raise DatasetError(f"{root}: a file, not a dataset folder; choose another --out")
+    root.mkdir(parents=True, exist_ok=True)
+    lock = FileLock(root / LOCK)
+    try:
+        lock.acquire(timeout=0)
+    except Timeout:
+        raise DatasetError(f"{root}: another collection is writing this dataset (it holds {root / LOCK}); "
+                           "wait for it to end or choose another --out") from None
+    try:
+        return _collect_locked(root, resume, description, cfg, source_zip, actor_zip, seed_base, episodes,
+                               episodes_per_shard, workers, progress, deterministic, ray)
+    finally:
+        lock.release()
+
+
+def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig, source_zip: Path,
+                    actor_zip: Path | None, seed_base: int, episodes: int, episodes_per_shard: int, workers: int,
+                    progress: bool, deterministic: bool, ray: str | None = None) -> dict[str, Any]:
+    old: dict[str, Any] = {}
+    if (root / MANIFEST).exists() or any(root.glob("*.mcap")):
+        if not resume:
+            raise DatasetError(f"{root}: a dataset is already there; use --resume to finish it or choose another --out")
+        old = read_json(root / MANIFEST) if (root / MANIFEST).exists() else {"shards": [], "episodes": []}
+        if not isinstance(old, dict):
+            raise DatasetError(f"{root / MANIFEST}: not a dataset manifest (a JSON {type(old).__name__})")
+        _check_resume(root, old, description)
+    done_shards, done_episodes = _kept_shards(root, old)
+    done_files = {s["file"] for s in done_shards}
+    jobs = []
+    for k, first in enumerate(range(0, episodes, episodes_per_shard)):
+        name = f"shard-{k:05d}.mcap"
+        if name not in done_files:
+            jobs.append(ShardJob(name, tuple(range(first, min(first + episodes_per_shard, episodes))), seed_base))
+    t0, cpu0 = time.perf_counter(), cpu_seconds()
+    shards, eps = list(done_shards), list(done_episodes)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+        bar = tqdm(total=episodes, initial=len(eps), unit="episode", desc="collect")
+    args = [(job, str(root), str(source_zip), actor_zip and str(actor_zip), cfg.to_dict(), description,
+             deterministic) for job in jobs]
+    ctx = mp.get_context("forkserver")
+    with ctx.Pool(min(workers, max(1, len(jobs))), initializer=_worker_init) if workers > 1 and len(jobs) > 1 \
+            and ray is None else _Serial() as pool:
+        if ray is None:
+            finished = pool.imap_unordered(_collect_shard, args)
+        else:
+            from dronekt.pipeline.cluster import collect_shards
+            finished = collect_shards(ray, root, args, workers)
+        for entry, new in finished:
+            shards.append(entry)
+            eps.extend(new)
+            write_manifest(root, description, shards, eps, complete=False)  # progress survives a kill
+            if bar is not None:
+                bar.update(len(new))
+                steps = sum(e["length"] for e in eps)
+                bar.set_postfix(steps=steps, success=f"{np.mean([e['success'] for e in eps]):.0%}")
+        cpu = cpu_seconds() - cpu0  # while the workers are alive
+    if bar is not None:
+        bar.close()
+    resumed = bool(done_shards)
+    seconds = time.perf_counter() - t0 + ((old.get("collect_seconds") or 0.0) if resumed else 0.0)
+    cpu += (old.get("collect_cpu_seconds") or 0.0) if resumed else 0.0
+    return write_manifest(root, {**description, "collect_seconds": round(seconds, 3),
+                                 "collect_cpu_seconds": round(cpu, 3), "workers": workers,
+                                 **({"ray": ray} if ray else {})},
+                          shards, eps, complete=True)
+
+
+class _Serial:
+    """The Pool interface, in this process (one worker, or tests)."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc) -> None:
+        return None
+
+    @staticmethod
+    def imap_unordered(fn, args):
+        return map(fn, args)

@@ -1,0 +1,302 @@
+"""Typed configuration of the world, resolved once and written next to every output."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass
+from typing import Any
+
+from dronekt.pipeline.errors import ConfigError
+
+# The paper's tasks and the view each observes: target navigation (the source) and target search
+# with three cameras; SENSORS names a target task by its camera.
+TASKS = {"navigation": "nav", "search-depth": "depth", "search-rgbd": "rgbd", "search-rgb": "rgb"}
+SENSORS = {"depth": "search-depth", "rgbd": "search-rgbd", "rgb": "search-rgb"}
+ENV_IDS = {
+    "navigation": "dronekt/TargetNavigation-v0",
+    "search-depth": "dronekt/TargetSearch-Depth-v0",
+    "search-rgbd": "dronekt/TargetSearch-RGBD-v0",
+    "search-rgb": "dronekt/TargetSearch-RGB-v0",
+}
+
+
+# Processes that fly episodes (Phase 1, a relabel round): one per core. The bytes of a dataset do
+# not depend on it (every episode has its own world seed).
+WORKERS = os.cpu_count() or 1
+
+
+def check_number(name: str, value: Any, zero: bool = False) -> Any:
+    """`value` if it is a finite number above 0 (at least 0 with `zero`), else a ValueError naming it."""
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and (value >= 0 if zero else value > 0)):
+        raise ConfigError(f"{name} must be a {'non-negative' if zero else 'positive'} number, got {value!r}")
+    return value
+
+
+def check_count(name: str, value: Any) -> int:
+    """`value` if it is an integer of at least 1 (not a bool), else a ValueError naming it."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
+        raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Difficulty and physics of one world. Every length is in metres, every angle in degrees."""
+
+    room_size: float = 6.0  # side of the square room
+    wall_height: float = 2.5
+    n_pillars: int = 3
+    pillar_radius: float = 0.25
+    n_distractors: int = 2  # boxes of the target's footprint in other colours, as tall as the walls
+    n_partitions: int = 0  # interior wall segments that occlude the target (2 made navigation need > 500k steps)
+    partition_length: float = 2.5
+    target_size: float = 0.6  # footprint side of the target (and distractor) boxes
+    # The target is a low crate below the flight altitude; everything else stands floor to ceiling.
+    # Depth cannot see colour: with distractors of the target's very shape (world 1) a depth agent
+    # could only guess (zero-shot 27 %); with distractors twice a 1 m target's height (world 2) depth
+    # from scratch still found the target in at most 24 % of episodes after 500k steps. A crate
+    # seen from above, against the floor, is the one object whose top edge depth sees (world 3).
+    box_height: float = 0.6  # the target box's height
+    distractor_height: float = 2.5
+    min_start_distance: float = 2.0  # from the drone's start to the target's centre
+    max_steps: int = 200  # agent steps before truncation
+    # Flight.
+    altitude: float = 1.0
+    forward_speed: float = 1.0  # m/s commanded by the forward actions
+    yaw_rate: float = 90.0  # deg/s commanded by the yaw actions
+    agent_hz: int = 10
+    control_hz: int = 60
+    physics_hz: int = 240
+    # Camera (forward, gimbal-levelled, 4:3 field of view like the paper's 640x480 sensor).
+    fov_deg: float = 60.0  # vertical; horizontal is wider by the 4:3 aspect
+    depth_range: float = 10.0  # far plane: depth maps linearly onto 0..255 over [0, depth_range]
+    image_size: int = 84
+    # Target-search observations are the last `frame_stack` images, oldest first, along the
+    # channels. With one frame the source's turn towards an unseen target cannot be predicted
+    # (zero-shot success 64 %, 300 episodes); with 3 the agent sees which way it turns (84 %).
+    frame_stack: int = 3
+    # Reward (the same for every task, computed from the simulator state).
+    success_bonus: float = 10.0
+    collision_penalty: float = 10.0
+    time_penalty: float = 0.01
+    progress_scale: float = 1.0  # per metre of distance to the target gained
+    success_distance: float = 0.2  # drone centre to the target box surface
+
+    def __post_init__(self) -> None:
+        positive = [
+            "room_size", "wall_height", "pillar_radius", "partition_length", "target_size",
+            "box_height", "distractor_height", "altitude", "forward_speed", "agent_hz", "control_hz", "physics_hz",
+            "fov_deg", "depth_range", "image_size", "max_steps", "success_distance",
+        ]
+        for name in positive:
+            check_number(f"EnvConfig.{name}", getattr(self, name))
+        for name in ["n_pillars", "n_distractors", "n_partitions"]:
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 0:
+                raise ConfigError(f"EnvConfig.{name} must be a non-negative integer, got {value!r}")
+        for name in ["min_start_distance", "yaw_rate", "success_bonus", "collision_penalty",
+                     "time_penalty", "progress_scale"]:
+            check_number(f"EnvConfig.{name}", getattr(self, name), zero=True)
+        if self.fov_deg >= 170:
+            raise ConfigError(f"EnvConfig.fov_deg must be below 170, got {self.fov_deg}")
+        if self.physics_hz % self.control_hz or self.control_hz % self.agent_hz:
+            raise ConfigError(
+                "EnvConfig.control_hz must divide physics_hz and agent_hz must divide control_hz, "
+                f"got physics_hz={self.physics_hz} control_hz={self.control_hz} agent_hz={self.agent_hz}"
+            )
+        # The drone may fly higher than the target (success is measured horizontally), never over obstacles.
+        if self.altitude >= min(self.wall_height, self.distractor_height):
+            raise ConfigError(
+                f"EnvConfig.altitude ({self.altitude}) must be below wall_height and distractor_height"
+            )
+        if self.depth_range * 1000 > 65535:
+            raise ConfigError(f"EnvConfig.depth_range must be at most 65.535 m (uint16 mm), got {self.depth_range}")
+        check_count("EnvConfig.frame_stack", self.frame_stack)
+        if self.image_size < 36:
+            raise ConfigError(f"EnvConfig.image_size must be at least 36 (NatureCNN), got {self.image_size}")
+        # Every object claims a disc of its footprint plus half the clearance between neighbours
+        # (0.6 m); half the floor is the most they may take, or rejection sampling stalls.
+        clearance = 0.3
+        free = self.room_size ** 2
+        discs = {
+            "n_pillars": self.n_pillars * math.pi * (self.pillar_radius + clearance) ** 2,
+            "n_distractors": self.n_distractors * math.pi * (self.target_size / math.sqrt(2) + clearance) ** 2,
+            "n_partitions": self.n_partitions * (self.partition_length + clearance) * 2 * clearance,
+        }
+        target = math.pi * (self.target_size / math.sqrt(2) + clearance) ** 2
+        if sum(discs.values()) + target > 0.5 * free:
+            worst = max(discs, key=discs.get)
+            raise ConfigError(
+                f"EnvConfig.{worst}: the obstacles ({self.n_pillars} pillars, {self.n_distractors} "
+                f"distractors, {self.n_partitions} partitions) do not fit a {self.room_size} m room"
+            )
+        if self.min_start_distance > 0.8 * (self.room_size - 1.0):
+            raise ConfigError(
+                f"EnvConfig.min_start_distance ({self.min_start_distance}) does not fit a "
+                f"{self.room_size} m room"
+            )
+        if self.partition_length > self.room_size - 2.0 and self.n_partitions:
+            raise ConfigError(f"EnvConfig.partition_length ({self.partition_length}) does not fit the room")
+
+    @property
+    def far_mm(self) -> int:
+        return int(round(self.depth_range * 1000))
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> EnvConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ConfigError(f"EnvConfig: unknown field(s) {unknown}")
+        if "distractor_height" not in data:  # written before distractors grew (up to revision 9fe78e8)
+            data = {**data, "distractor_height": data.get("box_height", cls.box_height)}
+        return cls(**data)
+
+
+def world_diff(a: EnvConfig, b: EnvConfig) -> dict[str, tuple[Any, Any]]:
+    """The fields where two configs' worlds differ: {name: (a's value, b's value)}. `frame_stack`
+    is the agent's observation, not the world: one dataset or world serves any stack depth."""
+    da, db = a.to_dict(), b.to_dict()
+    return {k: (v, db[k]) for k, v in da.items() if db[k] != v and k != "frame_stack"}
+
+
+PRESETS: dict[str, EnvConfig] = {
+    # A small, quick world for tests and `make smoke`: episodes end in a few dozen steps.
+    "tiny": EnvConfig(room_size=4.0, n_pillars=1, n_distractors=0, n_partitions=0,
+                      min_start_distance=1.2, max_steps=40),
+    "default": EnvConfig(),
+    # The difficulty ladder (docs/ladder.md): what makes search hard for PPO from scratch (a larger
+    # room, the target farther from the start, more pillars and distractors, partitions that hide
+    # it), with the source still flying to the target from its distance and bearing.
+    "medium": EnvConfig(room_size=8.0, n_pillars=4, n_distractors=3, min_start_distance=3.0, max_steps=300),
+    "hard": EnvConfig(room_size=10.0, n_pillars=6, n_distractors=4, n_partitions=2, partition_length=3.0,
+                      min_start_distance=4.0, max_steps=400),
+}
+LADDER = ("default", "medium", "hard")  # the worlds of `dronekt benchmark ladder`, easiest first
+
+
+def env_config(preset: str | EnvConfig | dict | None = None, **overrides: Any) -> EnvConfig:
+    """Resolve a preset name, a dict or an EnvConfig, then apply overrides."""
+    if preset is None:
+        base = PRESETS["default"]
+    elif isinstance(preset, EnvConfig):
+        base = preset
+    elif isinstance(preset, dict):
+        base = EnvConfig.from_dict(preset)
+    elif preset in PRESETS:
+        base = PRESETS[preset]
+    else:
+        raise ConfigError(f"unknown env config preset {preset!r}; choose from {sorted(PRESETS)}")
+    if overrides:
+        base = dataclasses.replace(base, **overrides)
+    return base
+
+
+@dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyper-parameters shared by baselines and fine-tuning (so the two compare like for like)."""
+
+    n_envs: int = 8  # in subprocesses: more envs batch the policy's forward pass, which dominates rollouts
+    n_steps: int = 512  # per env: one iteration = n_envs * n_steps = 4,096 env steps (RLlib's default batch)
+    batch_size: int = 256
+    n_epochs: int = 4
+    learning_rate: float = 3e-4
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    clip_range: float = 0.2
+    ent_coef: float = 0.01
+    vf_coef: float = 0.5
+    max_grad_norm: float = 0.5
+    target_kl: float | None = None  # stop an update's epochs early past this KL (SB3's target_kl)
+    success_threshold: float = 0.9
+    patience: int = 5  # consecutive iterations at or above the threshold
+    max_steps: int = 1_000_000
+    share_features: bool = False  # separate actor and critic networks, as the paper's psi and phi
+
+    def __post_init__(self) -> None:
+        for name in ("n_envs", "n_steps", "batch_size", "n_epochs", "patience", "max_steps"):
+            check_count(f"PPOConfig.{name}", getattr(self, name))
+        for name in ("learning_rate", "clip_range", "max_grad_norm"):
+            check_number(f"PPOConfig.{name}", getattr(self, name))
+        for name in ("ent_coef", "vf_coef"):
+            check_number(f"PPOConfig.{name}", getattr(self, name), zero=True)
+        for name in ("gamma", "gae_lambda", "success_threshold"):  # a threshold of 0: every iteration counts
+            if not (check_number(f"PPOConfig.{name}", getattr(self, name), zero=name == "success_threshold") <= 1):
+                raise ConfigError(f"PPOConfig.{name} must be at most 1, got {getattr(self, name)!r}")
+        if self.target_kl is not None:
+            check_number("PPOConfig.target_kl", self.target_kl)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+TRAIN_PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": dict(n_envs=1, n_steps=128, batch_size=64, n_epochs=2, max_steps=256),
+    "default": {},
+    "medium": {},
+    "hard": dict(max_steps=2_000_000),  # the budget within which PPO from scratch must meet the rule
+}
+
+
+# Phase 2: the least fall of the summed validation MSE that resets the patience. Replayed on the six
+# benchmark pre-trainings of session 7 (docs/calibration.md), 0.02 leaves five stopping at the same
+# epoch with the same checkpoint and stops RGB seed 1 at 75 epochs instead of 246 (gains under 1 %
+# each kept resetting the paper's rule, which counts any fall), zero-shot 68 % against 66 %.
+MIN_DELTA = 0.02
+
+# Phase 2's learning rate (pretrain.PretrainModule): "cosine" warms up to LEARNING_RATE (the paper's
+# alpha) over WARMUP_EPOCHS and anneals it to 0 at SCHEDULE_EPOCHS, where the fit ends (nothing can
+# change at rate 0); "constant" is the paper's Adam at 5e-4 under patience 30. A peak of 2e-3 over
+# 30 epochs under-fitted RGB-D seed 2 (57 % zero-shot); measured in docs/phase2.md.
+LR_SCHEDULES = ("cosine", "constant")
+LR_SCHEDULE, LEARNING_RATE, WARMUP_EPOCHS, SCHEDULE_EPOCHS = "cosine", 5e-4, 1, 60
+
+
+# Phase 2 settings per preset (pretrain's keyword arguments): "tiny" keeps a grid of the tiny world tiny.
+PRETRAIN_PRESETS: dict[str, dict[str, Any]] = {
+    "tiny": dict(max_epochs=2, eval_episodes=2, round_episodes=3, round_epochs=2),
+    "default": {},
+    "medium": {},
+    "hard": {},
+}
+
+
+# Phase 3 starts from a good policy: smaller, KL-bounded steps so the first updates, made while
+# the critic still adapts, do not wreck it, and little entropy bonus so it does not flatten it.
+FINETUNE_OVERRIDES: dict[str, Any] = dict(learning_rate=1e-4, ent_coef=0.001, target_kl=0.03)
+
+
+# The `dagger` method of the grid (beyond the paper): the proposed method's dataset and Phase 2 fit
+# (round 0), then relabel rounds in Phase 2 (pretrain's keyword arguments) and fine-tuning aids in
+# Phase 3 (finetune's). Chosen in docs/dagger.md, "Measurements": the agent, sharpened to T = 0.5,
+# flies one round of 50 episodes, the labels of its states that hide the target are left out of the
+# policy loss, and the critic warms up for 2 iterations. T = 0.25 lifted zero-shot success more but
+# stalled Phase 3 on half the cells; distillation (weight 1 over 10 updates) made it worse, so it is off.
+DAGGER: dict[str, Any] = {"pretrain": dict(temperature=0.5, rounds=1, round_episodes=50, round_epochs=10,
+                                           gap_weight=0.0),
+                          "finetune": dict(critic_warmup=2, distill=0.0, distill_iterations=10)}
+
+
+def ppo_config(preset: str = "default", **overrides: Any) -> PPOConfig:
+    if preset not in TRAIN_PRESETS:
+        raise ConfigError(f"unknown training preset {preset!r}; choose from {sorted(TRAIN_PRESETS)}")
+    values = {**TRAIN_PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
+    return PPOConfig(**values)
+
+
+def pretrain_config(preset: str = "default") -> dict[str, Any]:
+    """Phase 2's keyword arguments for `pretrain` under a preset."""
+    if preset not in PRETRAIN_PRESETS:
+        raise ConfigError(f"unknown pre-training preset {preset!r}; choose from {sorted(PRETRAIN_PRESETS)}")
+    return dict(PRETRAIN_PRESETS[preset])
+
+
+__all__ = ["DAGGER", "ENV_IDS", "LADDER", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "MIN_DELTA",
+           "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
+           "SCHEDULE_EPOCHS", "PRESETS", "PRETRAIN_PRESETS", "check_count", "check_number", "env_config",
+           "ppo_config", "pretrain_config"]

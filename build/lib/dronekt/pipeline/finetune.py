@@ -1,0 +1,194 @@
+"""Phase 3: PPO fine-tuning from the pre-trained policy and value networks (section 2.3).
+
+Same stopping rule, run folder and files as a baseline, so the two compare like for like;
+the summary adds the earlier phases' times so that Table 2's total is in one place.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from stable_baselines3.common.callbacks import BaseCallback
+from torch.nn import functional as F
+
+from dronekt.pipeline.config import FINETUNE_OVERRIDES, PPOConfig, check_count, check_number, env_config, ppo_config
+from dronekt.pipeline.dataset import Dataset
+from dronekt.pipeline.errors import ConfigError, RunError
+from dronekt.pipeline.policies import logits_and_value
+from dronekt.pipeline.pretrain import SENSORS, dataset_source
+from dronekt.pipeline.runinfo import read_json, sum_or_none, write_json
+from dronekt.pipeline.train import RunResult, load_agent, train
+
+
+def pretrained_run(path: str | Path, sensor: str | None = None) -> tuple[Any, dict[str, Any], dict[str, Any]]:
+    """(model, meta, pre-training summary) of a Phase 2 run folder; refuses any other kind of run."""
+    path = Path(path)
+    summary_path = path / "summary.json"
+    if not summary_path.is_file():
+        raise FileNotFoundError(f"{summary_path}: no such file (give a `dronekt pretrain` run folder)")
+    summary = read_json(summary_path)
+    if summary.get("phase") != "pretrain":
+        raise RunError(f"{path}: not a pre-training run (its summary says task {summary.get('task')!r}, "
+                         f"phase {summary.get('phase')!r}); fine-tuning starts from `dronekt pretrain` output")
+    if sensor is not None and summary["sensor"] != sensor:
+        raise RunError(f"{path}: pre-trained for sensor {summary['sensor']!r} (task {summary['task']}), "
+                         f"not {sensor!r}")
+    model, meta = load_agent(path, task=summary["task"])
+    return model, meta, summary
+
+
+def iterations_done(model) -> int:
+    """Rollouts collected so far, the one about to train included; counted from the step count, which
+    a resumed run restores from its checkpoint, so the aids' schedules go on where they were."""
+    return model.num_timesteps // (model.n_steps * model.n_envs)
+
+
+class CriticWarmup(BaseCallback):
+    """For the first `iterations` PPO updates only the critic learns; the actor is frozen (PIRLNav,
+    Ramrakhya et al. 2023). Phase 2's value head fits the source's values, which belong to the
+    source's policy, not the target agent's; PPO's first advantages come from that critic, and a
+    pre-trained actor updated with them loses what it was taught before the critic catches up.
+    The frozen iterations fly and count like any other (steps, success, the stopping rule)."""
+
+    def __init__(self, iterations: int) -> None:
+        super().__init__()
+        self.iterations = iterations
+        self.updates = 0
+
+    def actor_parameters(self) -> list:
+        policy = self.model.policy
+        parts = [policy.mlp_extractor.policy_net, policy.action_net]
+        if not policy.share_features_extractor:  # a shared extractor is the critic's too: it keeps learning
+            parts.append(policy.pi_features_extractor)
+        return [p for part in parts for p in part.parameters()]
+
+    def _on_rollout_end(self) -> None:  # just before each update
+        self.updates = iterations_done(self.model)
+        for p in self.actor_parameters():
+            p.requires_grad_(self.updates > self.iterations)
+
+    def _on_step(self) -> bool:
+        return True
+
+
+class Distillation(BaseCallback):
+    """A distillation term inside PPO's loss (kickstarting, Schmitt et al. 2018), across observation
+    spaces: on every visited state, weight x KL(source || agent), the source's action distribution
+    from its own view of the state (`info["source_obs"]`, train.SourceView) at `temperature`
+    against the agent's from its camera. The weight falls linearly from `weight` at the first
+    update to 0 after `iterations` updates, so PPO alone has the last word.
+
+    It uses SB3's PPO as it is: the source's logits are stored beside the rollout buffer by
+    position, each minibatch's rows are read where the buffer draws them, and the term's gradient
+    is added just before each optimiser step (after PPO's own gradient clipping)."""
+
+    def __init__(self, source, weight: float, iterations: int, temperature: float = 1.0) -> None:
+        super().__init__()
+        self.source, self.weight, self.iterations, self.temperature = source, weight, iterations, temperature
+        self.updates, self.current, self.weighed = 0, 0.0, []  # weighed: each weighed update's KL values
+
+    def _on_training_start(self) -> None:
+        buffer, policy = self.model.rollout_buffer, self.model.policy
+        self.logits = np.zeros((buffer.buffer_size, buffer.n_envs, self.model.action_space.n), np.float32)
+        draw = buffer._get_samples
+
+        def drawn(batch_inds, env=None):  # remember which rows the minibatch holds
+            samples = draw(batch_inds, env)
+            self.batch = samples.observations, batch_inds
+            return samples
+
+        buffer._get_samples = drawn
+        self.hook = policy.optimizer.register_step_pre_hook(lambda *_: self.add_gradient())
+
+    def _on_step(self) -> bool:  # the buffer's next row is the state this step's action was taken in
+        nav = torch.as_tensor(np.stack([info["source_obs"] for info in self.locals["infos"]]))
+        with torch.no_grad():
+            logits, _ = logits_and_value(self.source.policy, nav)
+        self.logits[self.model.rollout_buffer.pos] = logits.numpy() / self.temperature
+        return True
+
+    def _on_rollout_end(self) -> None:  # just before each update
+        self.updates = iterations_done(self.model)
+        self.current = self.weight * max(0.0, 1 - (self.updates - 1) / self.iterations)
+        # The rollout buffer flattens (step, env) rows env-major; so do the logits.
+        self.targets = F.log_softmax(torch.as_tensor(self.logits.swapaxes(0, 1).reshape(-1, self.logits.shape[-1])), -1)
+        self.sums = []
+        if self.current:
+            self.weighed.append(self.sums)
+
+    def add_gradient(self) -> None:
+        policy = self.model.policy
+        if not self.current or not policy.action_net.weight.requires_grad:  # decayed, or a frozen actor
+            return
+        obs, rows = self.batch
+        target = self.targets[rows].to(obs.device)
+        agent = F.log_softmax(policy.get_distribution(obs).distribution.logits, -1)
+        kl = (target.exp() * (target - agent)).sum(-1).mean()
+        (self.current * kl).backward()
+        self.sums.append(kl.item())
+
+    @property
+    def kl(self) -> list[float | None]:
+        """The term's mean KL in each update while it weighed (None where the actor was frozen)."""
+        return [round(float(np.mean(sums)), 5) if sums else None for sums in self.weighed]
+
+    def _on_training_end(self) -> None:
+        self.hook.remove()
+
+
+def pretrained_source(pre: dict[str, Any]):
+    """The source agent that collected a Phase 2 run's (first) dataset."""
+    dataset = pre["dataset"] if isinstance(pre["dataset"], str) else pre["dataset"][0]
+    source, _ = load_agent(dataset_source(Dataset(dataset)))
+    return source
+
+
+def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig | None = None,
+             sensor: str | None = None, progress_bar: bool = False, callbacks=None, device: str = "auto",
+             overwrite: bool = False, critic_warmup: int = 0, distill: float = 0.0,
+             distill_iterations: int = 10, resume: bool = False) -> RunResult:
+    """Phase 3 from a Phase 2 run folder. `critic_warmup` N > 0 freezes the actor for the first N
+    iterations (CriticWarmup); `distill` W > 0 adds the KL to the source, weighed W at first and
+    0 after `distill_iterations` (Distillation). 0 for both, the default, is the paper's fine-tuning.
+    `resume` continues a killed run in `out` from its checkpoint (train's `resume`)."""
+    if not isinstance(critic_warmup, int) or isinstance(critic_warmup, bool) or critic_warmup < 0:
+        raise ConfigError(f"finetune critic_warmup must be a non-negative integer, got {critic_warmup!r}")
+    check_number("finetune distill", distill, zero=True)
+    check_count("finetune distill_iterations", distill_iterations)
+    model, meta, pre = pretrained_run(pretrained, sensor)
+    if sensor is not None and SENSORS[sensor] != meta["task"]:
+        raise RunError(f"{pretrained}: a checkpoint of task {meta['task']}, not {SENSORS[sensor]}")
+    cfg = env_config(meta["env_config"])
+    ppo = ppo or ppo_config("default", **FINETUNE_OVERRIDES)
+    aids = [CriticWarmup(critic_warmup)] if critic_warmup else []
+    if distill:
+        aids.append(Distillation(pretrained_source(pre), distill, distill_iterations, pre.get("temperature", 1.0)))
+    settings = {"critic_warmup": critic_warmup, "distill": distill, "distill_iterations": distill_iterations}
+    result = train(meta["task"], seed, out, cfg, ppo, arch=meta["arch"], init_from=model, progress_bar=progress_bar,
+                   extra_config={"phase": "finetune", "pretrained": str(pretrained), **settings},
+                   callbacks=[*aids, *(callbacks or [])], device=device, overwrite=overwrite,
+                   source_view=bool(distill), resume=resume, trained_from=str(pretrained))
+    s = result.summary
+    if distill:
+        s["distill_kl"] = aids[-1].kl  # the term's mean KL in each update while it weighed
+    collect_s = pre.get("collect_seconds") or 0.0
+    s.update({
+        "phase": "finetune", "method": "dagger" if critic_warmup or distill or len(pre.get("rounds", [])) > 1
+        else "proposed", "pretrained": str(pretrained), "sensor": pre["sensor"], **settings,
+        "collect_seconds": collect_s, "pretrain_seconds": pre["wall_seconds"], "finetune_seconds": s["wall_seconds"],
+        "total_seconds": round(collect_s + pre["wall_seconds"] + s["wall_seconds"], 3),
+        "dataset_steps": pre["dataset_steps"], "finetune_timesteps": s["timesteps"],
+        "total_timesteps": pre["dataset_steps"] + s["timesteps"],
+        # CPU seconds of each phase (None where an input predates their recording): a noisy host moves them less.
+        "collect_cpu_seconds": pre.get("collect_cpu_seconds"), "pretrain_cpu_seconds": pre.get("cpu_seconds"),
+        "finetune_cpu_seconds": s["cpu_seconds"],
+        "total_cpu_seconds": sum_or_none([pre.get("collect_cpu_seconds"), pre.get("cpu_seconds"), s["cpu_seconds"]]),
+        "pretrain_epochs": pre["epochs"], "pretrain_policy_loss": pre["val_policy_loss"],
+        "pretrain_value_loss": pre["val_value_loss"], "pretrain_success_rate": pre.get("success_rate"),
+        "dataset_success_rate": pre.get("dataset_success_rate"),
+    })
+    write_json(result.run_dir / "summary.json", s)
+    return result

@@ -1,0 +1,583 @@
+"""Phase 2: supervised pre-training of the target agent on the Phase 1 dataset (section 2.2).
+
+The network trained here IS the SB3 PPO policy of the target task, built by the same code
+as for PPO: eq. (2) fits its raw logits to the source's, eq. (3) its value to the source's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+import warnings
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from lightning.pytorch.callbacks import Callback, EarlyStopping, LearningRateMonitor, ModelCheckpoint
+from lightning.pytorch.loggers import CSVLogger
+from torch.nn import functional as F
+
+from dronekt.pipeline.config import (
+    LEARNING_RATE,
+    LR_SCHEDULE,
+    LR_SCHEDULES,
+    MIN_DELTA,
+    SCHEDULE_EPOCHS,
+    SENSORS,
+    WARMUP_EPOCHS,
+    WORKERS,
+    EnvConfig,
+    check_count,
+    check_number,
+    env_config,
+    ppo_config,
+    world_diff,
+)
+from dronekt.pipeline.dataset import Dataset, DatasetError
+from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
+from dronekt.pipeline.errors import ConfigError, RunError
+from dronekt.pipeline.policies import logits_and_value, sharpen
+from dronekt.pipeline.runinfo import cpu_seconds, machine, read_json, sha256, start_run, sum_or_none, write_json
+from dronekt.pipeline.views import stack_index, target_in_view
+
+
+def check_sensor(sensor: str) -> str:
+    if sensor not in SENSORS:
+        raise ConfigError(f"unknown sensor {sensor!r}; choose from {list(SENSORS)}")
+    return sensor
+
+
+class Batches:
+    """Shuffled mini-batches straight from in-memory tensors: no DataLoader workers, no per-sample calls.
+
+    Frames are kept once; each batch gathers its samples' frame stacks (the env's observations)."""
+
+    def __init__(self, data: TransferDataModule, rows: torch.Tensor, batch_size: int, shuffle: bool,
+                 seed: int) -> None:
+        self.data = data
+        self.rows = rows
+        self.batch_size = batch_size
+        self.shuffle = shuffle
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def __len__(self) -> int:
+        return math.ceil(len(self.rows) / self.batch_size)
+
+    def __iter__(self):
+        rows = self.rows[torch.randperm(len(self.rows), generator=self.generator)] if self.shuffle else self.rows
+        for i in range(0, len(rows), self.batch_size):
+            yield self.data.batch(rows[i:i + self.batch_size])
+
+
+class TransferDataModule(L.LightningDataModule):
+    """(o^T, y, v) tuples of one target view, split into training and validation BY EPISODE.
+
+    o^T is what the target env shows: the last `frame_stack` frames of the episode, rebuilt
+    from the dataset's single frames by the env's own rule (pipeline.views.stack_index).
+    `datasets` may be several folders of one world (a collection and its relabel rounds, DAgger):
+    their samples are pooled, each split by its own episodes, so that adding a round never moves
+    an episode trained on into validation.
+    `gap_weight` weighs the policy loss of relabelled samples whose frames never show the target:
+    there the source turns towards a target the student cannot see (the imitation gap).
+    """
+
+    def __init__(self, datasets: str | Path | Sequence[str | Path], sensor: str, batch_size: int = 256,
+                 val_fraction: float = 0.1, seed: int = 0, frame_stack: int | None = None,
+                 gap_weight: float = 1.0) -> None:
+        super().__init__()
+        self.paths = [Path(datasets)] if isinstance(datasets, (str, Path)) else [Path(d) for d in datasets]
+        if not self.paths:
+            raise ConfigError("no dataset given")
+        resolved = [p.resolve() for p in self.paths]
+        twice = sorted({str(p) for p in self.paths if resolved.count(p.resolve()) > 1})
+        if twice:  # its episodes would be in training and validation at once
+            raise ConfigError(f"dataset {', '.join(twice)} given twice")
+        self.sensor = check_sensor(sensor)
+        self.batch_size = batch_size
+        self.val_fraction = val_fraction
+        self.seed = seed
+        self.gap_weight = check_number("gap_weight", gap_weight, zero=True)
+        self.datasets = [Dataset(p) for p in self.paths]
+        first = self.datasets[0].env_config
+        # The target task's config: the datasets' world with this stack depth (EnvConfig checks it).
+        self.env_config = first if frame_stack is None else dataclasses.replace(first, frame_stack=frame_stack)
+        self.frame_stack = self.env_config.frame_stack
+        for ds in self.datasets:
+            self._check(ds)
+        self.train_episodes, self.val_episodes = self.split()
+        self.loaded, self.load_seconds = False, 0.0
+
+    def _check(self, ds: Dataset) -> None:
+        """Every problem a dataset can have, before any training starts."""
+        m = ds.manifest
+        if not ds.episodes or len(ds) == 0:
+            raise DatasetError(f"{ds.root}: the dataset is empty (no episodes)")
+        if self.sensor not in ds.views:
+            raise DatasetError(f"{ds.root}: has views {list(ds.views)}, not {self.sensor!r}")
+        if m.get("n_actions") != len(ACTION_NAMES):
+            raise DatasetError(f"{ds.root}: labels for {m.get('n_actions')} actions; the target task has "
+                               f"{len(ACTION_NAMES)}")
+        diff = world_diff(self.env_config, ds.env_config)
+        if diff:
+            raise DatasetError(f"{ds.root}: collected in another world than {self.paths[0]}: "
+                               f"{ {k: f'{a} vs {b}' for k, (a, b) in diff.items()} }")
+        ds.validate()  # checksums, counts, every shard readable end to end
+
+    def split(self) -> tuple[list[list[int]], list[list[int]]]:
+        """Training and validation episode indices, one list per dataset, each drawn from its own
+        episodes (the first dataset's as when it is alone; a one-episode round trains only)."""
+        if len(self.datasets[0].episodes) < 2:
+            raise DatasetError(f"{self.paths[0]}: one episode cannot be split into training and validation")
+        train, val = [], []
+        for d, ds in enumerate(self.datasets):
+            episodes = np.array(sorted(e.index for e in ds.episodes))
+            order = np.random.default_rng(self.seed if d == 0 else [self.seed, d]).permutation(len(episodes))
+            n_val = min(len(order) - 1, max(1, round(self.val_fraction * len(order))))
+            val.append(sorted(episodes[order[:n_val]].tolist()))
+            train.append(sorted(episodes[order[n_val:]].tolist()))
+        return train, val
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.loaded:
+            return
+        t0 = time.perf_counter()
+        frames, stacks, logits, values, is_val, seen, relabel, offset = [], [], [], [], [], [], [], 0
+        for ds, val_episodes in zip(self.datasets, self.val_episodes):
+            f = ds.load()  # one pass over the shards for both splits
+            if not (np.isfinite(f.logits).all() and np.isfinite(f.value).all()):
+                raise DatasetError(f"{ds.root}: NaN or infinite labels (logits or value)")
+            if f.logits.shape[1] != len(ACTION_NAMES):
+                raise DatasetError(f"{ds.root}: logits of {f.logits.shape[1]} actions, the task has "
+                                   f"{len(ACTION_NAMES)}")
+            frames.append(f.view(self.sensor))  # NHWC
+            stack = stack_index(f.episode, self.frame_stack)
+            seen.append(target_in_view(f.rgb)[stack].any(1))  # in any frame the student sees at this step
+            relabel.append(np.full(len(stack), ds.manifest.get("kind") == "relabel"))
+            stacks.append(stack + offset)
+            logits.append(f.logits)
+            values.append(f.value)
+            is_val.append(np.isin(f.episode, val_episodes))
+            offset += len(f.episode)
+        # NCHW, C-contiguous: batch() gathers whole frames as rows of (N, C*H*W).
+        self.frames = torch.from_numpy(np.ascontiguousarray(np.concatenate(frames).transpose(0, 3, 1, 2)))
+        self.stack = torch.from_numpy(np.concatenate(stacks))
+        self.logits, self.value = torch.from_numpy(np.concatenate(logits)), torch.from_numpy(np.concatenate(values))
+        self.seen, self.relabel = torch.from_numpy(np.concatenate(seen)), torch.from_numpy(np.concatenate(relabel))
+        self.weight = torch.where(self.relabel & ~self.seen, self.gap_weight, 1.0).float()
+        val = np.concatenate(is_val)
+        self.train_rows = torch.from_numpy(np.flatnonzero(~val))
+        self.val_rows = torch.from_numpy(np.flatnonzero(val))
+        self.load_seconds = time.perf_counter() - t0
+        self.frame_bytes = self.frames.numel()
+        self.loaded = True
+
+    def batch(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(observations as the env shows them, channels first; logits; value; policy-loss weight)."""
+        # index_select on (N, C*H*W) rows copies whole frames: 2x faster than indexing the 4-D tensor
+        # with a 2-D index (RGB-D batch of 256: 5.9 against 12.4 ms, 17-19 % of a training step before).
+        n, c, h, w = self.frames.shape
+        obs = torch.index_select(self.frames.view(n, -1), 0, self.stack[rows].flatten())
+        obs = obs.view(len(rows), self.frame_stack * c, h, w)  # (B, k*C, H, W), oldest frame first
+        return obs.contiguous(memory_format=torch.channels_last), self.logits[rows], self.value[rows], self.weight[rows]
+
+    def train_dataloader(self):
+        return Batches(self, self.train_rows, self.batch_size, shuffle=True, seed=self.seed)
+
+    def val_dataloader(self):
+        return Batches(self, self.val_rows, 1024, shuffle=False, seed=self.seed)
+
+
+def build_policy(task: str, cfg: EnvConfig, arch: str, seed: int, share_features: bool = False):
+    """The target task's PPO model (the policy is what Phase 2 trains); uses a real env for its spaces."""
+    from dronekt.pipeline.train import build_model
+
+    env = DroneEnv(task=task, config=cfg)
+    try:
+        model = build_model(task, env, ppo_config(share_features=share_features), seed, arch, env_cfg=cfg)
+    finally:
+        env.close()
+    return model
+
+
+def lr_factor(step: int, warmup_steps: int, schedule_steps: int, final: float = 0.0) -> float:
+    """The learning rate's multiple of alpha at an optimiser step: a linear warm-up to 1 over
+    `warmup_steps`, then a cosine down to `final` at `schedule_steps`, and `final` after that.
+
+    `final` 0 stops the fit at the schedule's end. With 1 % of alpha left, the validation loss of
+    depth seed 0 kept creeping down by the 0.02 of min_delta every 20-30 epochs, each time
+    resetting the patience: 133 epochs and counting, against 71 at the paper's constant rate."""
+    if step < warmup_steps:
+        return (step + 1) / warmup_steps
+    if step >= schedule_steps:
+        return final
+    progress = (step - warmup_steps) / max(1, schedule_steps - warmup_steps)
+    return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+class PretrainModule(L.LightningModule):
+    """Eq. (2) + eq. (3): MSE of the raw logits and of the value against the source's.
+
+    `lr_schedule` "constant" is the paper's Adam at alpha; "cosine" warms up to alpha over
+    `warmup_epochs` and anneals to 0 at `schedule_epochs` (steps per epoch from the DataModule):
+    the fit gets to its best within the schedule, and early stopping (patience 30) ends the run
+    at the latest 30 epochs after it, instead of chasing falls of a few per cent for a hundred."""
+
+    def __init__(self, policy, learning_rate: float = 5e-4, lr_schedule: str = "constant",
+                 warmup_epochs: int = WARMUP_EPOCHS, schedule_epochs: int = SCHEDULE_EPOCHS,
+                 steps_per_epoch: int = 1) -> None:
+        super().__init__()
+        if lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"unknown lr_schedule {lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
+        self.policy = policy
+        self.learning_rate = learning_rate
+        self.lr_schedule = lr_schedule
+        self.warmup_steps = warmup_epochs * steps_per_epoch
+        self.schedule_steps = schedule_epochs * steps_per_epoch
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return logits_and_value(self.policy, obs)
+
+    def per_sample(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each sample's ||y - pi(o)||_2^2 (eq. 2) and (v - V(o))^2 (eq. 3)."""
+        obs, logits, value, _ = batch
+        pred_logits, pred_value = self(obs)
+        return (F.mse_loss(pred_logits, logits, reduction="none").sum(-1),
+                F.mse_loss(pred_value, value, reduction="none"))
+
+    def _losses(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
+        policy, value = self.per_sample(batch)
+        weight = batch[3]  # 1 everywhere but where a relabelled state hides the target (gap_weight)
+        return (policy * weight).sum() / weight.sum().clamp_min(1e-8), value.mean()
+
+    def training_step(self, batch, batch_idx):
+        policy_loss, value_loss = self._losses(batch)
+        n = len(batch[0])
+        self.log("train/policy_loss", policy_loss, on_epoch=True, on_step=False, batch_size=n)
+        self.log("train/value_loss", value_loss, on_epoch=True, on_step=False, batch_size=n)
+        return policy_loss + value_loss
+
+    def validation_step(self, batch, batch_idx):
+        policy_loss, value_loss = self._losses(batch)
+        n = len(batch[0])
+        self.log("val/policy_loss", policy_loss, batch_size=n)
+        self.log("val/value_loss", value_loss, batch_size=n)
+        self.log("val/loss", policy_loss + value_loss, prog_bar=True, batch_size=n)
+
+    def configure_optimizers(self):
+        optimizer = torch.optim.Adam(self.policy.parameters(), lr=self.learning_rate)
+        if self.lr_schedule == "constant":
+            return optimizer
+        schedule = torch.optim.lr_scheduler.LambdaLR(
+            optimizer, lambda step: lr_factor(step, self.warmup_steps, self.schedule_steps))
+        return {"optimizer": optimizer, "lr_scheduler": {"scheduler": schedule, "interval": "step"}}
+
+
+class ScheduleEnd(Callback):
+    """Ends the fit once the cosine schedule has brought the rate to 0. From then on Adam's steps are
+    0 and the validation loss cannot change, so the epochs that patience 30 would still run change
+    nothing: the best checkpoint is the one early stopping would keep. Depth seed 0 ran 55 epochs,
+    epochs 30-54 at rate 0 with one validation loss, to the fit of epoch 25 (docs/phase2.md)."""
+
+    def on_validation_end(self, trainer, module) -> None:
+        if module.lr_schedule != "constant" and trainer.global_step >= module.schedule_steps:
+            trainer.should_stop = True
+            self.stopped_epoch = trainer.current_epoch
+
+
+def dataset_totals(datasets: list[Dataset]) -> dict[str, Any]:
+    """Phase 1's cost and quality over the datasets trained on: steps and seconds add up
+    (a relabel round's actor, pre-trained beforehand, is not counted here)."""
+    steps = [len(ds) for ds in datasets]
+    seconds = [ds.manifest.get("collect_seconds") for ds in datasets]
+    cpu = [ds.manifest.get("collect_cpu_seconds") for ds in datasets]  # None: a dataset written before it was recorded
+    episodes = [e for ds in datasets for e in ds.episodes]
+    return {"collect_seconds": sum_or_none(seconds), "collect_cpu_seconds": sum_or_none(cpu),
+            "dataset_steps": sum(steps),
+            "dataset_success_rate": sum(e.success for e in episodes) / len(episodes)}
+
+
+@torch.no_grad()
+def val_losses(module: PretrainModule, dm: TransferDataModule) -> dict[str, float | None]:
+    """Mean validation losses over all samples (the policy loss weighted as in training), and the
+    policy loss where the student's frames show the target and where they do not (unweighted):
+    the second is what the imitation gap costs."""
+    module.eval()
+    policy, value, weight = [], [], []
+    for batch in dm.val_dataloader():
+        p, v = module.per_sample(batch)
+        policy.append(p.float())
+        value.append(v.float())
+        weight.append(batch[3])
+    policy, value, weight = torch.cat(policy), torch.cat(value), torch.cat(weight)
+    seen = dm.seen[dm.val_rows]
+
+    def mean(x: torch.Tensor) -> float | None:
+        return float(x.mean()) if len(x) else None
+
+    return {"val_policy_loss": float((policy * weight).sum() / weight.sum().clamp_min(1e-8)),
+            "val_value_loss": float(value.mean()), "val_policy_loss_seen": mean(policy[seen]),
+            "val_policy_loss_hidden": mean(policy[~seen]), "val_hidden_fraction": float((~seen).float().mean())}
+
+
+@dataclasses.dataclass(frozen=True)
+class FitSettings:
+    """One fit's Lightning settings (a round of Phase 2 is one fit)."""
+
+    max_epochs: int
+    patience: int
+    min_delta: float
+    learning_rate: float
+    lr_schedule: str
+    warmup_epochs: int
+    schedule_epochs: int
+    precision: str
+    accelerator: str
+    progress: bool
+
+
+def fit(policy, dm: TransferDataModule, folder: Path, fs: FitSettings) -> dict[str, Any]:
+    """Train `policy` in place on `dm` under early stopping; it ends with the best checkpoint's weights.
+    Lightning's checkpoint and metrics go to `folder`."""
+    t0 = time.perf_counter()
+    dm.setup()
+    module = PretrainModule(policy, fs.learning_rate, fs.lr_schedule, fs.warmup_epochs, fs.schedule_epochs,
+                            steps_per_epoch=len(dm.train_dataloader()))
+    before = val_losses(module, dm)
+    module.train()  # val_losses (and SB3) leave the policy in eval mode
+    # Lightning's INFO lines (accelerator summary, a litlogger advert) and a torch deprecation it
+    # triggers say nothing about this run.
+    logging.getLogger("lightning.pytorch.utilities.rank_zero").setLevel(logging.WARNING)
+    warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")
+    checkpoint = ModelCheckpoint(dirpath=folder / "checkpoints", filename="best", monitor="val/loss", mode="min",
+                                 save_top_k=1)
+    early_stopping = EarlyStopping(monitor="val/loss", patience=fs.patience, min_delta=fs.min_delta, mode="min")
+    schedule_end = ScheduleEnd()
+    trainer = L.Trainer(
+        max_epochs=fs.max_epochs, accelerator=fs.accelerator, devices=1, precision=fs.precision,
+        logger=CSVLogger(folder, name="", version="logs"),
+        callbacks=[early_stopping, schedule_end, checkpoint, LearningRateMonitor("epoch")],
+        enable_progress_bar=fs.progress, enable_model_summary=False, num_sanity_val_steps=0,
+        log_every_n_steps=1, deterministic=False)
+    t_fit = time.perf_counter()
+    trainer.fit(module, datamodule=dm)
+    fit_seconds = time.perf_counter() - t_fit
+    # EarlyStopping stops; it does not restore: the best checkpoint is the one kept.
+    best = torch.load(checkpoint.best_model_path, map_location="cpu", weights_only=True)
+    module.cpu()  # where fit ran on a GPU: model.zip, the validation losses and evaluation are the CPU's
+    module.load_state_dict(best["state_dict"])
+    stopped_by = ("schedule end" if hasattr(schedule_end, "stopped_epoch") else
+                  "early stopping" if early_stopping.stopped_epoch else "max_epochs")
+    return {"epochs": trainer.current_epoch, "best_epoch": int(best["epoch"]) + 1, "stopped_by": stopped_by,
+            "seconds": round(time.perf_counter() - t0, 3), "device": str(trainer.strategy.root_device),
+            "seconds_per_epoch": round(fit_seconds / max(1, trainer.current_epoch), 3),
+            "samples": {"train": len(dm.train_rows), "val": len(dm.val_rows)},
+            **val_losses(module, dm), **{f"untrained_{k}": v for k, v in before.items() if k.endswith("_loss")}}
+
+
+def load_init(model, init: str | Path, task: str, cfg: EnvConfig) -> str:
+    """Copy a Phase 2 run's weights (its fit, before any --temperature) into `model`."""
+    from dronekt.pipeline.finetune import pretrained_run
+
+    source, meta, summary = pretrained_run(init)
+    if summary["task"] != task:
+        raise RunError(f"{init}: pre-trained for {summary['task']}, not {task}")
+    diff = world_diff(env_config(meta["env_config"]), cfg)
+    if diff:
+        raise DatasetError(f"{init}: pre-trained in another world than the dataset's: {diff}")
+    try:
+        model.policy.load_state_dict(source.policy.state_dict())
+    except RuntimeError as err:  # another architecture or frame stack
+        raise RunError(f"{init}: its network does not fit this run's ({str(err).splitlines()[0]})") from None
+    sharpen(model.policy, 1 / summary.get("temperature", 1.0))  # back to the fit's own logits
+    return str(init)
+
+
+def check_round0(run: str | Path, dm: TransferDataModule, seed: int) -> dict[str, Any]:
+    """The summary of a finished Phase 2 run (rounds 0) of this dataset and seed, to be round 0."""
+    summary = read_json(Path(run) / "summary.json")
+    if summary.get("rounds", [{}])[1:] or summary["seed"] != seed or summary["dataset"] != str(dm.paths[0]):
+        raise RunError(f"{run}: not round 0 of this run (dataset {summary['dataset']}, seed {summary['seed']}, "
+                         f"{len(summary.get('rounds', [{}])) - 1} rounds; this run: {dm.paths[0]}, seed {seed})")
+    return summary
+
+
+def round0_record(run: str | Path, summary: dict[str, Any]) -> dict[str, Any]:
+    """Round 0's entry of `rounds`, taken from the finished run's summary."""
+    fields = ("dataset", "epochs", "best_epoch", "stopped_by", "device", "seconds_per_epoch", "samples")
+    return {"round": 0, "from": str(run), "seconds": summary["wall_seconds"],
+            "success_rate": summary.get("success_rate"),
+            **{k: summary[k] for k in fields}, **{k: v for k, v in summary.items() if k.startswith("val_")}}
+
+
+def dataset_source(dataset: Dataset) -> Path:
+    """The source agent that labelled a dataset, to label rounds or to distil from: the same file, or none."""
+    src = dataset.manifest["source"]
+    path = Path(src["path"])
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: the source agent of {dataset.root} is not there; relabel rounds and "
+                                "distillation need it")
+    if sha256(path) != src["sha256"]:
+        raise DatasetError(f"{path}: not the source agent that collected {dataset.root} (another sha256)")
+    return path
+
+
+def fly_round(model, temperature: float, source: Path, folder: Path, episodes: int, seed: int, k: int,
+              workers: int) -> Path:
+    """Round k's dataset: the current target agent (sampling at `temperature`) flies `episodes`
+    episodes on round k's relabel seeds, the source labels every state from its own view."""
+    from dronekt.pipeline.collect import collect
+    from dronekt.pipeline.train import save_agent
+
+    state = {name: w.clone() for name, w in model.policy.state_dict().items()}
+    sharpen(model.policy, temperature)
+    folder.mkdir(parents=True, exist_ok=True)
+    save_agent(model, folder / "actor.zip")
+    model.policy.load_state_dict(state)
+    collect(source, episodes, folder / "dataset", workers=workers, seed=seed, round_index=k, actor=folder / "actor.zip")
+    return folder / "dataset"
+
+
+def check_pretrain_settings(temperature: float, rounds: int, warmup_epochs: int, lr_schedule: str,
+                            **counts: int) -> None:
+    """Every Phase 2 setting in range, before a run folder is made (counts: positive integers)."""
+    check_number("temperature", temperature)
+    for name, value in counts.items():
+        check_count(f"pretrain {name}", value)
+    if not isinstance(rounds, int) or isinstance(rounds, bool) or not 0 <= rounds <= 9:
+        raise ConfigError(f"pretrain rounds must be an integer from 0 to 9, got {rounds!r}")
+    limit = min(counts["schedule_epochs"], counts["round_epochs"])
+    if not isinstance(warmup_epochs, int) or not 0 <= warmup_epochs < limit:
+        raise ConfigError(f"pretrain warmup_epochs must be an integer below schedule_epochs and round_epochs "
+                         f"({limit}), got {warmup_epochs!r}")
+    if lr_schedule not in LR_SCHEDULES:
+        raise ConfigError(f"unknown lr_schedule {lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
+
+
+def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: FitSettings, temperature: float, source,
+                  episodes: int, seed: int, workers: int) -> tuple[TransferDataModule, dict[str, Any]]:
+    """Round k (DAgger): the agent flies `episodes` episodes, the source labels them, and the fit goes
+    on from the current weights over all data so far; the data so far and the round's record."""
+    t_round = time.perf_counter()
+    folder = out / f"round-{k}"
+    flown = Dataset(fly_round(model, temperature, source, folder, episodes, seed, k, workers))
+    dm = TransferDataModule([*dm.paths, flown.root], dm.sensor, batch_size=dm.batch_size, seed=seed,
+                            frame_stack=dm.frame_stack, gap_weight=dm.gap_weight)
+    fitted = fit(model.policy, dm, folder, fs)
+    return dm, {"round": k, "dataset": str(flown.root), "episodes": len(flown.episodes), "steps": len(flown),
+                "flight_success_rate": flown.manifest["success_rate"],
+                "flight_seconds": flown.manifest["collect_seconds"], **fitted,
+                "seconds": round(time.perf_counter() - t_round, 3)}
+
+
+def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str | Path, arch: str = "nature_cnn",
+             seed: int = 0, max_epochs: int = 1000, patience: int = 30, min_delta: float = MIN_DELTA,
+             learning_rate: float = LEARNING_RATE, batch_size: int = 256, eval_episodes: int = 100,
+             env_cfg: EnvConfig | None = None, progress: bool = False, precision: str = "bf16-mixed",
+             frame_stack: int | None = None, temperature: float = 1.0, lr_schedule: str = LR_SCHEDULE,
+             warmup_epochs: int = WARMUP_EPOCHS, schedule_epochs: int = SCHEDULE_EPOCHS,
+             accelerator: str = "auto", overwrite: bool = False, init: str | Path | None = None,
+             rounds: int = 0, round_episodes: int = 100, round_epochs: int = 10, gap_weight: float = 1.0,
+             workers: int = WORKERS, round0: str | Path | None = None) -> dict[str, Any]:
+    """Phase 2 into a run folder: Lightning checkpoint, model.zip (SB3 PPO), metrics CSV, summary.json.
+
+    `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on
+    this project's CPU (1,630 against 675 samples/s, 3 RGB frames); "32-true" is plain float32.
+    `min_delta` is the least fall of the validation loss that counts as better and resets the
+    patience (0 is the paper's rule, any fall; see MIN_DELTA).
+    `temperature` below 1 sharpens the saved policy (`sharpen`): it samples from softmax(logits / T),
+    the source's own policy at temperature T where the fit is good; the validation losses are the fit's.
+    `frame_stack` (default: the dataset's env config) sets the target task's observation: a
+    dataset holds single frames, so one serves any stack depth. Several datasets of one world
+    (a collection and its relabel rounds) train together; the summary sums their steps and seconds.
+    `lr_schedule`, `warmup_epochs`, `schedule_epochs`: see PretrainModule ("constant" is the paper's).
+    `accelerator` "auto" trains on a GPU where there is one (Lightning's choice), else the CPU;
+    model.zip is saved from the CPU either way.
+    `init` starts from a Phase 2 run's weights instead of a fresh network.
+    `rounds` K > 0 adds K relabel rounds (DAgger, Ross et al. 2011) after the fit: in each, the
+    agent flies `round_episodes` episodes (with `workers` processes), the source labels them, and
+    the fit continues from the current weights on all data so far, with a cosine of `round_epochs`.
+    `gap_weight`: see TransferDataModule. The paper's Phase 2 is rounds 0.
+    `round0` takes round 0 from a finished Phase 2 run of the same dataset, sensor and seed (rounds
+    0) instead of fitting it again: its weights, and its epochs and seconds, which the summary counts
+    (with rounds 0, the run is that fit at another temperature).
+    """
+    task = SENSORS[check_sensor(sensor)]
+    check_pretrain_settings(temperature, rounds, warmup_epochs, lr_schedule, max_epochs=max_epochs,
+                            batch_size=batch_size, patience=patience, schedule_epochs=schedule_epochs,
+                            round_episodes=round_episodes, round_epochs=round_epochs, workers=workers)
+    t0, cpu0 = time.perf_counter(), cpu_seconds()
+    dm = TransferDataModule(dataset, sensor, batch_size=batch_size, seed=seed, frame_stack=frame_stack,
+                            gap_weight=gap_weight)
+    cfg = dm.env_config
+    diff = world_diff(env_cfg, cfg) if env_cfg else {}
+    if diff:
+        raise DatasetError(f"{dm.paths[0]}: collected in another env config than the target task's: "
+                           f"{ {k: f'task {a} vs dataset {b}' for k, (a, b) in diff.items()} }")
+    if round0 is not None and init is not None:
+        raise ConfigError("pretrain round0 does not go with init: round0 is the fit that init would start from")
+    earlier = check_round0(round0, dm, seed) if round0 is not None else {}
+    source = dataset_source(dm.datasets[0]) if rounds else None
+    names = [str(p) for p in dm.paths]
+    data = names[0] if len(names) == 1 else names
+    out = start_run(out, {"phase": "pretrain", "dataset": data, "sensor": sensor, "task": task, "arch": arch,
+                          "seed": seed, "max_epochs": max_epochs, "patience": patience, "min_delta": min_delta,
+                          "learning_rate": learning_rate, "batch_size": batch_size, "precision": precision,
+                          "temperature": temperature, "lr_schedule": lr_schedule, "warmup_epochs": warmup_epochs,
+                          "schedule_epochs": schedule_epochs, "accelerator": accelerator, "init": init and str(init),
+                          "rounds": rounds, "round_episodes": round_episodes, "round_epochs": round_epochs,
+                          "gap_weight": gap_weight, "round0": round0 and str(round0), "eval_episodes": eval_episodes,
+                          "frame_stack": dm.frame_stack, "env": cfg.to_dict(),
+                          "train_episodes": dm.train_episodes, "val_episodes": dm.val_episodes}, overwrite=overwrite)
+    L.seed_everything(seed, verbose=False)
+    model = build_policy(task, cfg, arch, seed)
+    if init is not None:
+        load_init(model, init, task, cfg)
+    fs = FitSettings(max_epochs, patience, min_delta, learning_rate, lr_schedule, warmup_epochs, schedule_epochs,
+                     precision, accelerator, progress)
+    inputs = list(dm.datasets)
+    if round0 is None:
+        history = [{"round": 0, "dataset": data, **fit(model.policy, dm, out, fs)}]
+    else:
+        load_init(model, round0, task, cfg)
+        history = [round0_record(round0, earlier)]
+    for k in range(1, rounds + 1):
+        dm, record = relabel_round(k, model, dm, out, dataclasses.replace(fs, schedule_epochs=round_epochs),
+                                   temperature, source, round_episodes, seed, workers)
+        history.append(record)
+    last = history[-1]
+    sharpen(model.policy, temperature)
+    model.dronekt["trained_from"] = data
+    from dronekt.pipeline.train import save_agent
+
+    save_agent(model, out / "model.zip")
+    train_seconds, train_cpu_seconds = time.perf_counter() - t0, cpu_seconds() - cpu0
+    flown = dm.datasets[len(inputs):]
+    summary: dict[str, Any] = {
+        "phase": "pretrain", "task": task, "sensor": sensor, "arch": arch, "seed": seed, "dataset": data,
+        "epochs": sum(h["epochs"] for h in history), "best_epoch": last["best_epoch"], "stopped_by": last["stopped_by"],
+        # round0's own seconds count: this run is its fit plus the rounds.
+        "wall_seconds": round(train_seconds + earlier.get("wall_seconds", 0), 3),
+        "cpu_seconds": round(train_cpu_seconds + earlier.get("cpu_seconds", 0), 3), "device": last["device"],
+        "seconds_per_epoch": last["seconds_per_epoch"], "load_seconds": round(dm.load_seconds, 3),
+        "samples": last["samples"], "frame_stack": dm.frame_stack, "temperature": temperature,
+        **{k: v for k, v in last.items() if k.startswith(("val_", "untrained_"))},
+        **dataset_totals(inputs),
+        # The rounds' flights are env steps of this method; their seconds are inside wall_seconds.
+        "relabel_steps": sum(len(d) for d in flown), "rounds": history,
+        "machine": machine(),
+    }
+    summary["dataset_steps"] += summary["relabel_steps"]
+    if eval_episodes:
+        from dronekt.pipeline.train import evaluate
+
+        t1 = time.perf_counter()
+        result = evaluate(model, model.dronekt, eval_episodes, env_cfg=cfg)
+        summary.update(success_rate=result["success_rate"], eval_mean_return=result["mean_return"],
+                       eval_episodes=eval_episodes, eval_seconds=round(time.perf_counter() - t1, 3))
+    write_json(out / "summary.json", summary)
+    return summary

@@ -1,0 +1,188 @@
+"""What every output folder records so that it can be re-run: config, command, revision, machine."""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from dronekt.pipeline.errors import RunError
+
+# Disjoint ranges of world seeds.
+SEED_BASE = {"train": 0, "collect": 1_000_000, "eval": 2_000_000, "relabel": 3_000_000}
+
+
+def _checkout_revision() -> str:
+    root = Path(__file__).resolve().parent.parent
+    try:
+        rev = subprocess.run(["git", "rev-parse", "HEAD"], cwd=root, capture_output=True, text=True,
+                             timeout=5).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, timeout=5).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    return (rev + ("-dirty" if dirty else "")) if rev else "unknown"
+
+
+_REVISION = _checkout_revision()  # read when the code is imported: a long run keeps running this code
+
+
+def git_revision() -> str:
+    """The revision of the code this process runs (the checkout may move on during a long run)."""
+    return _REVISION
+
+
+def machine() -> dict[str, Any]:
+    import torch
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+            "torch": torch.__version__, "platform": platform.platform()}
+
+
+def cpu_jiffies() -> tuple[int, int] | None:
+    """(steal, total) CPU time since boot from /proc/stat (Linux), in jiffies. Steal is the time the
+    hypervisor gave to other guests: on a shared VM it slows every phase without any change here."""
+    try:
+        fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+    except (OSError, ValueError):
+        return None
+    return fields[7], sum(fields)
+
+
+def steal_fraction(start: tuple[int, int] | None, end: tuple[int, int] | None) -> float | None:
+    """The share of the machine's CPU time stolen between two cpu_jiffies() readings (None if unknown)."""
+    if start is None or end is None or end[1] <= start[1]:
+        return None
+    return round((end[0] - start[0]) / (end[1] - start[1]), 4)
+
+
+def cpu_seconds() -> float:
+    """User + system CPU seconds so far of this process and every process below it: the live ones
+    (env subprocesses, collection workers, which start from multiprocessing's fork server and so
+    are not this process's own children) and the ended ones their parents reaped. Take the
+    difference of two readings made while the workers are alive. Unlike wall seconds, a slower or
+    shared host leaves these nearly as they are, so runs measured hours apart still compare."""
+    import psutil
+
+    total = 0.0
+    me = psutil.Process()
+    for proc in [me, *me.children(recursive=True)]:
+        try:
+            t = proc.cpu_times()
+        except psutil.Error:  # ended between the listing and the reading
+            continue
+        total += t.user + t.system + t.children_user + t.children_system
+    return total
+
+
+def sum_or_none(values: list[float | None]) -> float | None:
+    """The sum, to the millisecond, or None if any value is unknown (e.g. not recorded by older runs)."""
+    return None if None in values else round(sum(values), 3)
+
+
+def sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+CARD_FIELDS = ("task", "view", "arch", "share_features", "env_config", "trained_from")
+
+
+@dataclass(frozen=True)
+class Card:
+    """What a checkpoint is, written as `NAME.card.json` beside `NAME.zip` and read by every phase
+    (train.load_agent): the task and its view, the network, the world, and what it was trained from
+    (a dataset or a run; None from scratch). Checkpoints older than the card carry the same inside
+    the zip (`model.dronekt`), which is what load_agent reads where there is no card."""
+
+    task: str
+    view: str
+    arch: str
+    share_features: bool
+    env_config: dict[str, Any]
+    trained_from: str | list[str] | None = None
+
+    @classmethod
+    def read(cls, path: Path) -> Card:
+        data = read_json(path)
+        missing = [k for k in CARD_FIELDS[:5] if not isinstance(data, dict) or k not in data]
+        if missing:
+            raise RunError(f"{path}: a checkpoint card without {', '.join(missing)}")
+        return cls(**{k: data.get(k) for k in CARD_FIELDS})
+
+
+def card_path(zip_path: str | Path) -> Path:
+    return Path(zip_path).with_suffix(".card.json")
+
+
+def utc_now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def write_json(path: str | Path, data: Any) -> None:
+    """Written under a temporary name and renamed, so a reader never sees half a file."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2, sort_keys=False, default=str) + "\n")
+    os.replace(tmp, path)
+
+
+def read_json(path: str | Path) -> Any:
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such file") from None
+    except json.JSONDecodeError as err:
+        raise RunError(f"{path}: not valid JSON ({err})") from None
+
+
+def read_progress(path: str | Path) -> list[dict[str, Any]]:
+    """A PPO run's progress.csv (train.PROGRESS_COLUMNS), its rows as numbers (None where empty)."""
+    with open(path, newline="") as f:
+        return [{k: None if v == "" else int(v) if k in ("iteration", "timesteps", "episodes") else float(v)
+                 for k, v in row.items()} for row in csv.DictReader(f)]
+
+
+CHECKPOINT = "checkpoint"  # the run folder's sub-folder that a killed PPO run resumes from
+RUN_FILES = ("config.json", "command.txt", "git_revision.txt")  # what marks a folder as a run's
+
+
+def start_run(out: str | Path, config: dict[str, Any], overwrite: bool = False) -> Path:
+    """Create a run folder with config.json, command.txt and the code revision. A folder that
+    already holds something is refused, unless `overwrite` and it is a run folder: then it is
+    cleared first, so that no file of the old run (a checkpoint, its logs) stays beside the new."""
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise RunError(f"{out}: a file, not a run folder; choose another --out")
+    if out.is_dir() and any(out.iterdir()):
+        if not any((out / name).is_file() for name in RUN_FILES):
+            raise RunError(f"{out}: not empty and not a run folder; choose another --out (nothing was changed)")
+        if not overwrite:
+            raise RunError(f"{out}: holds another run; give --overwrite to replace it or choose another --out")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_json(out / "config.json", config)
+    (out / "command.txt").write_text(" ".join([Path(sys.argv[0]).name, *sys.argv[1:]]) + "\n")
+    (out / "git_revision.txt").write_text(git_revision() + "\n")
+    return out

@@ -1,0 +1,440 @@
+"""PPO runs (baselines, the source agent, Phase 3) with the paper's stopping rule, and evaluation."""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import shutil
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
+
+from dronekt.pipeline.config import EnvConfig, PPOConfig, check_number, env_config
+from dronekt.pipeline.env import TASKS, DroneEnv, check_task
+from dronekt.pipeline.errors import ConfigError, RunError
+from dronekt.pipeline.policies import policy_spec
+from dronekt.pipeline.runinfo import (
+    CHECKPOINT,
+    SEED_BASE,
+    Card,
+    card_path,
+    cpu_jiffies,
+    cpu_seconds,
+    machine,
+    read_json,
+    read_progress,
+    start_run,
+    steal_fraction,
+    utc_now,
+    write_json,
+)
+from dronekt.pipeline.views import observation_space
+
+PROGRESS_COLUMNS = [
+    "iteration", "timesteps", "wall_seconds", "success_rate", "episodes", "collision_rate", "ep_return_mean",
+    "ep_len_mean",
+    "policy_loss", "value_loss", "entropy_loss", "approx_kl", "clip_fraction", "explained_variance",
+    "rollout_seconds", "update_seconds", "cpu_steal",
+]
+_LOSS_KEYS = {"policy_loss": "train/policy_gradient_loss", "value_loss": "train/value_loss",
+              "entropy_loss": "train/entropy_loss", "approx_kl": "train/approx_kl",
+              "clip_fraction": "train/clip_fraction", "explained_variance": "train/explained_variance"}
+
+
+class StoppingRule:
+    """The paper's rule: success rate >= threshold in `patience` consecutive iterations.
+
+    An iteration in which no episode ended has no success rate and breaks the streak.
+    """
+
+    def __init__(self, threshold: float = 0.9, patience: int = 5) -> None:
+        self.threshold = threshold
+        self.patience = patience
+        self.streak = 0
+
+    def update(self, success_rate: float | None) -> bool:
+        ok = success_rate is not None and not math.isnan(success_rate) and success_rate >= self.threshold
+        self.streak = self.streak + 1 if ok else 0
+        return self.met
+
+    @property
+    def met(self) -> bool:
+        return self.streak >= self.patience
+
+
+class IterationCallback(BaseCallback):
+    """Counts episodes per rollout, writes one progress.csv row per iteration, applies the rule,
+    and every `checkpoint_every` iterations saves a checkpoint (`save_checkpoint`).
+
+    `resumed` (a checkpoint's state) continues a killed run: its iterations, rows, streak and seconds
+    go on from the checkpoint, and progress.csv keeps only the rows up to it."""
+
+    def __init__(self, run_dir: Path, rule: StoppingRule, stop_on_rule: bool = True, checkpoint_every: int = 0,
+                 cpu_so_far=None, resumed: dict[str, Any] | None = None) -> None:
+        super().__init__()
+        self.run_dir = run_dir
+        self.path = run_dir / "progress.csv"
+        self.rule = rule
+        self.stop_on_rule = stop_on_rule
+        self.checkpoint_every = checkpoint_every
+        self.cpu_so_far = cpu_so_far
+        self.resumed = resumed
+        self.iteration = resumed["iteration"] if resumed else 0
+        self.pending: dict[str, Any] | None = None  # the last rollout's row, waiting for its losses
+        self.rows: list[dict[str, Any]] = read_progress(self.path)[:self.iteration] if resumed else []
+        self.converged_row: dict[str, Any] | None = None
+        if resumed:
+            rule.streak = resumed["streak"]
+
+    def _on_training_start(self) -> None:
+        self.t0 = time.perf_counter() - (self.resumed["wall_seconds"] if self.resumed else 0.0)
+        self.jiffies0 = cpu_jiffies()
+        with open(self.path, "w", newline="") as f:  # a resumed run: the rows up to its checkpoint
+            writer = csv.writer(f)
+            writer.writerow(PROGRESS_COLUMNS)
+            writer.writerows([row[c] for c in PROGRESS_COLUMNS] for row in self.rows)
+
+    def _on_rollout_start(self) -> None:
+        self._flush()
+        self.successes, self.collisions, self.returns, self.lengths = [], [], [], []
+        self.rollout_t0 = time.perf_counter()
+        self.rollout_jiffies = cpu_jiffies()
+
+    def _on_step(self) -> bool:
+        for done, info in zip(self.locals["dones"], self.locals["infos"]):
+            if done:
+                self.successes.append(bool(info.get("is_success", False)))
+                self.collisions.append(info.get("outcome") == "collision")
+                if "episode" in info:
+                    self.returns.append(info["episode"]["r"])
+                    self.lengths.append(info["episode"]["l"])
+        return not (self.stop_on_rule and self.rule.met)
+
+    def _on_rollout_end(self) -> None:
+        self.iteration += 1
+        rate = float(np.mean(self.successes)) if self.successes else float("nan")
+        self.rule.update(rate)
+        self.logger.record("rollout/success_rate", rate)
+        self.rollout_t1 = time.perf_counter()
+        self.pending = {
+            "rollout_seconds": round(self.rollout_t1 - self.rollout_t0, 3),
+            "iteration": self.iteration, "timesteps": self.num_timesteps, "success_rate": rate,
+            "episodes": len(self.successes),
+            "collision_rate": float(np.mean(self.collisions)) if self.collisions else float("nan"),
+            "ep_return_mean": float(np.mean(self.returns)) if self.returns else float("nan"),
+            "ep_len_mean": float(np.mean(self.lengths)) if self.lengths else float("nan"),
+        }
+
+    def _flush(self) -> None:
+        """Write the pending row once its update has run (SB3 trains after on_rollout_end)."""
+        if self.pending is None:
+            return
+        now = time.perf_counter()
+        row = dict(self.pending, wall_seconds=round(now - self.t0, 3), update_seconds=round(now - self.rollout_t1, 3),
+                   cpu_steal=steal_fraction(self.rollout_jiffies, cpu_jiffies()))
+        values = self.model.logger.name_to_value
+        row.update({k: float(values[v]) if v in values else float("nan") for k, v in _LOSS_KEYS.items()})
+        with open(self.path, "a", newline="") as f:
+            csv.writer(f).writerow([row[c] for c in PROGRESS_COLUMNS])
+        self.rows.append(row)
+        if self.rule.met and self.converged_row is None:
+            self.converged_row = row
+        self.pending = None
+        if self.checkpoint_every and not self.rule.met and self.iteration % self.checkpoint_every == 0:
+            save_checkpoint(self.model, self.run_dir, {
+                "iteration": self.iteration, "timesteps": int(self.num_timesteps), "streak": self.rule.streak,
+                "wall_seconds": row["wall_seconds"], "cpu_seconds": round(self.cpu_so_far(), 3),
+                "resumed": (self.resumed or {}).get("resumed", [])})
+
+    def _on_training_end(self) -> None:
+        self._flush()
+
+
+def save_checkpoint(model: PPO, run_dir: Path, state: dict[str, Any]) -> None:
+    """`checkpoint/model-ITERATION.zip` (weights, optimiser, step count) and then `state.json` naming
+    it (written by rename): a run killed at any moment leaves the last complete pair to resume from."""
+    folder = run_dir / CHECKPOINT
+    folder.mkdir(exist_ok=True)
+    name = f"model-{state['iteration']}.zip"
+    model.save(folder / name)
+    write_json(folder / "state.json", {**state, "model": name, "saved_utc": utc_now()})
+    for old in folder.glob("model-*.zip"):
+        if old.name != name:
+            old.unlink()
+
+
+def resume_state(run_dir: Path, config: dict[str, Any]) -> dict[str, Any] | None:
+    """The checkpoint to resume `run_dir` from, or None where it has none (the run starts over).
+    Refuses a finished run and one made with other settings, so that nothing of it is lost."""
+    recorded = run_dir / "config.json"
+    if not recorded.is_file():
+        return None
+    if (run_dir / "summary.json").is_file():
+        raise RunError(f"{run_dir}: the run has finished (summary.json); nothing to resume")
+    if read_json(recorded) != json.loads(json.dumps(config, default=str)):
+        raise RunError(f"{run_dir}: made with other settings than this command's (its config.json); "
+                         "resume it with its own command (command.txt) or choose another --out")
+    state = run_dir / CHECKPOINT / "state.json"
+    return read_json(state) if state.is_file() else None
+
+
+class SourceView(gym.Wrapper):
+    """Each step's `info["source_obs"]`: the source task's view (`nav`) of the state the action was
+    taken in, the one PPO's rollout buffer stores the target's observation of (for distillation)."""
+
+    def __init__(self, env: DroneEnv) -> None:
+        super().__init__(env)
+        self.nav = None
+
+    def reset(self, **kwargs):
+        obs, info = self.env.reset(**kwargs)
+        self.nav = info["views"]["nav"]
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["source_obs"], self.nav = self.nav, info["views"]["nav"]
+        return obs, reward, terminated, truncated, info
+
+
+def make_vec_env(task: str, cfg: EnvConfig, n_envs: int, seed: int, subprocess: bool | None = None,
+                 source_view: bool = False, offset: int = 0):
+    """n_envs envs (in subprocesses when there is more than one), each seeded in the training range
+    (`offset` further on: a resumed run's envs do not fly its first worlds again);
+    `source_view` adds SourceView."""
+    check_task(task)
+    if source_view:
+        fns = [lambda: SourceView(DroneEnv(task=task, config=cfg, extra_views=("nav",))) for _ in range(n_envs)]
+    else:
+        fns = [lambda: DroneEnv(task=task, config=cfg) for _ in range(n_envs)]
+    if subprocess is None:
+        subprocess = n_envs > 1
+    vec = SubprocVecEnv(fns) if subprocess else DummyVecEnv(fns)
+    vec.seed(SEED_BASE["train"] + seed * 1000 + offset)
+    return VecMonitor(vec)
+
+
+def resolve_device(device: str, task: str) -> str:
+    """"auto": CUDA for the target-search CNNs where a GPU is present, else the CPU. The navigation
+    MLP stays on the CPU, where SB3 itself says an MLP policy runs best."""
+    if device == "auto":
+        return "cuda" if task != "navigation" and torch.cuda.is_available() else "cpu"
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"device {device!r}: no CUDA GPU on this machine (use auto or cpu)")
+    if not (device == "cpu" or device.startswith("cuda")):
+        raise ConfigError(f"device {device!r}: choose auto, cpu or cuda[:N]")
+    return device
+
+
+def build_model(task: str, env, ppo: PPOConfig, seed: int, arch: str | None = None,
+                tensorboard_log: str | None = None, env_cfg: EnvConfig | None = None, device: str = "cpu") -> PPO:
+    policy, kwargs = policy_spec(task, arch, ppo.share_features)
+    model = PPO(policy, env, n_steps=ppo.n_steps, batch_size=ppo.batch_size, n_epochs=ppo.n_epochs,
+                learning_rate=ppo.learning_rate, gamma=ppo.gamma, gae_lambda=ppo.gae_lambda,
+                clip_range=ppo.clip_range, ent_coef=ppo.ent_coef, vf_coef=ppo.vf_coef,
+                max_grad_norm=ppo.max_grad_norm, target_kl=ppo.target_kl, policy_kwargs=kwargs, seed=seed,
+                device=resolve_device(device, task),
+                tensorboard_log=tensorboard_log, verbose=0)
+    model.policy.to(memory_format=torch.channels_last)  # conv weights: oneDNN's fast layout (see policies.py)
+    # Saved inside model.zip, so that a lone checkpoint still says what it is.
+    model.dronekt = {"task": task, "view": TASKS[task], "arch": arch or ("mlp" if task == "navigation" else
+                                                                         "nature_cnn"),
+                     "share_features": ppo.share_features,
+                     "env_config": (env_cfg or env_config()).to_dict()}
+    return model
+
+
+@dataclass
+class RunResult:
+    run_dir: Path
+    summary: dict[str, Any]
+
+
+def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOConfig, arch: str | None = None,
+          init_from: PPO | None = None, progress_bar: bool = False, extra_config: dict | None = None,
+          callbacks: list[BaseCallback] | None = None, device: str = "auto", overwrite: bool = False,
+          source_view: bool = False, resume: bool = False, checkpoint_every: int = 1,
+          trained_from: str | None = None) -> RunResult:
+    """PPO until the stopping rule is met or ppo.max_steps env steps; writes a complete run folder.
+    `device` "auto" trains a CNN on CUDA where there is a GPU (model.zip still loads on a CPU).
+    `source_view`: every step's info carries the source's view too (SourceView). `trained_from`
+    (the run it starts from, for the checkpoint's card) is None from scratch.
+
+    Every `checkpoint_every` iterations (0: never) the run saves `checkpoint/`; `resume` continues
+    a killed run in `out` from it (the same settings, or it is refused), or starts it where it has
+    none. A resumed run goes on from the checkpoint's iteration, steps, streak and seconds; the
+    iterations flown after the checkpoint are dropped and flown again (the summary's `resumed`)."""
+    check_task(task)
+    if not isinstance(checkpoint_every, int) or isinstance(checkpoint_every, bool) or checkpoint_every < 0:
+        raise ConfigError(f"checkpoint_every must be a non-negative integer, got {checkpoint_every!r}")
+    device = resolve_device(device, task)
+    config = {"task": task, "seed": seed, "arch": arch, "env": env_cfg.to_dict(), "ppo": ppo.to_dict(),
+              "device": device, **(extra_config or {})}
+    state = resume_state(Path(out), config) if resume else None
+    if state is None:
+        out = start_run(out, config, overwrite=overwrite or (resume and Path(out, "config.json").is_file()))
+    else:
+        out = Path(out)
+        dropped = max(0, len(read_progress(out / "progress.csv")) - state["iteration"])
+        state["resumed"] = [*state["resumed"], {"iteration": state["iteration"], "timesteps": state["timesteps"],
+                                                "dropped_iterations": dropped, "utc": utc_now()}]
+    torch.set_num_threads(max(1, os.cpu_count() or 1))
+    t_start, cpu_start = time.perf_counter(), cpu_seconds()
+    cpu_before = state["cpu_seconds"] if state else 0.0
+    resumes = len(state["resumed"]) if state else 0
+    env = make_vec_env(task, env_cfg, ppo.n_envs, seed, source_view=source_view, offset=resumes * ppo.n_envs)
+    try:
+        model = build_model(task, env, ppo, seed, arch, tensorboard_log=str(out / "tb"), env_cfg=env_cfg,
+                            device=device)
+        model.dronekt["trained_from"] = trained_from
+        if state is not None:  # weights, optimiser and step count of the checkpoint
+            meta = model.dronekt
+            model = PPO.load(out / CHECKPOINT / state["model"], env=env, device=device)
+            model.policy.to(memory_format=torch.channels_last)
+            model.dronekt = meta
+            model.set_random_seed(seed + resumes)
+        elif init_from is not None:
+            model.policy.load_state_dict(init_from.policy.state_dict())
+        rule = StoppingRule(ppo.success_threshold, ppo.patience)
+        callback = IterationCallback(out, rule, checkpoint_every=checkpoint_every, resumed=state,
+                                     cpu_so_far=lambda: cpu_before + cpu_seconds() - cpu_start)
+        model.learn(total_timesteps=ppo.max_steps - model.num_timesteps, callback=[*(callbacks or []), callback],
+                    progress_bar=progress_bar, tb_log_name="ppo", reset_num_timesteps=state is None)
+    finally:
+        run_cpu_seconds = cpu_before + cpu_seconds() - cpu_start  # before close: the env subprocesses still count
+        env.close()
+    save_agent(model, out / "model.zip")
+    end = callback.converged_row or (callback.rows[-1] if callback.rows else
+                                     {"timesteps": 0, "wall_seconds": 0.0, "iteration": 0})
+    summary = {
+        "task": task, "seed": seed, "arch": model.dronekt["arch"], "converged": callback.converged_row is not None,
+        "wall_seconds": end["wall_seconds"], "timesteps": int(end["timesteps"]), "iterations": end["iteration"],
+        "total_wall_seconds": round(time.perf_counter() - t_start + (state["wall_seconds"] if state else 0.0), 3),
+        # The whole run's CPU, env subprocesses included: on a noisy host it moves far less than wall seconds.
+        "cpu_seconds": round(run_cpu_seconds, 3), "device": device,
+        "final_success_rate": callback.rows[-1]["success_rate"] if callback.rows else None,
+        "cpu_steal": steal_fraction(callback.jiffies0, cpu_jiffies()),
+        "resumed": state["resumed"] if state else [],
+        "machine": machine(),
+    }
+    write_json(out / "summary.json", summary)
+    shutil.rmtree(out / CHECKPOINT, ignore_errors=True)  # finished: model.zip is the run's checkpoint
+    return RunResult(out, summary)
+
+
+# ---- checkpoints and evaluation --------------------------------------------------------------
+def save_agent(model: PPO, zip_path: str | Path) -> None:
+    """The SB3 zip and, beside it, its card (runinfo.Card) from what the model records of itself."""
+    model.save(zip_path)
+    m = model.dronekt
+    card = Card(task=m["task"], view=m["view"], arch=m["arch"], share_features=bool(m.get("share_features")),
+                env_config=m["env_config"], trained_from=m.get("trained_from"))
+    write_json(card_path(zip_path), dataclasses.asdict(card))
+
+
+def model_path(path: str | Path) -> Path:
+    """A run folder or a model.zip -> the model.zip, with a clear error if there is none."""
+    path = Path(path)
+    zip_path = path / "model.zip" if path.is_dir() else path
+    if not zip_path.is_file():
+        raise FileNotFoundError(f"{zip_path}: no such checkpoint (give a run folder with model.zip or a .zip)")
+    return zip_path
+
+
+def load_agent(path: str | Path, task: str | None = None, device: str = "cpu") -> tuple[PPO, dict[str, Any]]:
+    """Load a checkpoint and its description; refuse one whose observation space is not the task's.
+    It loads on the CPU (a zip saved on a GPU too) and then moves to `device` ("auto": see resolve_device)."""
+    zip_path = model_path(path)
+    try:
+        model = PPO.load(zip_path, device="cpu")
+    except Exception as err:  # a zip that is not an SB3 model: say which file
+        raise RunError(f"{zip_path}: not a readable SB3 PPO checkpoint ({err})") from err
+    meta = getattr(model, "dronekt", None)
+    card = card_path(zip_path)
+    if card.is_file():  # the card beside the zip; older zips carry the same inside (model.dronekt)
+        meta = {**(meta or {}), **dataclasses.asdict(Card.read(card))}
+        model.dronekt = meta
+    elif meta is None:
+        run_cfg = zip_path.parent / "config.json"
+        if not run_cfg.is_file():
+            raise RunError(f"{zip_path}: not a dronekt checkpoint (no task recorded, no config.json beside it)")
+        cfg = read_json(run_cfg)
+        meta = {"task": cfg["task"], "view": TASKS[cfg["task"]], "arch": cfg.get("arch"), "env_config": cfg["env"]}
+        model.dronekt = meta  # callers (Phase 1, fine-tuning) read the description from the model
+    if task is not None:
+        check_task(task)
+        expected = observation_space(TASKS[task], env_config(meta["env_config"])).shape
+        got = model.observation_space.shape
+        if got not in (expected, expected[-1:] + expected[:-1]):  # SB3 keeps images channels-first
+            raise RunError(f"{zip_path}: a {meta['task']} checkpoint with observations {got}; "
+                             f"task {task} needs {expected}")
+        if meta["task"] != task:
+            raise RunError(f"{zip_path}: a checkpoint of task {meta['task']}, not {task}")
+    device = resolve_device(device, meta["task"])
+    if device != "cpu":
+        model.policy.to(device)
+        model.device = torch.device(device)
+    return model, meta
+
+
+def check_sampling(deterministic: bool, temperature: float) -> None:
+    """A temperature changes sampled actions only: with argmax it would be recorded but never used."""
+    check_number("temperature", temperature)
+    if deterministic and temperature != 1.0:
+        raise ConfigError(f"temperature {temperature}: a temperature samples actions, so it does not go "
+                         "with deterministic (argmax) actions")
+
+
+def act(model: PPO, obs: np.ndarray, deterministic: bool = False, temperature: float = 1.0) -> int:
+    """The policy's action: argmax, or sampled from softmax(logits / temperature)."""
+    check_sampling(deterministic, temperature)
+    if deterministic or temperature == 1.0:
+        return int(model.predict(obs, deterministic=deterministic)[0])
+    with torch.no_grad():
+        obs_t, _ = model.policy.obs_to_tensor(obs)
+        logits = model.policy.get_distribution(obs_t).distribution.logits
+        return int(torch.distributions.Categorical(logits=logits / temperature).sample().item())
+
+
+def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: bool = False,
+             env_cfg: EnvConfig | None = None, seed_base: int = SEED_BASE["eval"],
+             temperature: float = 1.0) -> dict[str, Any]:
+    """Fly `episodes` episodes on fresh worlds (the evaluation seed range). A `temperature` below 1
+    samples a sharper policy: the one `pretrain --temperature T` saves (`policies.sharpen`)."""
+    check_sampling(deterministic, temperature)
+    if not isinstance(episodes, int) or episodes < 1:
+        raise ConfigError(f"evaluate: episodes must be at least 1, got {episodes!r}")
+    cfg = env_cfg or env_config(meta["env_config"])
+    env = DroneEnv(task=meta["task"], config=cfg)
+    successes, returns, lengths, outcomes = [], [], [], []
+    try:
+        for k in range(episodes):
+            obs, _ = env.reset(seed=seed_base + k)
+            total, done, info, steps = 0.0, False, {}, 0
+            while not done:
+                obs, reward, terminated, truncated, info = env.step(act(model, obs, deterministic, temperature))
+                total += reward
+                steps += 1
+                done = terminated or truncated
+            successes.append(bool(info.get("is_success")))
+            outcomes.append(info.get("outcome", "truncated"))
+            returns.append(total)
+            lengths.append(steps)
+    finally:
+        env.close()
+    return {"success_rate": float(np.mean(successes)), "mean_return": float(np.mean(returns)),
+            "mean_length": float(np.mean(lengths)), "episodes": episodes, "deterministic": deterministic,
+            "temperature": temperature,
+            "outcomes": dict(sorted(Counter(outcomes).items()))}

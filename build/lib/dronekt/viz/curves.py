@@ -1,0 +1,65 @@
+"""The paper's Figs. 2 and 3: success rate over training iterations, one line per run, EMA-smoothed."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")  # headless
+import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
+
+from dronekt.pipeline import runinfo  # noqa: E402
+
+
+def ema(values: list[float], alpha: float = 0.3) -> list[float]:
+    """Exponentially weighted moving average; an iteration without episodes (NaN) keeps the last value."""
+    out, last = [], None
+    for v in values:
+        if v == v:  # not NaN
+            last = v if last is None else alpha * v + (1 - alpha) * last
+        out.append(float("nan") if last is None else last)
+    return out
+
+
+def read_progress(run: str | Path) -> tuple[list[int], list[float]]:
+    path = Path(run) / "progress.csv"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such file (give run folders of train or finetune)")
+    rows = runinfo.read_progress(path)
+    return [r["iteration"] for r in rows], [r["success_rate"] for r in rows]
+
+
+def label(run: str | Path) -> str:
+    summary = Path(run) / "summary.json"
+    if summary.is_file():
+        s = json.loads(summary.read_text())
+        return f"{s.get('task', Path(run).name)} seed {s.get('seed', '?')}"
+    return Path(run).name
+
+
+def plot_curves(runs: list[str | Path], out: str | Path, title: str = "", threshold: float = 0.9,
+                alpha: float = 0.3):
+    """One smoothed line per run and the stopping threshold; returns the matplotlib figure."""
+    out = Path(out)
+    if not out.parent.is_dir():
+        raise FileNotFoundError(f"{out.parent}: no such folder for the figure")
+    curves = [(label(r), *read_progress(r)) for r in runs]
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    for name, iterations, rates in curves:
+        ax.plot(iterations, [100 * v for v in ema(rates, alpha)], label=name, linewidth=1.5)
+    ax.axhline(100 * threshold, color="grey", linestyle="--", linewidth=1,
+               label=f"stopping rule: {threshold:.0%} in 5 consecutive iterations")
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.set_xlabel("PPO iteration (4,096 env steps each by default)")
+    ax.set_ylabel(f"success rate per iteration (%), EMA alpha {alpha}")
+    ax.set_ylim(-2, 102)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    fig.savefig(out)
+    plt.close(fig)
+    return fig

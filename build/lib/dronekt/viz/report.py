@@ -1,0 +1,544 @@
+"""reports/REPORT.md: the paper's Tables 1-6 and Figs. 2-3, a Fig. 4 of seconds, from reports/results/*.json,
+and a Fig. 5 of the saving against difficulty, from those and reports/ladder/LEVEL/*.json.
+
+Nothing in the report is typed by hand: every figure comes from a result file, and a cell
+without a finished run says so.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import statistics
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
+
+from dronekt.pipeline.config import LADDER, SENSORS, PPOConfig  # noqa: E402
+from dronekt.pipeline.errors import GridError
+from dronekt.viz.curves import ema  # noqa: E402
+
+TRANSFER = ("proposed", "dagger")  # the paper's method; ours beyond it (relabel rounds, critic warm-up)
+RULE_ITERATIONS = PPOConfig().patience  # the stopping rule: success >= 90 % in 5 consecutive iterations
+TASK_NAMES = {"navigation": "navigation (the source: depth grid + target)", "search-depth": "target search, depth",
+              "search-rgbd": "target search, RGB-D", "search-rgb": "target search, RGB"}
+# The paper's numbers (Jang & Kim), for the columns beside ours.
+PAPER = {
+    "baseline_seconds": {"navigation": 3528, "search-depth": 108177, "search-rgbd": 68448, "search-rgb": 40766},
+    "collect_seconds": {"depth": 68.54, "rgbd": 71.37, "rgb": 66.75},
+    "pretrain_seconds": {"depth": 1750.67, "rgbd": 1581.59, "rgb": 1738.97},
+    "finetune_seconds": {"depth": 20192.02, "rgbd": 1429.09, "rgb": 2244.08},
+    "reduction": {"depth": 79.65, "rgbd": 94.29, "rgb": 88.04},
+    "dataset_steps": {"depth": 21047, "rgbd": 20421, "rgb": 18596},
+    "dataset_success": {"depth": 90, "rgbd": 90, "rgb": 91},
+    "epochs": {"depth": 345, "rgbd": 315, "rgb": 361},
+    "policy_loss": {"depth": 0.013, "rgbd": 0.010, "rgb": 0.012},
+    "value_loss": {"depth": 0.025, "rgbd": 0.013, "rgb": 0.028},
+    "pretrained_success": {"depth": 82.2, "rgbd": 76.8, "rgb": 62.6},
+}
+
+
+def load_results(results: str | Path) -> list[dict[str, Any]]:
+    results = Path(results)
+    if not results.is_dir():
+        raise FileNotFoundError(f"{results}: no such folder of result files")
+    out = []
+    for path in sorted(results.glob("*.json")):
+        try:
+            r = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise GridError(f"{path}: not valid JSON ({err})") from None
+        for key in ("task", "method", "seed", "converged", "timesteps", "wall_seconds"):
+            if key not in r:
+                raise GridError(f"{path}: result without {key!r}")
+        r["_file"] = path.name
+        out.append(r)
+    return out
+
+
+def stats(values: list[float]) -> tuple[float, float] | None:
+    """Mean and sample standard deviation (0 for one value); None for no values."""
+    values = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]
+    if not values:
+        return None
+    return statistics.fmean(values), (statistics.stdev(values) if len(values) > 1 else 0.0)
+
+
+def fmt(s: tuple[float, float] | None, digits: int = 0, pct: bool = False) -> str:
+    if s is None:
+        return "missing"
+    scale = 100 if pct else 1
+    return f"{s[0] * scale:,.{digits}f} ± {s[1] * scale:,.{digits}f}" + (" %" if pct else "")
+
+
+def cell(runs: list[dict], key: str, digits: int = 0, pct: bool = False) -> str:
+    """Mean ± spread over the converged runs, and a note of those that did not converge."""
+    if not runs:
+        return "missing"
+    conv = [r for r in runs if r["converged"]]
+    text = fmt(stats([r[key] for r in conv]), digits, pct) if conv else "—"
+    failed = len(runs) - len(conv)
+    if failed:
+        text += f" ({failed} of {len(runs)} not converged)"
+    return f"{text} (n={len(conv)})" if conv else text
+
+
+def steal(r: dict) -> str:
+    return "-" if r.get("cpu_steal") is None else f"{100 * r['cpu_steal']:.0f} %"
+
+
+def reduction(base: list[dict], prop: list[dict], key: str) -> str:
+    b = stats([r.get(key) for r in base if r["converged"]])
+    p = stats([r.get(key) for r in prop if r["converged"]])
+    if b is None or p is None:
+        if not base or not prop:
+            return "missing"
+        if any(r.get(key) is None for r in base + prop if r["converged"]):
+            return "not recorded"  # e.g. CPU seconds, in result files written before they were
+        return "n/a (a method did not converge)"
+    text = f"{100 * (1 - p[0] / b[0]):.2f} %"
+    if any(not r["converged"] for r in base + prop):
+        text += " (converged runs only)"
+    return text
+
+
+def when(rs: list[dict]) -> str:
+    """When each method's runs finished, so that a reader sees whether times were measured back to back."""
+    parts = []
+    for method in ("baseline", *TRANSFER):
+        mine = [r for r in rs if r["method"] == method]
+        dates = sorted(r["finished_utc"][:10] for r in mine if r.get("finished_utc"))
+        missing = len(mine) - len(dates)
+        if not mine:
+            continue
+        text = f"{method}: {len(mine)} runs"
+        if dates:
+            text += f", {len(dates)} finished {dates[0]}" + (f" to {dates[-1]}" if dates[-1] != dates[0] else "")
+        if missing:
+            text += f", {missing} from before dates were recorded"
+        parts.append(text)
+    return ("Dates (UTC): " + "; ".join(parts) + ". Seconds compare best between runs made back to back on one "
+            "machine.") if parts else ""
+
+
+def _rule_line(ax) -> None:
+    ax.axhline(90, color="grey", linestyle="--", linewidth=1, label="90 %: the stopping rule's threshold")
+    ax.set_ylim(-2, 102)
+
+
+def fig2_baseline(runs, folder: Path) -> list[str]:
+    """Fig. 2: PPO from scratch, success rate per iteration, one line per seed."""
+    title = "Fig. 2: PPO from scratch (baseline)"
+    present = [t for t in TASK_NAMES if runs("baseline", t)]
+    if not present:
+        return [f"## {title}", "", "missing: no result files yet", ""]
+    fig, axes = plt.subplots(1, len(present), figsize=(3.6 * len(present), 3.3), dpi=110, squeeze=False)
+    for ax, task in zip(axes[0], present):
+        for r in runs("baseline", task):
+            curve = r.get("curve") or []
+            ax.plot([c[0] for c in curve], [100 * v for v in ema([c[2] for c in curve])], label=f"seed {r['seed']}")
+        _rule_line(ax)
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_title(TASK_NAMES[task], fontsize=9)
+        ax.set_xlabel("PPO iteration (4,096 env steps)")
+        ax.legend(fontsize=6)
+    axes[0][0].set_ylabel("success rate per iteration (%), EMA 0.3")
+    fig.tight_layout()
+    fig.savefig(folder / "fig2_baseline.png")
+    plt.close(fig)
+    return [f"## {title}", "", f"![{title}](fig2_baseline.png)", ""]
+
+
+def fig3_transfer(runs, folder: Path) -> list[str]:
+    """Fig. 3: baseline and proposed method on one axis of env steps, the proposed runs' fine-tuning
+    shifted right by their Phase 1 dataset, so that the gap between the curves is the saving."""
+    title = "Fig. 3: from scratch against the transfer, in env steps"
+    present = [s for s in SENSORS if any(runs(m, f"search-{s}") for m in TRANSFER)]
+    if not present:
+        return [f"## {title}", "", "missing: no result files yet", ""]
+    fig, axes = plt.subplots(1, len(present), figsize=(4.2 * len(present), 3.4), dpi=110, squeeze=False)
+    colors = {"baseline": "tab:grey", "proposed": "tab:blue", "dagger": "tab:orange"}
+    labels = {"baseline": "PPO from scratch",
+              "proposed": "transfer (the paper's): Phase 1 dataset, then Phase 3 (Phase 2 takes no env steps)",
+              "dagger": "transfer with relabel rounds: dataset and the agent's own flights, then Phase 3"}
+    for ax, sensor in zip(axes[0], present):
+        task = f"search-{sensor}"
+        for method in ("baseline", *TRANSFER):
+            for k, r in enumerate(runs(method, task)):
+                curve = r.get("curve") or []
+                offset = r.get("dataset_steps", 0) if method != "baseline" else 0
+                ax.plot([(offset + c[1]) / 1000 for c in curve], [100 * v for v in ema([c[2] for c in curve])],
+                        color=colors[method], linewidth=1.2, label=None if k else labels[method])
+                if method != "baseline":
+                    ax.plot([0, offset / 1000], [0, 0], color=colors[method], linewidth=4, solid_capstyle="butt")
+        _rule_line(ax)
+        ax.set_title(TASK_NAMES[task], fontsize=9)
+        ax.set_xlabel("env steps (thousands)")
+    axes[0][0].set_ylabel("success rate per iteration (%), EMA 0.3")
+    handles = {label: h for ax in axes[0] for h, label in zip(*ax.get_legend_handles_labels())}
+    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=2, fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0.08, 1, 1))  # the legend below the panels, off the curves
+    fig.savefig(folder / "fig3_finetune.png")
+    plt.close(fig)
+    return [f"## {title}", "", "One line per seed. The transfer's curve starts after its dataset (the thick "
+            "segment on the axis: the env steps of Phase 1); what it saves is the distance between the curves "
+            "where each reaches the rule.", "", f"![{title}](fig3_finetune.png)", ""]
+
+
+PHASES = [("collect_seconds", "Phase 1: the source collects the dataset", "tab:green"),
+          ("pretrain_seconds", "Phase 2: supervised pre-training (and relabel rounds)", "tab:purple"),
+          ("finetune_seconds", "Phase 3: PPO fine-tuning", "tab:blue")]
+
+
+def mean_seconds(runs, task: str) -> dict[str, Any]:
+    """Mean wall seconds of the converged runs of a task: the baseline's total, each transfer method's
+    per phase (PHASES); a method without a converged run is left out."""
+    out: dict[str, Any] = {}
+    base = [r["wall_seconds"] for r in runs("baseline", task) if r["converged"]]
+    if base:
+        out["baseline"] = statistics.fmean(base)
+    for method in TRANSFER:
+        done = [r for r in runs(method, task) if r["converged"]]
+        if done:
+            out[method] = [statistics.fmean(r[key] for r in done) for key, *_ in PHASES]
+    return out
+
+
+def fig4_seconds(runs, folder: Path) -> list[str]:
+    """Fig. 4: where the seconds go. Per sensor, the mean wall seconds of PPO from scratch against each
+    transfer method's, stacked by phase, so that the time reduction the paper claims can be read off."""
+    title = "Fig. 4: from scratch against the transfer, in seconds"
+    present = [s for s in SENSORS if any(runs(m, f"search-{s}") for m in TRANSFER)]
+    if not present:
+        return [f"## {title}", "", "missing: no result files yet", ""]
+    fig, axes = plt.subplots(1, len(present), figsize=(4.2 * len(present), 3.6), dpi=110, squeeze=False)
+    for ax, sensor in zip(axes[0], present):
+        task = f"search-{sensor}"
+        seconds = mean_seconds(runs, task)
+        base = seconds.pop("baseline", None)
+        names = ["PPO from\nscratch", *("the paper's\ntransfer" if m == "proposed" else
+                                         "relabel rounds\n(dagger, ours)" for m in seconds)]
+        if base:
+            ax.bar(0, base, color="tab:grey", label="PPO from scratch")
+            ax.text(0, base, f"{base:,.0f} s", ha="center", va="bottom", fontsize=7)
+        for x, phases in enumerate(seconds.values(), start=1):
+            bottom = 0.0
+            for height, (_, label, color) in zip(phases, PHASES):
+                ax.bar(x, height, bottom=bottom, color=color, label=label)
+                bottom += height
+            note = f"{bottom:,.0f} s" + (f"\n-{100 * (1 - bottom / base):.0f} %" if base else "")
+            ax.text(x, bottom, note, ha="center", va="bottom", fontsize=7)
+        ax.set_xticks(range(len(names)), names, fontsize=7)
+        ax.set_title(TASK_NAMES[task], fontsize=9)
+        ax.margins(y=0.2)
+    axes[0][0].set_ylabel("wall seconds, mean of converged seeds")
+    handles = {label: h for ax in axes[0] for h, label in zip(*ax.get_legend_handles_labels())}
+    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=2, fontsize=7, frameon=False)
+    fig.tight_layout(rect=(0, 0.12, 1, 1))
+    fig.savefig(folder / "fig4_seconds.png")
+    plt.close(fig)
+    return [f"## {title}", "", "Mean wall seconds of the converged seeds, each transfer method stacked by phase; "
+            "the label above each bar gives its total and its reduction against PPO from scratch. Seconds depend "
+            "on the host: compare them with the dates under Table 2 in mind (Table 2 also gives the reduction in "
+            "CPU seconds).", "", f"![{title}](fig4_seconds.png)", ""]
+
+
+def grid_runs(rs: list[dict]):
+    """runs(method, task): that cell's result files, by seed."""
+    def runs(method: str, task: str) -> list[dict]:
+        return sorted((r for r in rs if r["method"] == method and r["task"] == task), key=lambda r: r["seed"])
+    return runs
+
+
+def one_world(rs: list[dict], results: str | Path) -> str:
+    """The world the result files share, in words; a ValueError if they come from several."""
+    worlds: dict[str, list[str]] = {}
+    for r in rs:
+        if "env" in r:
+            worlds.setdefault(json.dumps(r["env"], sort_keys=True), []).append(r["_file"])
+    if len(worlds) > 1:
+        groups = "; ".join(", ".join(files) for files in worlds.values())
+        raise GridError(f"{results}: result files of {len(worlds)} different worlds (env configs): {groups}; "
+                         "move the older ones to an archive folder")
+    unrecorded = [r["_file"] for r in rs if "env" not in r]
+    world = ", ".join(f"{k}={v}" for k, v in json.loads(next(iter(worlds))).items()) if worlds else "not recorded"
+    if worlds and unrecorded:
+        world += f" (not recorded in {', '.join(unrecorded)})"
+    return world
+
+
+def header(rs: list[dict], results: str | Path) -> list[str]:
+    world = one_world(rs, results)  # one report, one world: others would average incomparable runs
+    machines = sorted({f"{r['machine'].get('cpu')} ({r['machine'].get('cores')} cores)" for r in rs if "machine" in r})
+    revisions = sorted({r.get("git_revision", "?")[:12] for r in rs})
+    lines = ["# dronekt benchmark report", "",
+             "Generated by `dronekt benchmark report` (`make report`) from the result files in "
+             f"`{results}` ({len(rs)} files); the runs come from `dronekt benchmark run` (`make benchmark`). "
+             "Mean ± sample standard deviation over seeds, of converged runs (the stopping rule: success rate "
+             ">= 90 % in 5 consecutive PPO iterations); runs that hit their step budget are counted and shown "
+             "as not converged, never dropped.", "",
+             f"Machine: {', '.join(machines) or 'none'}. Code revisions: {', '.join(revisions) or 'none'}.", "",
+             f"World (the resolved EnvConfig of the runs): {world}.", ""]
+    return lines
+
+
+def table1(runs) -> list[str]:
+    """Table 1: PPO from scratch per task."""
+    lines = ["## Table 1: training from scratch (baseline)", "",
+              "Reproduce: `dronekt benchmark run --tasks navigation search-depth search-rgbd search-rgb`.", "",
+              "| task | seeds | wall seconds | env steps | per seed: s (CPU steal) | paper (s, RTX 8000, 6 workers) |",
+              "|---|---|---|---|---|---|"]
+    for task, name in TASK_NAMES.items():
+        b = runs("baseline", task)
+        seeds = ", ".join(f"{r['seed']}{'' if r['converged'] else '*'}" for r in b) or "-"
+        per_seed = ", ".join(f"s{r['seed']}: {r['wall_seconds']:,.0f} ({steal(r)})" for r in b) or "-"
+        lines.append(f"| {name} | {seeds} | {cell(b, 'wall_seconds')} | {cell(b, 'timesteps')} | {per_seed} | "
+                     f"{PAPER['baseline_seconds'][task]:,} |")
+    lines += ["", "(* not converged within its step budget.) CPU steal: the share of the VM's CPU that the "
+              "hypervisor gave to other guests while the run trained (- where not recorded); it slows "
+              "a run and leaves its steps as they are, so compare seconds with it in mind.", ""]
+    return lines
+
+
+def table2(rs, runs, transfer_rows) -> list[str]:
+    """Table 2: the seconds and steps of each transfer method against the baseline."""
+    lines = ["## Table 2: baseline against the proposed method (Phase 1 + 2 + 3)", "",
+              "Reproduce: `dronekt benchmark run` (all cells).", "",
+              "| sensor | baseline s | Phase 1 s | Phase 2 s | Phase 3 s | total s | reduction (time) | "
+              "reduction (CPU s) | baseline steps | proposed steps (dataset + Phase 3) | reduction (steps) | "
+              "paper reduction |",
+              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    for sensor, name, p in transfer_rows:
+        task = f"search-{sensor}"
+        b = runs("baseline", task)
+        lines.append(f"| {name} | {cell(b, 'wall_seconds')} | {cell(p, 'collect_seconds', 1)} | "
+                     f"{cell(p, 'pretrain_seconds')} | {cell(p, 'finetune_seconds')} | {cell(p, 'wall_seconds')} | "
+                     f"{reduction(b, p, 'wall_seconds')} | {reduction(b, p, 'cpu_seconds')} | {cell(b, 'timesteps')} | "
+                     f"{cell(p, 'timesteps')} | {reduction(b, p, 'timesteps')} | {PAPER['reduction'][sensor]} % |")
+    lines += ["", "Reduction (CPU s): the same over CPU seconds (user + system, every process of the run), which "
+              "a slower or shared host changes far less than wall seconds; \"not recorded\" where a result "
+              "file predates them. " + when(rs), ""]
+    if any(r["method"] == "dagger" for r in rs):
+        lines += ["Rows \"SENSOR, dagger\": the method beyond the paper (docs/dagger.md, settings in "
+                  "`dronekt.pipeline.config.DAGGER`): the same dataset and Phase 2 fit, then relabel rounds (the agent "
+                  "flies, the source labels its states), the policy sharpened to a temperature, and Phase 3's "
+                  "aids (a critic warm-up). Its steps count the rounds' flights, its Phase 2 seconds the fit's, "
+                  "the rounds' flights and their fits, and Table 5 gives its agent after the last round.", ""]
+    return lines
+
+
+def floor_table(runs, transfer_rows) -> list[str]:
+    """The stopping rule's floor: the most a transfer can save in steps."""
+    # The stopping rule needs RULE_ITERATIONS of fine-tuning even from a perfect pre-trained agent,
+    # so the proposed method can never cost fewer steps than its dataset plus those rollouts.
+    lines = ["The stopping rule's floor: even a pre-trained agent that meets the rule at once fine-tunes for "
+              f"{RULE_ITERATIONS} iterations, so the proposed method costs at least its dataset plus "
+              f"{RULE_ITERATIONS} rollouts; that caps its possible reduction in steps against the baseline.", "",
+              f"| sensor | iteration (env steps) | floor: dataset + {RULE_ITERATIONS} iterations | "
+              "most reduction possible (steps) | measured |", "|---|---|---|---|---|"]
+    for sensor, name, prop in transfer_rows:
+        base = runs("baseline", f"search-{sensor}")
+        timed = [r for r in prop if r.get("iterations")]
+        if not timed:
+            lines.append(f"| {name} | missing | missing | missing | missing |")
+            continue
+        b = stats([r["timesteps"] for r in base if r["converged"]])
+        iteration = statistics.fmean(r["finetune_timesteps"] / r["iterations"] for r in timed)
+        floor = statistics.fmean(r["dataset_steps"] for r in timed) + RULE_ITERATIONS * iteration
+        most = f"{100 * (1 - floor / b[0]):.2f} %" if b else "missing (no converged baseline)"
+        lines.append(f"| {name} | {iteration:,.0f} | {floor:,.0f} | {most} | {reduction(base, prop, 'timesteps')} |")
+    lines += [""]
+    return lines
+
+
+def table3(runs) -> list[str]:
+    """Table 3: the Phase 1 datasets."""
+    lines = ["## Table 3: Phase 1 datasets", "", "One dataset per seed serves all three sensors.", "",
+              "| sensor | samples (steps) | success rate | collection s | paper samples / success / s |",
+              "|---|---|---|---|---|"]
+    for sensor in SENSORS:
+        p = runs("proposed", f"search-{sensor}")
+        lines.append(f"| {sensor} | {fmt(stats([r['dataset_steps'] for r in p]))} | "
+                     f"{fmt(stats([r['dataset_success_rate'] for r in p]), 1, pct=True)} | "
+                     f"{fmt(stats([r['collect_seconds'] for r in p]), 1)} | {PAPER['dataset_steps'][sensor]:,} / "
+                     f"{PAPER['dataset_success'][sensor]} % / {PAPER['collect_seconds'][sensor]} |")
+    lines += [""]
+    return lines
+
+
+def table4(runs) -> list[str]:
+    """Table 4: Phase 2, pre-training."""
+    lines = ["## Table 4: Phase 2 pre-training", "",
+              "| sensor | epochs | seconds | CPU seconds | per seed: s per epoch, learning rate (code revision) | "
+              "policy loss (eq. 2) | value loss (eq. 3) | paper epochs / s / L_pi / L_v |",
+              "|---|---|---|---|---|---|---|---|"]
+    for sensor in SENSORS:
+        p = runs("proposed", f"search-{sensor}")
+        # Seconds per epoch compare Phase 2's speed across runs that stopped at different epochs;
+        # the revision shows which code pre-trained (a resumed grid mixes them).
+        per = ", ".join(f"s{r['seed']}: {r['pretrain_seconds'] / r['pretrain_epochs']:.1f}, "
+                        f"{r.get('pretrain_lr_schedule', 'constant')} "
+                        f"({r.get('pretrain_git_revision', '?')[:7]})" for r in p) or "missing"
+        lines.append(f"| {sensor} | {fmt(stats([r['pretrain_epochs'] for r in p]))} | "
+                     f"{fmt(stats([r['pretrain_seconds'] for r in p]))} | "
+                     f"{fmt(stats([r.get('pretrain_cpu_seconds') for r in p]))} | {per} | "
+                     f"{fmt(stats([r['pretrain_policy_loss'] for r in p]), 3)} | "
+                     f"{fmt(stats([r['pretrain_value_loss'] for r in p]), 3)} | {PAPER['epochs'][sensor]} / "
+                     f"{PAPER['pretrain_seconds'][sensor]} / {PAPER['policy_loss'][sensor]} / "
+                     f"{PAPER['value_loss'][sensor]} |")
+    lines += ["", "Losses are on the validation episodes; our policy loss sums the squared error over the 5 "
+              "logits (eq. 2's squared norm). Learning rate: constant is the paper's Adam at 5e-4; cosine warms "
+              "up and anneals to 0 (`dronekt pretrain --lr-schedule`). Seconds exclude the 100 evaluation "
+              "episodes.", ""]
+    return lines
+
+
+def table5(transfer_rows) -> list[str]:
+    """Table 5: the pre-trained agents' success before any RL."""
+    lines = ["## Table 5: success rate of the pre-trained agent (100 episodes, before any RL)", "",
+              "| sensor | per seed | mean ± sd | paper mean |", "|---|---|---|---|"]
+    for sensor, name, p in transfer_rows:
+        per = ", ".join(f"s{r['seed']}: {100 * r['pretrain_success_rate']:.0f} %" for r in p) or "missing"
+        lines.append(f"| {name} | {per} | {fmt(stats([r['pretrain_success_rate'] for r in p]), 1, pct=True)} | "
+                     f"{PAPER['pretrained_success'][sensor]} % |")
+    lines += [""]
+    return lines
+
+
+def table6(transfer_rows) -> list[str]:
+    """Table 6: Phase 3, fine-tuning."""
+    lines = ["## Table 6: Phase 3 fine-tuning", "",
+              "| sensor | per seed: s (CPU steal) | mean s | mean env steps | paper mean s |", "|---|---|---|---|---|"]
+    for sensor, name, p in transfer_rows:
+        per = ", ".join(f"s{r['seed']}: {r['finetune_seconds']:,.0f}{'' if r['converged'] else '*'} ({steal(r)})"
+                        for r in p)
+        lines.append(f"| {name} | {per or 'missing'} | {cell(p, 'finetune_seconds')} | "
+                     f"{cell(p, 'finetune_timesteps')} | {PAPER['finetune_seconds'][sensor]:,} |")
+    lines += [""]
+    return lines
+
+
+def ladder_point(level: str, sensor: str, runs) -> dict[str, Any] | None:
+    """What the best transfer method (dagger where it ran, else the paper's) saves against PPO from
+    scratch for one sensor of one world, or None without both. A baseline that never met the rule
+    within its budget gives a lower bound (`bound`): its steps and seconds are the least it would take."""
+    task = f"search-{sensor}"
+    base = runs("baseline", task)
+    method = "dagger" if runs("dagger", task) else "proposed"
+    moved = [r for r in runs(method, task) if r["converged"]]
+    if not base or not moved:
+        return None
+    done = [r for r in base if r["converged"]]
+    bound = not done
+    base = done or base
+    steps = statistics.fmean(r["timesteps"] for r in base)
+    # CPU seconds where both methods recorded them (a shared host changes them less), else wall seconds.
+    kind = "cpu_seconds" if all(r.get("cpu_seconds") for r in base + moved) else "wall_seconds"
+    seconds = statistics.fmean(r[kind] for r in base)
+    timed = [r for r in moved if r.get("iterations")]
+    floor = (statistics.fmean(r["dataset_steps"] + RULE_ITERATIONS * r["finetune_timesteps"] / r["iterations"]
+                              for r in timed) if timed else None)
+    return {"level": level, "sensor": sensor, "method": method, "bound": bound, "baseline_steps": steps,
+            "seeds": (len(base), len(moved)), "steps": statistics.fmean(r["timesteps"] for r in moved),
+            "steps_saved": 1 - statistics.fmean(r["timesteps"] for r in moved) / steps,
+            "seconds_saved": 1 - statistics.fmean(r[kind] for r in moved) / seconds,
+            "seconds_kind": "CPU" if kind == "cpu_seconds" else "wall",
+            "floor": floor, "floor_saved": None if floor is None else 1 - floor / steps}
+
+
+def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
+    """Saving against difficulty: one point per world of the ladder and sensor, the x axis the
+    baseline's env steps, with the stopping rule's floor as a curve (the most a transfer can save)."""
+    title = "Fig. 5: saving against difficulty (the ladder of worlds)"
+    points = [p for level, rs in levels.items() for sensor in SENSORS
+              if (p := ladder_point(level, sensor, grid_runs(rs)))]
+    lines = [f"## {title}", "", "Reproduce: `dronekt benchmark run --config LEVEL --results reports/ladder/LEVEL "
+             "--runs runs/ladder/LEVEL --methods baseline dagger` (the default world's cells are the tables "
+             "above). Per world and sensor: what the transfer (dagger where it ran, else the paper's) saves "
+             "against PPO from scratch, means of the converged seeds. \u2265: the baseline did not meet the rule "
+             "within its budget, so the saving is a lower bound. The floor: the most any transfer can save "
+             "(its dataset plus 5 fine-tuning iterations).", "",
+             "| world | sensor | seeds (baseline, transfer) | baseline env steps | method | transfer env steps | "
+             "steps saved | seconds saved (CPU, else wall) | the floor's saving |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    if not points:
+        return lines + ["| missing | | | | | | | | |", ""]
+    for p in points:
+        ge = "\u2265 " if p["bound"] else ""
+        lines.append(f"| {p['level']} | {p['sensor']} | {p['seeds'][0]}, {p['seeds'][1]} | "
+                     f"{ge}{p['baseline_steps']:,.0f} | {p['method']} | {p['steps']:,.0f} | "
+                     f"{ge}{100 * p['steps_saved']:.1f} % | {ge}{100 * p['seconds_saved']:.1f} % "
+                     f"({p['seconds_kind']}) | "
+                     + ("missing |" if p["floor"] is None else f"{100 * p['floor_saved']:.1f} % |"))
+    fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.8), dpi=110)
+    colors = {"depth": "tab:blue", "rgbd": "tab:purple", "rgb": "tab:red"}
+    shapes = dict(zip(levels, "osD^v"))
+    ticks = [50, 100, 200, 500, 1000, 2000, 5000]  # thousands of env steps: from world 3 up to the paper's
+    low, high = min(ticks[0], min(p["baseline_steps"] for p in points) / 1500), 3000
+    grid = [1000 * low * (high / low) ** (k / 50) for k in range(51)]
+    floors = [p["floor"] for p in points if p["floor"] is not None]
+    floor = statistics.fmean(floors) if floors else None
+    for ax, key, name in ((axes[0], "steps_saved", "env steps saved (%)"),
+                          (axes[1], "seconds_saved", "seconds saved (%): CPU (filled), wall (open)")):
+        if key == "steps_saved" and floor is not None:
+            ax.plot([x / 1000 for x in grid], [100 * max(0.0, 1 - floor / x) for x in grid], color="grey",
+                    linestyle="--", linewidth=1, label=f"the floor: {floor:,.0f} steps (mean)")
+        for p in points:
+            filled = key == "steps_saved" or p["seconds_kind"] == "CPU"
+            ax.scatter(p["baseline_steps"] / 1000, 100 * p[key], marker=shapes[p["level"]], s=36,
+                       facecolors=colors[p["sensor"]] if filled else "none", edgecolors=colors[p["sensor"]],
+                       label=f"{p['level']}, {p['sensor']}")
+            if p["bound"]:  # a lower bound: the true point lies up and to the right
+                ax.annotate("", xy=(p["baseline_steps"] / 1000 * 1.4, 100 * p[key] + 4),
+                            xytext=(p["baseline_steps"] / 1000, 100 * p[key]),
+                            arrowprops=dict(arrowstyle="->", color=colors[p["sensor"]]))
+        ax.axhline(95 if key == "steps_saved" else 90, color="black", linewidth=0.6, linestyle=":")
+        ax.set_xscale("log")
+        ax.set_xticks([t for t in ticks if low <= t <= high], [f"{t:,}" for t in ticks if low <= t <= high])
+        ax.minorticks_off()
+        ax.set_xlabel("PPO from scratch: env steps to the rule (thousands, log)")
+        ax.set_ylabel(name)
+        ax.set_ylim(0, 100)
+    axes[0].legend(fontsize=6, loc="lower right")
+    axes[0].set_title("env steps (dotted: 95 %)", fontsize=9)
+    axes[1].set_title("seconds (dotted: 90 %)", fontsize=9)
+    fig.tight_layout()
+    fig.savefig(folder / "fig5_ladder.png")
+    plt.close(fig)
+    return lines + ["", f"![{title}](fig5_ladder.png)", ""]
+
+
+def load_ladder(results: str | Path, ladder: str | Path) -> dict[str, list[dict]]:
+    """The ladder's result files by world: the default world's from `results`, each other level's from
+    `ladder/LEVEL/`, easiest first (config.LADDER); each folder must hold one world."""
+    levels = {"default": load_results(results)}
+    for level in LADDER[1:]:
+        if (Path(ladder) / level).is_dir():
+            levels[level] = load_results(Path(ladder) / level)
+            one_world(levels[level], Path(ladder) / level)
+    return levels
+
+
+def build_report(results: str | Path = "reports/results", out: str | Path = "reports/REPORT.md",
+                 ladder: str | Path | None = None) -> Path:
+    """The report of the grid in `results`, and the ladder of worlds from `ladder` (by default the
+    folder `ladder` beside `results`)."""
+    rs = load_results(results)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    runs = grid_runs(rs)
+    shown = [m for m in TRANSFER if any(r["method"] == m for r in rs)] or ["proposed"]
+    # (sensor, row label, that method's runs): "depth" is the paper's method, "depth, dagger" ours.
+    transfer_rows = [(sensor, sensor if m == "proposed" else f"{sensor}, {m}", runs(m, f"search-{sensor}"))
+                     for sensor in SENSORS for m in shown]
+    lines = (header(rs, results) + table1(runs) + table2(rs, runs, transfer_rows) + floor_table(runs, transfer_rows)
+             + table3(runs) + table4(runs) + table5(transfer_rows) + table6(transfer_rows)
+             + fig2_baseline(runs, out.parent) + fig3_transfer(runs, out.parent) + fig4_seconds(runs, out.parent)
+             + ladder_section(load_ladder(results, ladder or Path(results).parent / "ladder"), out.parent))
+    out.write_text("\n".join(lines) + "\n")
+    return out
