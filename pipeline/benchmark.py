@@ -10,14 +10,22 @@ run folder (or phase) is reused only if its config.json has the settings the gri
 
 from __future__ import annotations
 
-import inspect
+import dataclasses
 import json
 import shutil
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-from dronekt.pipeline.config import DAGGER, FINETUNE_OVERRIDES, WORKERS, env_config, ppo_config, pretrain_config
+from dronekt.pipeline.config import (
+    DAGGER,
+    FINETUNE_OVERRIDES,
+    WORKERS,
+    PretrainConfig,
+    env_config,
+    ppo_config,
+    pretrain_config,
+)
 from dronekt.pipeline.errors import ConfigError, GridError
 from dronekt.pipeline.runinfo import CHECKPOINT, read_json, read_progress, sha256, write_json
 
@@ -80,24 +88,14 @@ def check_settings(run_dir: Path, expected: dict[str, Any]) -> None:
                          "move the folder away to run it again")
 
 
-# The Phase 2 settings a pre-training folder records in its config.json.
-PRETRAIN_SETTINGS = ("arch", "max_epochs", "patience", "min_delta", "learning_rate", "batch_size", "precision",
-                     "temperature", "lr_schedule", "warmup_epochs", "schedule_epochs", "init", "rounds",
-                     "round_episodes", "round_epochs", "gap_weight")
+# The Phase 2 settings a finished pre-training folder must share to be reused: PretrainConfig's but
+# the accelerator (the machine's) and the evaluation's episodes (not recorded before 163cf77).
+CHECKED = tuple(f.name for f in dataclasses.fields(PretrainConfig) if f.name not in ("accelerator", "eval_episodes"))
 
 
-def pretrain_kwargs(config: str, method: str) -> dict[str, Any]:
-    """pretrain's keyword arguments for a method's cells: dagger's rounds, then the preset's."""
-    return (DAGGER["pretrain"] if method == "dagger" else {}) | pretrain_config(config)  # tiny keeps rounds tiny
-
-
-def pretrain_settings(config: str, method: str = "proposed") -> dict[str, Any]:
-    """pretrain's defaults under the preset's and the method's overrides, as its config.json records them."""
-    from dronekt.pipeline.pretrain import pretrain
-
-    params = inspect.signature(pretrain).parameters
-    settings = {k: params[k].default for k in PRETRAIN_SETTINGS} | pretrain_kwargs(config, method)
-    return {k: settings[k] for k in PRETRAIN_SETTINGS}
+def pretrain_settings(config: str, method: str = "proposed") -> PretrainConfig:
+    """A method's Phase 2 settings under a preset: dagger's rounds, then the preset's (tiny keeps them tiny)."""
+    return pretrain_config(config, **(DAGGER["pretrain"] if method == "dagger" else {}))
 
 
 def check_source(dataset: Path, source: Path) -> str:
@@ -138,10 +136,12 @@ def pretrain_cell(folders: Path, method: str, dataset: Path, sensor: str, seed: 
     from dronekt.pipeline.pretrain import pretrain
 
     pre = _fresh(folders / "pretrain" / sensor / f"s{seed}")
+    settings = pretrain_settings(config, method)
     if (pre / "summary.json").exists():
-        check_settings(pre, {"sensor": sensor, "seed": seed, **pretrain_settings(config, method), **extra})
+        check_settings(pre, {"sensor": sensor, "seed": seed, "init": None,
+                             **{k: getattr(settings, k) for k in CHECKED}, **extra})
     else:
-        pretrain(dataset, sensor, pre, seed=seed, workers=workers, **pretrain_kwargs(config, method), **extra)
+        pretrain(dataset, sensor, pre, settings, seed=seed, workers=workers, **extra)
     return pre
 
 

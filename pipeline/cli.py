@@ -8,16 +8,12 @@ import sys
 from pathlib import Path
 
 from dronekt.pipeline.config import (
-    LEARNING_RATE,
-    LR_SCHEDULE,
     LR_SCHEDULES,
-    MIN_DELTA,
     PRESETS,
-    SCHEDULE_EPOCHS,
     SENSORS,
     TASKS,
-    WARMUP_EPOCHS,
     WORKERS,
+    PretrainConfig,
 )
 from dronekt.pipeline.errors import ConfigError, DronektError
 
@@ -173,15 +169,11 @@ def _pretrain(args: argparse.Namespace) -> None:
     from dronekt.pipeline.pretrain import pretrain
 
     out = args.out or f"runs/pretrain/{args.sensor}-{args.arch}-s{args.seed}"
-    s = pretrain(args.dataset, args.sensor, out, arch=args.arch, seed=args.seed, max_epochs=args.max_epochs,
-                 patience=args.patience, min_delta=args.min_delta, learning_rate=args.lr, batch_size=args.batch_size,
-                 eval_episodes=args.eval_episodes, env_cfg=env_config(args.config) if args.config else None,
-                 progress=not args.no_progress and sys.stderr.isatty(), precision=args.precision,
-                 frame_stack=args.frame_stack, temperature=args.temperature, lr_schedule=args.lr_schedule,
-                 warmup_epochs=args.warmup_epochs, schedule_epochs=args.schedule_epochs, accelerator=args.accelerator,
-                 overwrite=args.overwrite, init=args.init, rounds=args.rounds, round_episodes=args.round_episodes,
-                 round_epochs=args.round_epochs, gap_weight=args.gap_weight, workers=args.workers,
-                 round0=args.round0)
+    settings = PretrainConfig(**{f.name: getattr(args, f.name) for f in dataclasses.fields(PretrainConfig)})
+    s = pretrain(args.dataset, args.sensor, out, settings, seed=args.seed,
+                 env_cfg=env_config(args.config) if args.config else None, frame_stack=args.frame_stack,
+                 init=args.init, round0=args.round0, workers=args.workers,
+                 progress=not args.no_progress and sys.stderr.isatty(), overwrite=args.overwrite)
     for r in s["rounds"][1:]:
         print(f"round {r['round']}: flew {r['episodes']} episodes ({r['steps']} steps, success "
               f"{r['flight_success_rate']:.0%}), {r['epochs']} epochs, val policy loss {r['val_policy_loss']:.4f}")
@@ -323,45 +315,48 @@ def _collect_parser(sub) -> None:
 def _pretrain_parser(sub) -> None:
     from dronekt.pipeline.policies import ARCHS
 
+    d = PretrainConfig()  # the defaults, in one place
     pt = sub.add_parser("pretrain", help="Phase 2: supervised pre-training of the target agent")
     pt.add_argument("--dataset", required=True, nargs="+",
                     help="dataset folder(s) of one world: a collection and its relabel (DAgger) rounds train together")
     pt.add_argument("--sensor", required=True, choices=list(SENSORS))
-    pt.add_argument("--arch", default="nature_cnn", choices=list(ARCHS))
+    pt.add_argument("--arch", default=d.arch, choices=list(ARCHS))
     pt.add_argument("--seed", type=int, default=0)
     pt.add_argument("--out", help="run folder (default runs/pretrain/SENSOR-ARCH-sSEED)")
-    pt.add_argument("--max-epochs", type=int, default=1000)
-    pt.add_argument("--patience", type=int, default=30, help="early stopping on the validation loss")
-    pt.add_argument("--min-delta", type=float, default=MIN_DELTA,
-                    help=f"least fall of the validation loss that resets the patience (default {MIN_DELTA}; "
+    pt.add_argument("--max-epochs", type=int, default=d.max_epochs)
+    pt.add_argument("--patience", type=int, default=d.patience, help="early stopping on the validation loss")
+    pt.add_argument("--min-delta", type=float, default=d.min_delta,
+                    help=f"least fall of the validation loss that resets the patience (default {d.min_delta}; "
                          "0 is the paper's rule)")
-    pt.add_argument("--lr", type=float, default=LEARNING_RATE,
-                    help=f"Adam learning rate, the schedule's peak (default {LEARNING_RATE}; the paper's alpha 5e-4)")
-    pt.add_argument("--lr-schedule", default=LR_SCHEDULE, choices=list(LR_SCHEDULES),
+    pt.add_argument("--lr", dest="learning_rate", type=float, default=d.learning_rate,
+                    help=f"Adam learning rate, the schedule's peak (default {d.learning_rate}; the paper's alpha 5e-4)")
+    pt.add_argument("--lr-schedule", default=d.lr_schedule, choices=list(LR_SCHEDULES),
                     help="cosine: warm-up, then annealing to 0 at --schedule-epochs; constant: the paper's")
-    pt.add_argument("--warmup-epochs", type=int, default=WARMUP_EPOCHS, help="cosine: epochs of linear warm-up")
-    pt.add_argument("--schedule-epochs", type=int, default=SCHEDULE_EPOCHS,
+    pt.add_argument("--warmup-epochs", type=int, default=d.warmup_epochs, help="cosine: epochs of linear warm-up")
+    pt.add_argument("--schedule-epochs", type=int, default=d.schedule_epochs,
                     help="cosine: the epoch where the rate reaches 0 (early stopping still decides the end)")
-    pt.add_argument("--accelerator", default="auto", choices=["auto", "cpu", "gpu", "cuda"],
+    pt.add_argument("--accelerator", default=d.accelerator, choices=["auto", "cpu", "gpu", "cuda"],
                     help="Lightning's accelerator: auto takes a GPU where there is one")
-    pt.add_argument("--batch-size", type=int, default=256)
-    pt.add_argument("--precision", default="bf16-mixed", choices=["bf16-mixed", "32-true"],
+    pt.add_argument("--batch-size", type=int, default=d.batch_size)
+    pt.add_argument("--precision", default=d.precision, choices=["bf16-mixed", "32-true"],
                     help="bfloat16 autocast (2.4x faster on a CPU with AMX or AVX512-BF16) or float32")
-    pt.add_argument("--temperature", type=float, default=1.0,
+    pt.add_argument("--temperature", type=float, default=d.temperature,
                     help="the saved policy samples from softmax(logits / T): below 1 sharper than the source")
     pt.add_argument("--frame-stack", type=int, help="frames per observation (default: the dataset's env config)")
-    pt.add_argument("--eval-episodes", type=int, default=100, help="episodes for the success rate (Table 5)")
+    pt.add_argument("--eval-episodes", type=int, default=d.eval_episodes,
+                    help="episodes for the success rate (Table 5)")
     pt.add_argument("--config", help="the target task's env preset; must match the dataset's")
     pt.add_argument("--init", help="start from this `dronekt pretrain` run's weights (default: a fresh network)")
-    pt.add_argument("--rounds", type=int, default=0,
+    pt.add_argument("--rounds", type=int, default=d.rounds,
                     help="relabel rounds after the fit (DAgger): the agent flies, the source labels, the fit goes on")
     pt.add_argument("--round0", metavar="RUN",
                     help="take round 0 from this finished `dronekt pretrain` run (same dataset and seed) instead of "
                          "fitting it: the rounds (or, with none, --temperature) go on from its weights; "
                          "its seconds count")
-    pt.add_argument("--round-episodes", type=int, default=100, help="episodes the agent flies in each round")
-    pt.add_argument("--round-epochs", type=int, default=10, help="each round's cosine schedule, in epochs")
-    pt.add_argument("--gap-weight", type=float, default=1.0,
+    pt.add_argument("--round-episodes", type=int, default=d.round_episodes,
+                    help="episodes the agent flies in each round")
+    pt.add_argument("--round-epochs", type=int, default=d.round_epochs, help="each round's cosine schedule, in epochs")
+    pt.add_argument("--gap-weight", type=float, default=d.gap_weight,
                     help="policy-loss weight of relabelled states whose frames never show the target")
     pt.add_argument("--workers", type=int, default=WORKERS, help="processes flying each round")
     pt.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)

@@ -257,7 +257,51 @@ LR_SCHEDULES = ("cosine", "constant")
 LR_SCHEDULE, LEARNING_RATE, WARMUP_EPOCHS, SCHEDULE_EPOCHS = "cosine", 5e-4, 1, 60
 
 
-# Phase 2 settings per preset (pretrain's keyword arguments): "tiny" keeps a grid of the tiny world tiny.
+@dataclass(frozen=True)
+class PretrainConfig:
+    """Phase 2's settings (`pretrain`), as its config.json records them: the fit (the paper's Adam,
+    MSE losses and early stopping, with the learning-rate schedule), the saved policy's temperature,
+    the relabel rounds beyond the paper (0: the paper's Phase 2) and the evaluation after it."""
+
+    arch: str = "nature_cnn"
+    max_epochs: int = 1000
+    patience: int = 30  # the paper's early stopping on the validation loss
+    min_delta: float = MIN_DELTA
+    learning_rate: float = LEARNING_RATE
+    batch_size: int = 256
+    precision: str = "bf16-mixed"  # bfloat16 autocast on channels-last frames; "32-true": float32
+    temperature: float = 1.0  # the saved policy samples from softmax(logits / T)
+    lr_schedule: str = LR_SCHEDULE
+    warmup_epochs: int = WARMUP_EPOCHS
+    schedule_epochs: int = SCHEDULE_EPOCHS
+    accelerator: str = "auto"  # Lightning's: a GPU where there is one
+    rounds: int = 0  # relabel rounds (DAgger) after the fit
+    round_episodes: int = 100
+    round_epochs: int = 10  # each round's cosine schedule
+    gap_weight: float = 1.0  # policy-loss weight of relabelled states whose frames never show the target
+    eval_episodes: int = 100  # the pre-trained agent's success rate (Table 5); 0: none
+
+    def __post_init__(self) -> None:
+        check_number("temperature", self.temperature)
+        check_number("pretrain gap_weight", self.gap_weight, zero=True)
+        for name in ("max_epochs", "batch_size", "patience", "schedule_epochs", "round_episodes", "round_epochs"):
+            check_count(f"pretrain {name}", getattr(self, name))
+        if not isinstance(self.rounds, int) or isinstance(self.rounds, bool) or not 0 <= self.rounds <= 9:
+            raise ConfigError(f"pretrain rounds must be an integer from 0 to 9, got {self.rounds!r}")
+        limit = min(self.schedule_epochs, self.round_epochs)
+        if not isinstance(self.warmup_epochs, int) or not 0 <= self.warmup_epochs < limit:
+            raise ConfigError(f"pretrain warmup_epochs must be an integer below schedule_epochs and round_epochs "
+                              f"({limit}), got {self.warmup_epochs!r}")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ConfigError(f"unknown lr_schedule {self.lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
+        if not isinstance(self.eval_episodes, int) or self.eval_episodes < 0:
+            raise ConfigError(f"pretrain eval_episodes must be a non-negative integer, got {self.eval_episodes!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# Phase 2 settings per preset (PretrainConfig fields): "tiny" keeps a grid of the tiny world tiny.
 PRETRAIN_PRESETS: dict[str, dict[str, Any]] = {
     "tiny": dict(max_epochs=2, eval_episodes=2, round_episodes=3, round_epochs=2),
     "default": {},
@@ -289,14 +333,16 @@ def ppo_config(preset: str = "default", **overrides: Any) -> PPOConfig:
     return PPOConfig(**values)
 
 
-def pretrain_config(preset: str = "default") -> dict[str, Any]:
-    """Phase 2's keyword arguments for `pretrain` under a preset."""
+def pretrain_config(preset: str = "default", **method: Any) -> PretrainConfig:
+    """Phase 2's settings under a preset, over a method's (`method`, e.g. DAGGER's rounds): the preset
+    wins, so that the tiny world's grid keeps its rounds tiny."""
     if preset not in PRETRAIN_PRESETS:
         raise ConfigError(f"unknown pre-training preset {preset!r}; choose from {sorted(PRETRAIN_PRESETS)}")
-    return dict(PRETRAIN_PRESETS[preset])
+    return PretrainConfig(**{**method, **PRETRAIN_PRESETS[preset]})
 
 
-__all__ = ["DAGGER", "ENV_IDS", "LADDER", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "MIN_DELTA",
+__all__ = ["DAGGER", "ENV_IDS", "LADDER", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "PretrainConfig",
+           "MIN_DELTA",
            "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
            "SCHEDULE_EPOCHS", "PRESETS", "PRETRAIN_PRESETS", "check_count", "check_number", "env_config",
            "ppo_config", "pretrain_config"]

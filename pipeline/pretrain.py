@@ -23,15 +23,13 @@ from lightning.pytorch.loggers import CSVLogger
 from torch.nn import functional as F
 
 from dronekt.pipeline.config import (
-    LEARNING_RATE,
-    LR_SCHEDULE,
     LR_SCHEDULES,
-    MIN_DELTA,
     SCHEDULE_EPOCHS,
     SENSORS,
     WARMUP_EPOCHS,
     WORKERS,
     EnvConfig,
+    PretrainConfig,
     check_count,
     check_number,
     env_config,
@@ -324,23 +322,7 @@ def val_losses(module: PretrainModule, dm: TransferDataModule) -> dict[str, floa
             "val_policy_loss_hidden": mean(policy[~seen]), "val_hidden_fraction": float((~seen).float().mean())}
 
 
-@dataclasses.dataclass(frozen=True)
-class FitSettings:
-    """One fit's Lightning settings (a round of Phase 2 is one fit)."""
-
-    max_epochs: int
-    patience: int
-    min_delta: float
-    learning_rate: float
-    lr_schedule: str
-    warmup_epochs: int
-    schedule_epochs: int
-    precision: str
-    accelerator: str
-    progress: bool
-
-
-def fit(policy, dm: TransferDataModule, folder: Path, fs: FitSettings) -> dict[str, Any]:
+def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progress: bool = False) -> dict[str, Any]:
     """Train `policy` in place on `dm` under early stopping; it ends with the best checkpoint's weights.
     Lightning's checkpoint and metrics go to `folder`."""
     t0 = time.perf_counter()
@@ -361,7 +343,7 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: FitSettings) -> dict[s
         max_epochs=fs.max_epochs, accelerator=fs.accelerator, devices=1, precision=fs.precision,
         logger=CSVLogger(folder, name="", version="logs"),
         callbacks=[early_stopping, schedule_end, checkpoint, LearningRateMonitor("epoch")],
-        enable_progress_bar=fs.progress, enable_model_summary=False, num_sanity_val_steps=0,
+        enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0,
         log_every_n_steps=1, deterministic=False)
     t_fit = time.perf_counter()
     trainer.fit(module, datamodule=dm)
@@ -442,48 +424,30 @@ def fly_round(model, temperature: float, source: Path, folder: Path, episodes: i
     return folder / "dataset"
 
 
-def check_pretrain_settings(temperature: float, rounds: int, warmup_epochs: int, lr_schedule: str,
-                            **counts: int) -> None:
-    """Every Phase 2 setting in range, before a run folder is made (counts: positive integers)."""
-    check_number("temperature", temperature)
-    for name, value in counts.items():
-        check_count(f"pretrain {name}", value)
-    if not isinstance(rounds, int) or isinstance(rounds, bool) or not 0 <= rounds <= 9:
-        raise ConfigError(f"pretrain rounds must be an integer from 0 to 9, got {rounds!r}")
-    limit = min(counts["schedule_epochs"], counts["round_epochs"])
-    if not isinstance(warmup_epochs, int) or not 0 <= warmup_epochs < limit:
-        raise ConfigError(f"pretrain warmup_epochs must be an integer below schedule_epochs and round_epochs "
-                         f"({limit}), got {warmup_epochs!r}")
-    if lr_schedule not in LR_SCHEDULES:
-        raise ConfigError(f"unknown lr_schedule {lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
-
-
-def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: FitSettings, temperature: float, source,
-                  episodes: int, seed: int, workers: int) -> tuple[TransferDataModule, dict[str, Any]]:
-    """Round k (DAgger): the agent flies `episodes` episodes, the source labels them, and the fit goes
-    on from the current weights over all data so far; the data so far and the round's record."""
+def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: PretrainConfig, progress: bool, source,
+                  seed: int, workers: int) -> tuple[TransferDataModule, dict[str, Any]]:
+    """Round k (DAgger): the agent flies `fs.round_episodes` episodes, the source labels them, and the
+    fit goes on from the current weights over all data so far, with a cosine of `fs.round_epochs`;
+    the data so far and the round's record."""
     t_round = time.perf_counter()
     folder = out / f"round-{k}"
-    flown = Dataset(fly_round(model, temperature, source, folder, episodes, seed, k, workers))
+    flown = Dataset(fly_round(model, fs.temperature, source, folder, fs.round_episodes, seed, k, workers))
     dm = TransferDataModule([*dm.paths, flown.root], dm.sensor, batch_size=dm.batch_size, seed=seed,
                             frame_stack=dm.frame_stack, gap_weight=dm.gap_weight)
-    fitted = fit(model.policy, dm, folder, fs)
+    fitted = fit(model.policy, dm, folder, dataclasses.replace(fs, schedule_epochs=fs.round_epochs), progress)
     return dm, {"round": k, "dataset": str(flown.root), "episodes": len(flown.episodes), "steps": len(flown),
                 "flight_success_rate": flown.manifest["success_rate"],
                 "flight_seconds": flown.manifest["collect_seconds"], **fitted,
                 "seconds": round(time.perf_counter() - t_round, 3)}
 
 
-def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str | Path, arch: str = "nature_cnn",
-             seed: int = 0, max_epochs: int = 1000, patience: int = 30, min_delta: float = MIN_DELTA,
-             learning_rate: float = LEARNING_RATE, batch_size: int = 256, eval_episodes: int = 100,
-             env_cfg: EnvConfig | None = None, progress: bool = False, precision: str = "bf16-mixed",
-             frame_stack: int | None = None, temperature: float = 1.0, lr_schedule: str = LR_SCHEDULE,
-             warmup_epochs: int = WARMUP_EPOCHS, schedule_epochs: int = SCHEDULE_EPOCHS,
-             accelerator: str = "auto", overwrite: bool = False, init: str | Path | None = None,
-             rounds: int = 0, round_episodes: int = 100, round_epochs: int = 10, gap_weight: float = 1.0,
-             workers: int = WORKERS, round0: str | Path | None = None) -> dict[str, Any]:
+def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str | Path,
+             settings: PretrainConfig | None = None, seed: int = 0, env_cfg: EnvConfig | None = None,
+             frame_stack: int | None = None, init: str | Path | None = None, round0: str | Path | None = None,
+             workers: int = WORKERS, progress: bool = False, overwrite: bool = False, **changes: Any) -> dict[str, Any]:
     """Phase 2 into a run folder: Lightning checkpoint, model.zip (SB3 PPO), metrics CSV, summary.json.
+
+    `settings` (default PretrainConfig()) with `changes` to its fields (e.g. `max_epochs=2`):
 
     `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on
     this project's CPU (1,630 against 675 samples/s, 3 RGB frames); "32-true" is plain float32.
@@ -507,12 +471,15 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     (with rounds 0, the run is that fit at another temperature).
     """
     task = SENSORS[check_sensor(sensor)]
-    check_pretrain_settings(temperature, rounds, warmup_epochs, lr_schedule, max_epochs=max_epochs,
-                            batch_size=batch_size, patience=patience, schedule_epochs=schedule_epochs,
-                            round_episodes=round_episodes, round_epochs=round_epochs, workers=workers)
+    unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(PretrainConfig)})
+    if unknown:
+        raise ConfigError(f"pretrain: unknown setting(s) {unknown}; PretrainConfig has "
+                          f"{[f.name for f in dataclasses.fields(PretrainConfig)]}")
+    settings = dataclasses.replace(settings or PretrainConfig(), **changes)  # PretrainConfig checks them
+    check_count("pretrain workers", workers)
     t0, cpu0 = time.perf_counter(), cpu_seconds()
-    dm = TransferDataModule(dataset, sensor, batch_size=batch_size, seed=seed, frame_stack=frame_stack,
-                            gap_weight=gap_weight)
+    dm = TransferDataModule(dataset, sensor, batch_size=settings.batch_size, seed=seed, frame_stack=frame_stack,
+                            gap_weight=settings.gap_weight)
     cfg = dm.env_config
     diff = world_diff(env_cfg, cfg) if env_cfg else {}
     if diff:
@@ -521,36 +488,28 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     if round0 is not None and init is not None:
         raise ConfigError("pretrain round0 does not go with init: round0 is the fit that init would start from")
     earlier = check_round0(round0, dm, seed) if round0 is not None else {}
-    source = dataset_source(dm.datasets[0]) if rounds else None
+    source = dataset_source(dm.datasets[0]) if settings.rounds else None
     names = [str(p) for p in dm.paths]
     data = names[0] if len(names) == 1 else names
-    out = start_run(out, {"phase": "pretrain", "dataset": data, "sensor": sensor, "task": task, "arch": arch,
-                          "seed": seed, "max_epochs": max_epochs, "patience": patience, "min_delta": min_delta,
-                          "learning_rate": learning_rate, "batch_size": batch_size, "precision": precision,
-                          "temperature": temperature, "lr_schedule": lr_schedule, "warmup_epochs": warmup_epochs,
-                          "schedule_epochs": schedule_epochs, "accelerator": accelerator, "init": init and str(init),
-                          "rounds": rounds, "round_episodes": round_episodes, "round_epochs": round_epochs,
-                          "gap_weight": gap_weight, "round0": round0 and str(round0), "eval_episodes": eval_episodes,
+    out = start_run(out, {"phase": "pretrain", "dataset": data, "sensor": sensor, "task": task, "seed": seed,
+                          **settings.to_dict(), "init": init and str(init), "round0": round0 and str(round0),
                           "frame_stack": dm.frame_stack, "env": cfg.to_dict(),
                           "train_episodes": dm.train_episodes, "val_episodes": dm.val_episodes}, overwrite=overwrite)
     L.seed_everything(seed, verbose=False)
-    model = build_policy(task, cfg, arch, seed)
+    model = build_policy(task, cfg, settings.arch, seed)
     if init is not None:
         load_init(model, init, task, cfg)
-    fs = FitSettings(max_epochs, patience, min_delta, learning_rate, lr_schedule, warmup_epochs, schedule_epochs,
-                     precision, accelerator, progress)
     inputs = list(dm.datasets)
     if round0 is None:
-        history = [{"round": 0, "dataset": data, **fit(model.policy, dm, out, fs)}]
+        history = [{"round": 0, "dataset": data, **fit(model.policy, dm, out, settings, progress)}]
     else:
         load_init(model, round0, task, cfg)
         history = [round0_record(round0, earlier)]
-    for k in range(1, rounds + 1):
-        dm, record = relabel_round(k, model, dm, out, dataclasses.replace(fs, schedule_epochs=round_epochs),
-                                   temperature, source, round_episodes, seed, workers)
+    for k in range(1, settings.rounds + 1):
+        dm, record = relabel_round(k, model, dm, out, settings, progress, source, seed, workers)
         history.append(record)
     last = history[-1]
-    sharpen(model.policy, temperature)
+    sharpen(model.policy, settings.temperature)
     model.dronekt["trained_from"] = data
     from dronekt.pipeline.train import save_agent
 
@@ -558,13 +517,13 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     train_seconds, train_cpu_seconds = time.perf_counter() - t0, cpu_seconds() - cpu0
     flown = dm.datasets[len(inputs):]
     summary: dict[str, Any] = {
-        "phase": "pretrain", "task": task, "sensor": sensor, "arch": arch, "seed": seed, "dataset": data,
+        "phase": "pretrain", "task": task, "sensor": sensor, "arch": settings.arch, "seed": seed, "dataset": data,
         "epochs": sum(h["epochs"] for h in history), "best_epoch": last["best_epoch"], "stopped_by": last["stopped_by"],
         # round0's own seconds count: this run is its fit plus the rounds.
         "wall_seconds": round(train_seconds + earlier.get("wall_seconds", 0), 3),
         "cpu_seconds": round(train_cpu_seconds + earlier.get("cpu_seconds", 0), 3), "device": last["device"],
         "seconds_per_epoch": last["seconds_per_epoch"], "load_seconds": round(dm.load_seconds, 3),
-        "samples": last["samples"], "frame_stack": dm.frame_stack, "temperature": temperature,
+        "samples": last["samples"], "frame_stack": dm.frame_stack, "temperature": settings.temperature,
         **{k: v for k, v in last.items() if k.startswith(("val_", "untrained_"))},
         **dataset_totals(inputs),
         # The rounds' flights are env steps of this method; their seconds are inside wall_seconds.
@@ -572,12 +531,12 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
         "machine": machine(),
     }
     summary["dataset_steps"] += summary["relabel_steps"]
-    if eval_episodes:
+    if settings.eval_episodes:
         from dronekt.pipeline.train import evaluate
 
         t1 = time.perf_counter()
-        result = evaluate(model, model.dronekt, eval_episodes, env_cfg=cfg)
+        result = evaluate(model, model.dronekt, settings.eval_episodes, env_cfg=cfg)
         summary.update(success_rate=result["success_rate"], eval_mean_return=result["mean_return"],
-                       eval_episodes=eval_episodes, eval_seconds=round(time.perf_counter() - t1, 3))
+                       eval_episodes=settings.eval_episodes, eval_seconds=round(time.perf_counter() - t1, 3))
     write_json(out / "summary.json", summary)
     return summary

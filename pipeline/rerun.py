@@ -5,17 +5,13 @@ settings, the seed, what it started from), so it reruns the run without its comm
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 from typing import Any
 
-from dronekt.pipeline.config import EnvConfig, PPOConfig
+from dronekt.pipeline.config import EnvConfig, PPOConfig, PretrainConfig
 from dronekt.pipeline.errors import RunError
 from dronekt.pipeline.runinfo import read_json
-
-# Phase 2's settings as config.json records them: pretrain's keyword arguments of the same names.
-PRETRAIN_KEYS = ("arch", "seed", "max_epochs", "patience", "min_delta", "learning_rate", "batch_size", "precision",
-                 "temperature", "lr_schedule", "warmup_epochs", "schedule_epochs", "accelerator", "init", "rounds",
-                 "round_episodes", "round_epochs", "gap_weight", "round0", "eval_episodes", "frame_stack")
 
 
 def phase_of(config: dict[str, Any], run: Path) -> str:
@@ -34,9 +30,11 @@ def rerun(run: str | Path, out: str | Path, overwrite: bool = False, progress: b
         if phase == "pretrain":
             from dronekt.pipeline.pretrain import pretrain
 
-            settings = {k: config[k] for k in PRETRAIN_KEYS if k in config}  # older runs: the defaults
-            call = (pretrain, (config["dataset"], config["sensor"], out),
-                    dict(env_cfg=EnvConfig.from_dict(config["env"]), progress=progress, **settings))
+            fields = [f.name for f in dataclasses.fields(PretrainConfig)]
+            settings = PretrainConfig(**{k: config[k] for k in fields if k in config})  # older runs: defaults
+            call = (pretrain, (config["dataset"], config["sensor"], out, settings),
+                    dict(seed=config["seed"], env_cfg=EnvConfig.from_dict(config["env"]), progress=progress,
+                         **{k: config[k] for k in ("init", "round0", "frame_stack") if k in config}))
         elif phase == "finetune":
             from dronekt.pipeline.finetune import finetune
 
@@ -57,4 +55,4 @@ def rerun(run: str | Path, out: str | Path, overwrite: bool = False, progress: b
     return result if isinstance(result, dict) else result.summary
 
 
-__all__ = ["PRETRAIN_KEYS", "phase_of", "rerun"]
+__all__ = ["phase_of", "rerun"]

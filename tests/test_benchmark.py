@@ -1,5 +1,6 @@
 """The benchmark grid runner (resumable) and the report built from result files."""
 
+import dataclasses
 import json
 import shutil
 
@@ -233,8 +234,12 @@ def test_every_preset_sets_the_world_ppo_and_phase_2():
     # `--config NAME` picks one entry from each table; a name missing from one would fail mid-grid.
     assert set(PRESETS) == set(TRAIN_PRESETS) == set(PRETRAIN_PRESETS)
     settings = pretrain_config("tiny")
-    settings["max_epochs"] = 10**6  # a copy: a caller cannot change the preset for the next run
-    assert pretrain_config("tiny")["max_epochs"] == PRETRAIN_PRESETS["tiny"]["max_epochs"] < 10**6
+    assert settings.max_epochs == PRETRAIN_PRESETS["tiny"]["max_epochs"] < 10**6
+    with pytest.raises(dataclasses.FrozenInstanceError):  # a caller cannot change it for the next run
+        settings.max_epochs = 10**6
+    # The preset wins over a method's settings: the tiny world's grid keeps dagger's rounds tiny.
+    assert pretrain_config("tiny", **DAGGER["pretrain"]).round_episodes == PRETRAIN_PRESETS["tiny"]["round_episodes"]
+    assert pretrain_config("default", **DAGGER["pretrain"]).temperature == DAGGER["pretrain"]["temperature"]
     with pytest.raises(ValueError, match="pre-training preset 'huge'"):
         pretrain_config("huge")
 

@@ -307,3 +307,6 @@ def test_bad_phase2_settings_are_refused_before_the_run_folder(tiny_dataset, tmp
         with pytest.raises(ValueError, match=message):
             pretrain(tiny_dataset, "depth", tmp_path / "bad", **kwargs)
         assert not (tmp_path / "bad").exists()
+    with pytest.raises(ValueError, match=r"unknown setting\(s\) \['max_epoch'\]"):  # a typo is not ignored
+        pretrain(tiny_dataset, "depth", tmp_path / "bad", max_epoch=2)
+    assert not (tmp_path / "bad").exists()
