@@ -192,7 +192,8 @@ def _finetune(args: argparse.Namespace) -> None:
     s = finetune(args.pretrained, args.seed, out, ppo, sensor=args.sensor,
                  progress_bar=not args.no_progress and sys.stdout.isatty(), device=args.device,
                  overwrite=args.overwrite, critic_warmup=args.critic_warmup,
-                 distill=args.distill, distill_iterations=args.distill_iterations, resume=args.resume).summary
+                 distill=args.distill, distill_iterations=args.distill_iterations, anneal=args.anneal,
+                 resume=args.resume).summary
     print(f"{s['task']}: {'converged' if s['converged'] else 'NOT converged'}; "
           f"phase 1 {s['collect_seconds']:.0f} s ({s['dataset_steps']} steps), phase 2 {s['pretrain_seconds']:.0f} s "
           f"({s['pretrain_epochs']} epochs), phase 3 {s['finetune_seconds']:.0f} s ({s['finetune_timesteps']} steps); "
@@ -382,6 +383,9 @@ def _finetune_parser(sub) -> None:
                         "(0: the paper's)")
     f.add_argument("--distill-iterations", type=int, default=10, metavar="N",
                    help="updates over which the distillation weight falls linearly to 0")
+    f.add_argument("--anneal", type=int, default=0, metavar="N",
+                   help="take a policy pre-trained at --temperature T < 1 back to temperature 1 over the first N "
+                        "iterations (0: it stays sharpened, the paper's)")
     f.add_argument("--device", default="auto", help=DEVICE_HELP)
     f.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     f.add_argument("--resume", action="store_true", help=RESUME_HELP)

@@ -74,6 +74,37 @@ class CriticWarmup(BaseCallback):
         return True
 
 
+class Anneal(BaseCallback):
+    """The pre-trained policy's temperature back to 1 over the first `iterations` PPO iterations.
+    Phase 2 may save the policy sharpened (temperature T < 1: its action head scaled by 1/T), which
+    lifts its success before any RL but leaves PPO less to explore with. Before rollout r the
+    action head is rescaled to temperature T + (1 - T) * min(r / iterations, 1): the same policy at
+    r = 0, the unsharpened one (with what PPO learnt since) from r = iterations on."""
+
+    def __init__(self, temperature: float, iterations: int) -> None:
+        super().__init__()
+        self.start, self.iterations = temperature, iterations
+        self.temperatures: list[float] = []  # the temperature each rollout flew at
+
+    def at(self, rollouts: int) -> float:
+        return self.start + (1 - self.start) * min(rollouts / self.iterations, 1.0)
+
+    def _on_training_start(self) -> None:  # a resumed run's head is at the last rollout's temperature
+        self.applied = self.at(max(iterations_done(self.model) - 1, 0))
+
+    @torch.no_grad()
+    def _on_rollout_start(self) -> None:
+        target = self.at(iterations_done(self.model))
+        head = self.model.policy.action_net
+        head.weight.mul_(self.applied / target)
+        head.bias.mul_(self.applied / target)
+        self.applied = target
+        self.temperatures.append(round(target, 6))
+
+    def _on_step(self) -> bool:
+        return True
+
+
 class Distillation(BaseCallback):
     """A distillation term inside PPO's loss (kickstarting, Schmitt et al. 2018), across observation
     spaces: on every visited state, weight x KL(source || agent), the source's action distribution
@@ -149,15 +180,19 @@ def pretrained_source(pre: dict[str, Any]):
 def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig | None = None,
              sensor: str | None = None, progress_bar: bool = False, callbacks=None, device: str = "auto",
              overwrite: bool = False, critic_warmup: int = 0, distill: float = 0.0,
-             distill_iterations: int = 10, resume: bool = False) -> RunResult:
+             distill_iterations: int = 10, anneal: int = 0, resume: bool = False) -> RunResult:
     """Phase 3 from a Phase 2 run folder. `critic_warmup` N > 0 freezes the actor for the first N
     iterations (CriticWarmup); `distill` W > 0 adds the KL to the source, weighed W at first and
-    0 after `distill_iterations` (Distillation). 0 for both, the default, is the paper's fine-tuning.
+    0 after `distill_iterations` (Distillation); `anneal` N > 0 takes a sharpened policy's
+    temperature back to 1 over the first N iterations (Anneal). 0 for all three, the default, is
+    the paper's fine-tuning.
     `resume` continues a killed run in `out` from its checkpoint (train's `resume`)."""
     if not isinstance(critic_warmup, int) or isinstance(critic_warmup, bool) or critic_warmup < 0:
         raise ConfigError(f"finetune critic_warmup must be a non-negative integer, got {critic_warmup!r}")
     check_number("finetune distill", distill, zero=True)
     check_count("finetune distill_iterations", distill_iterations)
+    if not isinstance(anneal, int) or isinstance(anneal, bool) or anneal < 0:
+        raise ConfigError(f"finetune anneal must be a non-negative integer, got {anneal!r}")
     model, meta, pre = pretrained_run(pretrained, sensor)
     if sensor is not None and SENSORS[sensor] != meta["task"]:
         raise RunError(f"{pretrained}: a checkpoint of task {meta['task']}, not {SENSORS[sensor]}")
@@ -166,17 +201,23 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
     aids = [CriticWarmup(critic_warmup)] if critic_warmup else []
     if distill:
         aids.append(Distillation(pretrained_source(pre), distill, distill_iterations, pre.get("temperature", 1.0)))
-    settings = {"critic_warmup": critic_warmup, "distill": distill, "distill_iterations": distill_iterations}
+    if anneal:
+        aids.append(Anneal(pre.get("temperature", 1.0), anneal))
+    settings = {"critic_warmup": critic_warmup, "distill": distill, "distill_iterations": distill_iterations,
+                "anneal": anneal}
     result = train(meta["task"], seed, out, cfg, ppo, arch=meta["arch"], init_from=model, progress_bar=progress_bar,
                    extra_config={"phase": "finetune", "pretrained": str(pretrained), **settings},
                    callbacks=[*aids, *(callbacks or [])], device=device, overwrite=overwrite,
                    source_view=bool(distill), resume=resume, trained_from=str(pretrained))
     s = result.summary
-    if distill:
-        s["distill_kl"] = aids[-1].kl  # the term's mean KL in each update while it weighed
+    for aid in aids:
+        if isinstance(aid, Distillation):
+            s["distill_kl"] = aid.kl  # the term's mean KL in each update while it weighed
+        if isinstance(aid, Anneal):
+            s["anneal_temperatures"] = aid.temperatures  # each rollout's, since the last (re)start
     collect_s = pre.get("collect_seconds") or 0.0
     s.update({
-        "phase": "finetune", "method": "dagger" if critic_warmup or distill or len(pre.get("rounds", [])) > 1
+        "phase": "finetune", "method": "dagger" if critic_warmup or distill or anneal or len(pre.get("rounds", [])) > 1
         else "proposed", "pretrained": str(pretrained), "sensor": pre["sensor"], **settings,
         "collect_seconds": collect_s, "pretrain_seconds": pre["wall_seconds"], "finetune_seconds": s["wall_seconds"],
         "total_seconds": round(collect_s + pre["wall_seconds"] + s["wall_seconds"], 3),

@@ -38,7 +38,7 @@ def rerun(run: str | Path, out: str | Path, overwrite: bool = False, progress: b
         elif phase == "finetune":
             from dronekt.pipeline.finetune import finetune
 
-            aids = {k: config[k] for k in ("critic_warmup", "distill", "distill_iterations") if k in config}
+            aids = {k: config[k] for k in ("critic_warmup", "distill", "distill_iterations", "anneal") if k in config}
             call = (finetune, (config["pretrained"], config["seed"], out, PPOConfig(**config["ppo"])),
                     dict(device=config.get("device", "auto"), progress_bar=progress, **aids))
         else:

@@ -177,3 +177,49 @@ def test_distillation_pulls_the_agent_to_the_source_and_is_off_by_default(pretra
     assert plain.summary["distill"] == 0 and "distill_kl" not in plain.summary and plain.summary["method"] == "proposed"
     with pytest.raises(ValueError, match="distill"):
         finetune(pretrained, 0, tmp_path / "bad", ppo, distill=-1.0)
+
+
+class RolloutLogits(BaseCallback):
+    """The policy's logits on fixed frames at the start of each rollout (after the aids' changes)."""
+
+    def __init__(self, obs):
+        super().__init__()
+        self.obs, self.logits = obs, []
+
+    def _on_rollout_start(self) -> None:
+        with torch.no_grad():
+            self.logits.append(logits_and_value(self.model.policy, self.obs)[0].clone())
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def test_anneal_takes_a_sharpened_policy_back_to_temperature_1_and_is_off_by_default(pretrained, tiny_dataset,
+                                                                                    tmp_path):
+    sharp = tmp_path / "sharp"  # the same fit, saved at T = 0.5 (no new fit: round0 with no rounds)
+    pretrain(tiny_dataset, "rgb", sharp, round0=pretrained, temperature=0.5, eval_episodes=0)
+    env = DroneEnv(view="rgb", config="tiny")
+    obs = np.stack([env.reset(seed=s)[0] for s in range(3)])
+    env.close()
+    model = load_agent(sharp)[0]
+    frames = model.policy.obs_to_tensor(obs)[0]
+    with torch.no_grad():
+        start = logits_and_value(model.policy, frames)[0]
+    # The actor frozen throughout (critic warm-up), only the temperature moves the logits:
+    # 0.5, 0.75, 1, 1 over 4 rollouts, so the logits scale by 1, 2/3, 1/2, 1/2.
+    probe = RolloutLogits(frames)
+    run = finetune(sharp, 0, tmp_path / "anneal", ppo_config("tiny", max_steps=4 * 128), critic_warmup=4, anneal=2,
+                   callbacks=[probe])
+    assert run.summary["anneal_temperatures"] == [0.5, 0.75, 1.0, 1.0] and run.summary["anneal"] == 2
+    for logits, factor in zip(probe.logits, [1, 2 / 3, 1 / 2, 1 / 2]):
+        assert torch.allclose(logits, start * factor, atol=1e-4)
+    with torch.no_grad():  # the saved agent is the unsharpened one
+        saved = logits_and_value(load_agent(run.run_dir)[0].policy, frames)[0]
+    assert torch.allclose(saved, start / 2, atol=1e-4)
+    plain = RolloutLogits(frames)  # off by default: the sharpened policy flies as saved
+    quiet = finetune(sharp, 0, tmp_path / "plain", ppo_config("tiny", max_steps=128), critic_warmup=1,
+                     callbacks=[plain])
+    assert torch.allclose(plain.logits[0], start) and quiet.summary["anneal"] == 0
+    assert "anneal_temperatures" not in quiet.summary
+    with pytest.raises(ValueError, match="anneal"):
+        finetune(sharp, 0, tmp_path / "bad", ppo_config("tiny"), anneal=-1)
