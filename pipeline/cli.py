@@ -232,6 +232,10 @@ def _rerun(args: argparse.Namespace) -> None:
     from dronekt.pipeline.rerun import rerun
 
     s = rerun(args.run, args.out, overwrite=args.overwrite, progress=not args.no_progress and sys.stdout.isatty())
+    if "counts" in s:  # a dataset's manifest
+        print(f"collected {args.run} again: {s['counts']['episodes']} episodes, {s['counts']['steps']} steps, "
+              f"{s['collect_seconds']:.0f} s -> {args.out}")
+        return
     steps = s.get("total_timesteps", s.get("timesteps", s.get("samples")))
     print(f"reran {args.run} ({s.get('phase', 'train')}, {s['task']}): {steps} steps, "
           f"{s['wall_seconds']:.0f} s -> {args.out}")
@@ -417,8 +421,9 @@ def _viz_parser(sub) -> None:
 
 
 def _rerun_parser(sub) -> None:
-    rr = sub.add_parser("rerun", help="a train, pretrain or finetune run again, with the settings of its config.json")
-    rr.add_argument("run", help="the run folder to repeat")
+    rr = sub.add_parser("rerun", help="a train, pretrain or finetune run again, with the settings of its config.json; "
+                                      "a dataset's collection again, from its manifest")
+    rr.add_argument("run", help="the run folder (or dataset folder) to repeat")
     rr.add_argument("--out", required=True, help="the new run folder")
     rr.add_argument("--overwrite", action="store_true", help=OVERWRITE_HELP)
     rr.add_argument("--no-progress", action="store_true")

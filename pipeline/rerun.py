@@ -1,7 +1,8 @@
 """`dronekt rerun RUN --out NEW`: the same phase again with the settings a run folder recorded.
 
 A run's config.json holds every setting its phase resolved (the world, PPO's or Phase 2's
-settings, the seed, what it started from), so it reruns the run without its command line."""
+settings, the seed, what it started from), so it reruns the run without its command line; a
+dataset's manifest does the same for its collection, which gives the same bytes again."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from typing import Any
 
 from dronekt.pipeline.config import EnvConfig, PPOConfig, PretrainConfig
 from dronekt.pipeline.errors import RunError
-from dronekt.pipeline.runinfo import read_json
+from dronekt.pipeline.runinfo import SEED_BASE, read_json, sha256
 
 
 def phase_of(config: dict[str, Any], run: Path) -> str:
@@ -21,9 +22,36 @@ def phase_of(config: dict[str, Any], run: Path) -> str:
     return phase
 
 
+def recollect(dataset: Path, out: str | Path, progress: bool = False) -> dict[str, Any]:
+    """A dataset's collection again, from its manifest: the same agents, world, seeds and shards."""
+    from dronekt.pipeline.collect import EPISODES_PER_SHARD, ROUND_SEEDS, collect
+    from dronekt.pipeline.dataset import MANIFEST
+
+    m = read_json(dataset / MANIFEST)
+    try:
+        seed, rest = divmod(m["seed_base"] - SEED_BASE[m["kind"]], 100_000)
+        agents = {"source": m["source"], **({"actor": m["actor"]} if m.get("actor") else {})}
+        shards = max((len(s["episodes"]) for s in m["shards"]), default=EPISODES_PER_SHARD)
+        call = dict(source=m["source"]["path"], episodes=m.get("target_episodes") or m["counts"]["episodes"],
+                    seed=seed, round_index=rest // ROUND_SEEDS, env_cfg=EnvConfig.from_dict(m["env_config"]),
+                    episodes_per_shard=shards, deterministic=m.get("deterministic", False), kind=m["kind"],
+                    actor=m["actor"]["path"] if m.get("actor") else None)
+    except (KeyError, TypeError) as err:
+        raise RunError(f"{dataset / MANIFEST}: cannot collect this dataset again from it ({type(err).__name__}: "
+                       f"{err})") from None
+    for role, agent in agents.items():  # another agent at the same path would fly another dataset
+        if not Path(agent["path"]).is_file() or sha256(agent["path"]) != agent["sha256"]:
+            raise RunError(f"{dataset / MANIFEST}: its {role}, {agent['path']}, is gone or is another agent now "
+                           f"(sha256 {agent['sha256'][:12]}... recorded)")
+    return collect(out=out, progress=progress, **call)
+
+
 def rerun(run: str | Path, out: str | Path, overwrite: bool = False, progress: bool = False) -> dict[str, Any]:
-    """Run `run`'s phase again into `out` with its recorded settings; the new run's summary."""
+    """Run `run`'s phase again into `out` with its recorded settings (a dataset: its collection);
+    the new run's summary (the new dataset's manifest)."""
     run = Path(run)
+    if (run / "manifest.json").is_file():
+        return recollect(run, out, progress)
     config = read_json(run / "config.json")
     phase = phase_of(config, run)
     try:  # the call, from the config: a key missing here is the config's fault, not a bug
@@ -55,4 +83,4 @@ def rerun(run: str | Path, out: str | Path, overwrite: bool = False, progress: b
     return result if isinstance(result, dict) else result.summary
 
 
-__all__ = ["phase_of", "rerun"]
+__all__ = ["phase_of", "recollect", "rerun"]

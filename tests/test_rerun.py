@@ -1,6 +1,7 @@
 """`dronekt rerun`: a run folder's config.json alone runs its phase again, to the same result."""
 
 import json
+import shutil
 
 import pytest
 
@@ -50,9 +51,26 @@ def _tiny_ppo():
     return ppo_config("tiny", max_steps=256)
 
 
-def test_a_folder_that_is_no_run_is_refused_by_name(tiny_dataset, tmp_path):
+def test_a_dataset_collected_again_from_its_manifest_is_the_same_bytes(tiny_dataset, tiny_source, tmp_path, capsys):
+    assert main(["rerun", str(tiny_dataset), "--out", str(tmp_path / "again"), "--no-progress"]) == 0
+    assert "collected" in capsys.readouterr().out
+    shards = sorted(p.name for p in tiny_dataset.glob("*.mcap"))
+    assert shards == sorted(p.name for p in (tmp_path / "again").glob("*.mcap")) and len(shards) == 2
+    for name in shards:
+        assert (tmp_path / "again" / name).read_bytes() == (tiny_dataset / name).read_bytes()
+    moved = tmp_path / "moved"  # the source at the recorded path is another agent now: refused
+    shutil.copytree(tiny_dataset, moved)
+    manifest = json.loads((moved / "manifest.json").read_text())
+    manifest["source"]["sha256"] = "0" * 64
+    (moved / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(RunError, match="its source, .* is gone or is another agent"):
+        rerun(moved, tmp_path / "other")
+    assert not (tmp_path / "other").exists()
+
+
+def test_a_folder_that_is_no_run_is_refused_by_name(tmp_path):
     with pytest.raises(FileNotFoundError, match="config.json"):
-        rerun(tiny_dataset, tmp_path / "x")
+        rerun(tmp_path, tmp_path / "x")
     odd = tmp_path / "odd"
     odd.mkdir()
     (odd / "config.json").write_text(json.dumps({"phase": "collect"}))
