@@ -24,6 +24,7 @@ from dronekt.pipeline.config import (
     PretrainConfig,
     env_config,
     ppo_config,
+    preset,
     pretrain_config,
 )
 from dronekt.pipeline.errors import ConfigError, GridError
@@ -280,7 +281,7 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
     unknown = sorted(set(methods) - set(METHODS))
     if unknown:
         raise ConfigError(f"unknown benchmark method(s) {unknown}; choose from {list(METHODS)}")
-    env_config(config), ppo_config(config), pretrain_config(config)  # an unknown preset fails here, before any run
+    preset(config)  # an unknown preset fails here, before any run
     jobs = []
     for method, task, seed in plan(seeds, tasks, methods):
         path = result_path(results, method, task, seed)

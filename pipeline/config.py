@@ -165,33 +165,21 @@ def world_diff(a: EnvConfig, b: EnvConfig) -> dict[str, tuple[Any, Any]]:
     return {k: (v, db[k]) for k, v in da.items() if db[k] != v and k != "frame_stack"}
 
 
-PRESETS: dict[str, EnvConfig] = {
-    # A small, quick world for tests and `make smoke`: episodes end in a few dozen steps.
-    "tiny": EnvConfig(room_size=4.0, n_pillars=1, n_distractors=0, n_partitions=0,
-                      min_start_distance=1.2, max_steps=40),
-    "default": EnvConfig(),
-    # The difficulty ladder (docs/ladder.md): what makes search hard for PPO from scratch (a larger
-    # room, the target farther from the start, more pillars and distractors, partitions that hide
-    # it), with the source still flying to the target from its distance and bearing.
-    "medium": EnvConfig(room_size=8.0, n_pillars=4, n_distractors=3, min_start_distance=3.0, max_steps=300),
-    "hard": EnvConfig(room_size=10.0, n_pillars=6, n_distractors=4, n_partitions=2, partition_length=3.0,
-                      min_start_distance=4.0, max_steps=400),
-}
-LADDER = ("default", "medium", "hard")  # the worlds of `dronekt benchmark ladder`, easiest first
+LADDER = ("default", "medium", "hard")  # the worlds of the ladder (docs/ladder.md, Fig. 5), easiest first
 
 
 def env_config(preset: str | EnvConfig | dict | None = None, **overrides: Any) -> EnvConfig:
     """Resolve a preset name, a dict or an EnvConfig, then apply overrides."""
     if preset is None:
-        base = PRESETS["default"]
+        base = PRESETS["default"].env
     elif isinstance(preset, EnvConfig):
         base = preset
     elif isinstance(preset, dict):
         base = EnvConfig.from_dict(preset)
     elif preset in PRESETS:
-        base = PRESETS[preset]
+        base = PRESETS[preset].env
     else:
-        raise ConfigError(f"unknown env config preset {preset!r}; choose from {sorted(PRESETS)}")
+        raise ConfigError(f"unknown preset {preset!r}; choose from {list(PRESETS)}")
     if overrides:
         base = dataclasses.replace(base, **overrides)
     return base
@@ -233,14 +221,6 @@ class PPOConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
-
-
-TRAIN_PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": dict(n_envs=1, n_steps=128, batch_size=64, n_epochs=2, max_steps=256),
-    "default": {},
-    "medium": {},
-    "hard": dict(max_steps=2_000_000),  # the budget within which PPO from scratch must meet the rule
-}
 
 
 # Phase 2: the least fall of the summed validation MSE that resets the patience. Replayed on the six
@@ -301,13 +281,38 @@ class PretrainConfig:
         return dataclasses.asdict(self)
 
 
-# Phase 2 settings per preset (PretrainConfig fields): "tiny" keeps a grid of the tiny world tiny.
-PRETRAIN_PRESETS: dict[str, dict[str, Any]] = {
-    "tiny": dict(max_epochs=2, eval_episodes=2, round_episodes=3, round_epochs=2),
-    "default": {},
-    "medium": {},
-    "hard": {},
+@dataclass(frozen=True)
+class Preset:
+    """A named world and what goes with it (`--config NAME` of every command): its EnvConfig and
+    the changes it makes to PPO's settings and Phase 2's."""
+
+    env: EnvConfig
+    ppo: dict[str, Any] = dataclasses.field(default_factory=dict)  # PPOConfig fields
+    pretrain: dict[str, Any] = dataclasses.field(default_factory=dict)  # PretrainConfig fields
+
+
+PRESETS: dict[str, Preset] = {
+    # A small, quick world for tests and `make smoke`: episodes end in a few dozen steps, and the
+    # grid on it stays tiny (its Phase 2 settings win over a method's, e.g. dagger's rounds).
+    "tiny": Preset(EnvConfig(room_size=4.0, n_pillars=1, n_distractors=0, n_partitions=0, min_start_distance=1.2,
+                             max_steps=40),
+                   ppo=dict(n_envs=1, n_steps=128, batch_size=64, n_epochs=2, max_steps=256),
+                   pretrain=dict(max_epochs=2, eval_episodes=2, round_episodes=3, round_epochs=2)),
+    "default": Preset(EnvConfig()),
+    # The difficulty ladder (docs/ladder.md): what makes search hard for PPO from scratch (a larger
+    # room, the target farther from the start, more pillars and distractors, partitions that hide
+    # it), with the source still flying to the target from its distance and bearing.
+    "medium": Preset(EnvConfig(room_size=8.0, n_pillars=4, n_distractors=3, min_start_distance=3.0, max_steps=300)),
+    "hard": Preset(EnvConfig(room_size=10.0, n_pillars=6, n_distractors=4, n_partitions=2, partition_length=3.0,
+                             min_start_distance=4.0, max_steps=400),
+                   ppo=dict(max_steps=2_000_000)),  # the budget within which PPO from scratch must meet the rule
 }
+
+
+def preset(name: str) -> Preset:
+    if name not in PRESETS:
+        raise ConfigError(f"unknown preset {name!r}; choose from {list(PRESETS)}")
+    return PRESETS[name]
 
 
 # Phase 3 starts from a good policy: smaller, KL-bounded steps so the first updates, made while
@@ -326,23 +331,19 @@ DAGGER: dict[str, Any] = {"pretrain": dict(temperature=0.5, rounds=1, round_epis
                           "finetune": dict(critic_warmup=2, distill=0.0, distill_iterations=10)}
 
 
-def ppo_config(preset: str = "default", **overrides: Any) -> PPOConfig:
-    if preset not in TRAIN_PRESETS:
-        raise ConfigError(f"unknown training preset {preset!r}; choose from {sorted(TRAIN_PRESETS)}")
-    values = {**TRAIN_PRESETS[preset], **{k: v for k, v in overrides.items() if v is not None}}
-    return PPOConfig(**values)
+def ppo_config(name: str = "default", **overrides: Any) -> PPOConfig:
+    """PPO's settings under a preset, then `overrides` (None: the preset's)."""
+    return PPOConfig(**{**preset(name).ppo, **{k: v for k, v in overrides.items() if v is not None}})
 
 
-def pretrain_config(preset: str = "default", **method: Any) -> PretrainConfig:
+def pretrain_config(name: str = "default", **method: Any) -> PretrainConfig:
     """Phase 2's settings under a preset, over a method's (`method`, e.g. DAGGER's rounds): the preset
     wins, so that the tiny world's grid keeps its rounds tiny."""
-    if preset not in PRETRAIN_PRESETS:
-        raise ConfigError(f"unknown pre-training preset {preset!r}; choose from {sorted(PRETRAIN_PRESETS)}")
-    return PretrainConfig(**{**method, **PRETRAIN_PRESETS[preset]})
+    return PretrainConfig(**{**method, **preset(name).pretrain})
 
 
 __all__ = ["DAGGER", "ENV_IDS", "LADDER", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "PretrainConfig",
            "MIN_DELTA",
            "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
-           "SCHEDULE_EPOCHS", "PRESETS", "PRETRAIN_PRESETS", "check_count", "check_number", "env_config",
-           "ppo_config", "pretrain_config"]
+           "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_number", "env_config",
+           "ppo_config", "preset", "pretrain_config"]

@@ -7,7 +7,7 @@ import shutil
 import pytest
 
 from dronekt.pipeline.benchmark import check_source, plan, run_grid
-from dronekt.pipeline.config import DAGGER, PRESETS, PRETRAIN_PRESETS, TRAIN_PRESETS, env_config, pretrain_config
+from dronekt.pipeline.config import DAGGER, PRESETS, env_config, ppo_config, pretrain_config
 from dronekt.viz.report import build_report, load_results, mean_seconds
 
 
@@ -231,17 +231,20 @@ def test_the_grid_resumes_a_half_finished_ppo_run_from_its_checkpoint(tmp_path):
 
 
 def test_every_preset_sets_the_world_ppo_and_phase_2():
-    # `--config NAME` picks one entry from each table; a name missing from one would fail mid-grid.
-    assert set(PRESETS) == set(TRAIN_PRESETS) == set(PRETRAIN_PRESETS)
+    # `--config NAME` picks one Preset: its world, PPO's changes and Phase 2's, each checked here.
+    for name, p in PRESETS.items():
+        assert env_config(name) == p.env and ppo_config(name).max_steps == p.ppo.get("max_steps", 1_000_000)
+        assert pretrain_config(name).max_epochs == p.pretrain.get("max_epochs", 1000)
     settings = pretrain_config("tiny")
-    assert settings.max_epochs == PRETRAIN_PRESETS["tiny"]["max_epochs"] < 10**6
+    assert settings.max_epochs == PRESETS["tiny"].pretrain["max_epochs"] < 10**6
     with pytest.raises(dataclasses.FrozenInstanceError):  # a caller cannot change it for the next run
         settings.max_epochs = 10**6
     # The preset wins over a method's settings: the tiny world's grid keeps dagger's rounds tiny.
-    assert pretrain_config("tiny", **DAGGER["pretrain"]).round_episodes == PRETRAIN_PRESETS["tiny"]["round_episodes"]
+    assert pretrain_config("tiny", **DAGGER["pretrain"]).round_episodes == PRESETS["tiny"].pretrain["round_episodes"]
     assert pretrain_config("default", **DAGGER["pretrain"]).temperature == DAGGER["pretrain"]["temperature"]
-    with pytest.raises(ValueError, match="pre-training preset 'huge'"):
-        pretrain_config("huge")
+    for make in (env_config, ppo_config, pretrain_config):
+        with pytest.raises(ValueError, match="preset 'huge'"):
+            make("huge")
 
 
 def test_a_dataset_of_another_source_agent_is_refused(tiny_dataset, tiny_source, tmp_path):
