@@ -22,6 +22,7 @@ from lightning.pytorch.callbacks import Callback, EarlyStopping, LearningRateMon
 from lightning.pytorch.loggers import CSVLogger
 from torch.nn import functional as F
 
+from dronekt.pipeline.collect import collect
 from dronekt.pipeline.config import (
     LR_SCHEDULES,
     SCHEDULE_EPOCHS,
@@ -41,6 +42,7 @@ from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
 from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.policies import logits_and_value, sharpen
 from dronekt.pipeline.runinfo import cpu_seconds, machine, read_json, sha256, start_run, sum_or_none, write_json
+from dronekt.pipeline.train import build_model, evaluate, save_agent
 from dronekt.pipeline.views import stack_index, target_in_view
 
 
@@ -192,8 +194,6 @@ class TransferDataModule(L.LightningDataModule):
 
 def build_policy(task: str, cfg: EnvConfig, arch: str, seed: int, share_features: bool = False):
     """The target task's PPO model (the policy is what Phase 2 trains); uses a real env for its spaces."""
-    from dronekt.pipeline.train import build_model
-
     env = DroneEnv(task=task, config=cfg)
     try:
         model = build_model(task, env, ppo_config(share_features=share_features), seed, arch, env_cfg=cfg)
@@ -412,9 +412,6 @@ def fly_round(model, temperature: float, source: Path, folder: Path, episodes: i
               workers: int) -> Path:
     """Round k's dataset: the current target agent (sampling at `temperature`) flies `episodes`
     episodes on round k's relabel seeds, the source labels every state from its own view."""
-    from dronekt.pipeline.collect import collect
-    from dronekt.pipeline.train import save_agent
-
     state = {name: w.clone() for name, w in model.policy.state_dict().items()}
     sharpen(model.policy, temperature)
     folder.mkdir(parents=True, exist_ok=True)
@@ -439,6 +436,20 @@ def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: Pretrain
                 "flight_success_rate": flown.manifest["success_rate"],
                 "flight_seconds": flown.manifest["collect_seconds"], **fitted,
                 "seconds": round(time.perf_counter() - t_round, 3)}
+
+
+def fit_summary(history: list[dict[str, Any]], dm: TransferDataModule, inputs: list) -> dict[str, Any]:
+    """The summary of a Phase 2 run's fits: its epochs and last fit, and the data it fitted; the
+    rounds' flights (the datasets after `inputs`) are env steps of the method, added to its dataset's."""
+    last, flown = history[-1], dm.datasets[len(inputs):]
+    totals = dataset_totals(inputs)
+    relabel = sum(len(d) for d in flown)
+    return {"epochs": sum(h["epochs"] for h in history), "best_epoch": last["best_epoch"],
+            "stopped_by": last["stopped_by"], "device": last["device"], "seconds_per_epoch": last["seconds_per_epoch"],
+            "load_seconds": round(dm.load_seconds, 3), "samples": last["samples"], "frame_stack": dm.frame_stack,
+            **{k: v for k, v in last.items() if k.startswith(("val_", "untrained_"))},
+            **totals, "dataset_steps": totals["dataset_steps"] + relabel, "relabel_steps": relabel,
+            "rounds": history}
 
 
 def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str | Path,
@@ -508,32 +519,16 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     for k in range(1, settings.rounds + 1):
         dm, record = relabel_round(k, model, dm, out, settings, progress, source, seed, workers)
         history.append(record)
-    last = history[-1]
     sharpen(model.policy, settings.temperature)
     model.dronekt["trained_from"] = data
-    from dronekt.pipeline.train import save_agent
-
     save_agent(model, out / "model.zip")
-    train_seconds, train_cpu_seconds = time.perf_counter() - t0, cpu_seconds() - cpu0
-    flown = dm.datasets[len(inputs):]
-    summary: dict[str, Any] = {
-        "phase": "pretrain", "task": task, "sensor": sensor, "arch": settings.arch, "seed": seed, "dataset": data,
-        "epochs": sum(h["epochs"] for h in history), "best_epoch": last["best_epoch"], "stopped_by": last["stopped_by"],
-        # round0's own seconds count: this run is its fit plus the rounds.
-        "wall_seconds": round(train_seconds + earlier.get("wall_seconds", 0), 3),
-        "cpu_seconds": round(train_cpu_seconds + earlier.get("cpu_seconds", 0), 3), "device": last["device"],
-        "seconds_per_epoch": last["seconds_per_epoch"], "load_seconds": round(dm.load_seconds, 3),
-        "samples": last["samples"], "frame_stack": dm.frame_stack, "temperature": settings.temperature,
-        **{k: v for k, v in last.items() if k.startswith(("val_", "untrained_"))},
-        **dataset_totals(inputs),
-        # The rounds' flights are env steps of this method; their seconds are inside wall_seconds.
-        "relabel_steps": sum(len(d) for d in flown), "rounds": history,
-        "machine": machine(),
-    }
-    summary["dataset_steps"] += summary["relabel_steps"]
+    summary = {"phase": "pretrain", "task": task, "sensor": sensor, "arch": settings.arch, "seed": seed,
+               "dataset": data, "temperature": settings.temperature,
+               # round0's own seconds count: this run is its fit plus the rounds.
+               "wall_seconds": round(time.perf_counter() - t0 + earlier.get("wall_seconds", 0), 3),
+               "cpu_seconds": round(cpu_seconds() - cpu0 + earlier.get("cpu_seconds", 0), 3),
+               **fit_summary(history, dm, inputs), "machine": machine()}
     if settings.eval_episodes:
-        from dronekt.pipeline.train import evaluate
-
         t1 = time.perf_counter()
         result = evaluate(model, model.dronekt, settings.eval_episodes, env_cfg=cfg)
         summary.update(success_rate=result["success_rate"], eval_mean_return=result["mean_return"],
