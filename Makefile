@@ -17,7 +17,7 @@ FINETUNED ?= $(RUNS)/finetune/$(SENSOR)-$(ARCH)-$(CONFIG)-s$(SEED)
 DRONEKT := $(BIN)/dronekt
 
 .PHONY: install test test-slow lint bench bench-ppo smoke source baseline collect pretrain finetune viz figures benchmark \
-	report schemas
+	ladder report schemas
 
 install: $(VENV)/.installed
 $(VENV)/.installed: pyproject.toml
@@ -105,6 +105,13 @@ figures: install $(SOURCE)/model.zip
 SEEDS ?= 3
 benchmark: install
 	$(DRONEKT) benchmark run --seeds $(SEEDS) --config $(CONFIG)
+
+# One rung of the ladder of worlds (docs/ladder.md): PPO from scratch against the best transfer
+# method, in a world of its own (LEVEL=medium|hard), its results under reports/ladder/LEVEL.
+LEVEL ?= hard
+ladder: install
+	$(DRONEKT) benchmark run --seeds $(SEEDS) --config $(LEVEL) --methods baseline dagger \
+		--runs runs/ladder/$(LEVEL) --results reports/ladder/$(LEVEL)
 
 report: install
 	$(DRONEKT) benchmark report
