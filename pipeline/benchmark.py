@@ -314,3 +314,58 @@ def outcome(result: dict | None) -> str:
     if result is None:
         return "collected"
     return f"converged={result['converged']} steps={result['timesteps']} seconds={result['wall_seconds']:.0f}"
+
+
+def _ppo_progress(run: Path) -> str:
+    rows = read_progress(run / "progress.csv") if (run / "progress.csv").is_file() else []
+    if not rows:
+        return "started"
+    last = rows[-1]
+    return f"iteration {last['iteration']:.0f}, {last['timesteps']:,.0f} steps, success {last['success_rate']:.2f}"
+
+
+def _phase2_progress(run: Path) -> str:
+    """Phase 2's epoch, or the relabel round in flight (its agent flying, or its fit's epoch)."""
+    rounds = sorted(run.glob("round-*"), key=lambda r: int(r.name.split("-")[1]))
+    where, metrics = ("Phase 2", run / "logs" / "metrics.csv")
+    if rounds:
+        where, metrics = (f"Phase 2, round {rounds[-1].name.split('-')[1]}", rounds[-1] / "logs" / "metrics.csv")
+    epochs = [line.split(",", 1)[0] for line in metrics.read_text().splitlines()[1:]] if metrics.is_file() else []
+    if epochs and epochs[-1]:
+        return f"{where}, epoch {int(epochs[-1]) + 1}"
+    return f"{where}, its agent flying" if rounds else f"{where}, started"
+
+
+def _transfer_progress(runs: Path, method: str, sensor: str, seed: int) -> str | None:
+    """How far a transfer cell got, from its folders: its latest phase (None: not begun)."""
+    folders = runs if method == "proposed" else runs / method
+    fine, pre = folders / "finetune" / sensor / f"s{seed}", folders / "pretrain" / sensor / f"s{seed}"
+    if fine.is_dir():
+        return f"Phase 3, {_ppo_progress(fine)}"
+    for run in (pre, runs / "pretrain" / sensor / f"s{seed}"):  # dagger's round 0 is proposed's Phase 2
+        if run.is_dir():
+            return "Phase 2 done" if (run / "summary.json").is_file() else _phase2_progress(run)
+    manifest = runs / "datasets" / f"s{seed}" / "manifest.json"
+    if manifest.is_file():
+        m = read_json(manifest)
+        return f"Phase 1, {m['counts']['episodes']} of {m.get('target_episodes')} episodes"
+    return None
+
+
+def grid_status(seeds: int, tasks: tuple[str, ...], methods: tuple[str, ...], runs: str | Path,
+                results: str | Path) -> list[str]:
+    """A line per run of the grid: its result, how far a half-finished run got (from its folders),
+    or that it waits; for a grid running in the background, or killed, before resuming it."""
+    runs, results, lines = Path(runs), Path(results), []
+    for method, task, seed in plan(seeds, tasks, methods):
+        name, path = describe((method, task, seed)), result_path(results, method, task, seed)
+        if path.is_file():
+            lines.append(f"done     {name}: {outcome(read_json(path))}")
+            continue
+        if method == "baseline":
+            run = runs / "baseline" / task / f"s{seed}"
+            where = _ppo_progress(run) if run.is_dir() else None
+        else:
+            where = _transfer_progress(runs, method, task.removeprefix("search-"), seed)
+        lines.append(f"begun    {name}: {where}" if where else f"waiting  {name}")
+    return lines

@@ -248,6 +248,10 @@ def _benchmark(args: argparse.Namespace) -> None:
         run_grid(args.seeds, tuple(args.tasks), runs=args.runs, results=args.results, config=args.config,
                  max_steps=args.max_steps, episodes=args.episodes, workers=args.workers,
                  methods=tuple(args.methods), ray=args.ray, log=lambda line: print(line, flush=True))
+    elif args.action == "status":
+        from dronekt.pipeline.benchmark import grid_status
+
+        print("\n".join(grid_status(args.seeds, tuple(args.tasks), tuple(args.methods), args.runs, args.results)))
     else:
         from dronekt.viz.report import build_report
 
@@ -434,7 +438,8 @@ def _benchmark_parser(sub) -> None:
     from dronekt.pipeline.benchmark import BASELINE_TASKS, METHODS, PAPER_METHODS
 
     bm = sub.add_parser("benchmark", help="the paper's experiment grid (resumable) and its report")
-    bm.add_argument("action", choices=["run", "report"])
+    bm.add_argument("action", choices=["run", "status", "report"],
+                    help="run the grid's missing runs; status: how far each run got; report: reports/REPORT.md")
     bm.add_argument("--seeds", type=int, default=3)
     bm.add_argument("--tasks", nargs="+", default=list(BASELINE_TASKS), choices=list(BASELINE_TASKS))
     bm.add_argument("--methods", nargs="+", default=list(PAPER_METHODS), choices=list(METHODS),

@@ -6,7 +6,7 @@ import shutil
 
 import pytest
 
-from dronekt.pipeline.benchmark import check_source, plan, run_grid
+from dronekt.pipeline.benchmark import check_source, grid_status, plan, run_grid
 from dronekt.pipeline.config import DAGGER, PRESETS, env_config, ppo_config, pretrain_config
 from dronekt.viz.report import build_report, load_results, mean_seconds
 
@@ -224,8 +224,15 @@ def test_the_grid_resumes_a_half_finished_ppo_run_from_its_checkpoint(tmp_path):
     with pytest.raises(RuntimeError, match="killed"):
         train("navigation", 0, half, env_config("tiny"), ppo_config("tiny", max_steps=6 * 128), callbacks=[Crash()])
     assert (half / "checkpoint" / "state.json").is_file() and not (half / "summary.json").exists()
+    # `benchmark status` reads how far it got from its folder; the cells after it wait.
+    status = grid_status(1, ("navigation", "search-depth"), ("baseline", "proposed"), runs, results)
+    assert status[0].startswith("begun    baseline navigation seed 0: iteration 1, 128 steps, success")
+    assert status[1:] == ["waiting  proposed search-depth seed 0", "waiting  baseline search-depth seed 0"]
     [done] = run_grid(1, ("navigation",), runs=runs, results=results, config="tiny", max_steps=6 * 128,
                       log=lambda _: None)
+    assert grid_status(1, ("navigation",), ("baseline",), runs, results) == [
+        f"done     baseline navigation seed 0: converged=False steps={done['timesteps']} "
+        f"seconds={done['wall_seconds']:.0f}"]
     assert [r["iteration"] for r in done["resumed"]] == [1]
     assert [c[0] for c in done["curve"]] == list(range(1, done["iterations"] + 1))
 
