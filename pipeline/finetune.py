@@ -204,7 +204,7 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
     if anneal:
         aids.append(Anneal(pre.get("temperature", 1.0), anneal))
     settings = {"critic_warmup": critic_warmup, "distill": distill, "distill_iterations": distill_iterations,
-                "anneal": anneal}
+                **({"anneal": anneal} if anneal else {})}  # recorded where used: older checkpoints still resume
     result = train(meta["task"], seed, out, cfg, ppo, arch=meta["arch"], init_from=model, progress_bar=progress_bar,
                    extra_config={"phase": "finetune", "pretrained": str(pretrained), **settings},
                    callbacks=[*aids, *(callbacks or [])], device=device, overwrite=overwrite,

@@ -219,7 +219,7 @@ def test_anneal_takes_a_sharpened_policy_back_to_temperature_1_and_is_off_by_def
     plain = RolloutLogits(frames)  # off by default: the sharpened policy flies as saved
     quiet = finetune(sharp, 0, tmp_path / "plain", ppo_config("tiny", max_steps=128), critic_warmup=1,
                      callbacks=[plain])
-    assert torch.allclose(plain.logits[0], start) and quiet.summary["anneal"] == 0
-    assert "anneal_temperatures" not in quiet.summary
+    assert torch.allclose(plain.logits[0], start)
+    assert "anneal" not in quiet.summary and "anneal_temperatures" not in quiet.summary
     with pytest.raises(ValueError, match="anneal"):
         finetune(sharp, 0, tmp_path / "bad", ppo_config("tiny"), anneal=-1)
