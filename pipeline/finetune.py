@@ -214,7 +214,7 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
         if isinstance(aid, Distillation):
             s["distill_kl"] = aid.kl  # the term's mean KL in each update while it weighed
         if isinstance(aid, Anneal):
-            s["anneal_temperatures"] = aid.temperatures  # each rollout's, since the last (re)start
+            s["anneal_temperatures"] = aid.temperatures[: s["iterations"]]  # each rollout's since the last start
     collect_s = pre.get("collect_seconds") or 0.0
     s.update({
         "phase": "finetune", "method": "dagger" if critic_warmup or distill or anneal or len(pre.get("rounds", [])) > 1
