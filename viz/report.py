@@ -332,10 +332,19 @@ def table2(rs, runs, transfer_rows) -> list[str]:
     return lines
 
 
+def rule_floor(runs: list[dict]) -> tuple[float, float] | None:
+    """(env steps per fine-tuning iteration, the rule's floor) of a transfer method's runs: the rule
+    needs RULE_ITERATIONS of fine-tuning even from a perfect pre-trained agent, so no run of it can
+    cost fewer steps than its dataset plus those rollouts. None without a run that records them."""
+    timed = [r for r in runs if r.get("iterations")]
+    if not timed:
+        return None
+    iteration = statistics.fmean(r["finetune_timesteps"] / r["iterations"] for r in timed)
+    return iteration, statistics.fmean(r["dataset_steps"] for r in timed) + RULE_ITERATIONS * iteration
+
+
 def floor_table(runs, transfer_rows) -> list[str]:
     """The stopping rule's floor: the most a transfer can save in steps."""
-    # The stopping rule needs RULE_ITERATIONS of fine-tuning even from a perfect pre-trained agent,
-    # so the proposed method can never cost fewer steps than its dataset plus those rollouts.
     lines = ["The stopping rule's floor: even a pre-trained agent that meets the rule at once fine-tunes for "
               f"{RULE_ITERATIONS} iterations, so the proposed method costs at least its dataset plus "
               f"{RULE_ITERATIONS} rollouts; that caps its possible reduction in steps against the baseline.", "",
@@ -343,13 +352,12 @@ def floor_table(runs, transfer_rows) -> list[str]:
               "most reduction possible (steps) | measured |", "|---|---|---|---|---|"]
     for sensor, name, prop in transfer_rows:
         base = runs("baseline", f"search-{sensor}")
-        timed = [r for r in prop if r.get("iterations")]
-        if not timed:
+        floored = rule_floor(prop)
+        if floored is None:
             lines.append(f"| {name} | missing | missing | missing | missing |")
             continue
         b = stats([r["timesteps"] for r in base if r["converged"]])
-        iteration = statistics.fmean(r["finetune_timesteps"] / r["iterations"] for r in timed)
-        floor = statistics.fmean(r["dataset_steps"] for r in timed) + RULE_ITERATIONS * iteration
+        iteration, floor = floored
         most = f"{100 * (1 - floor / b[0]):.2f} %" if b else "missing (no converged baseline)"
         lines.append(f"| {name} | {iteration:,.0f} | {floor:,.0f} | {most} | {reduction(base, prop, 'timesteps')} |")
     lines += [""]
@@ -440,9 +448,8 @@ def ladder_point(level: str, sensor: str, runs) -> dict[str, Any] | None:
     # CPU seconds where both methods recorded them (a shared host changes them less), else wall seconds.
     kind = "cpu_seconds" if all(r.get("cpu_seconds") for r in base + moved) else "wall_seconds"
     seconds = statistics.fmean(r[kind] for r in base)
-    timed = [r for r in moved if r.get("iterations")]
-    floor = (statistics.fmean(r["dataset_steps"] + RULE_ITERATIONS * r["finetune_timesteps"] / r["iterations"]
-                              for r in timed) if timed else None)
+    floored = rule_floor(moved)
+    floor = floored[1] if floored else None
     return {"level": level, "sensor": sensor, "method": method, "bound": bound, "baseline_steps": steps,
             "seeds": (len(base), len(moved)), "steps": statistics.fmean(r["timesteps"] for r in moved),
             "steps_saved": 1 - statistics.fmean(r["timesteps"] for r in moved) / steps,
