@@ -34,10 +34,11 @@ def check_number(name: str, value: Any, zero: bool = False) -> Any:
     return value
 
 
-def check_count(name: str, value: Any) -> int:
-    """`value` if it is an integer of at least 1 (not a bool), else a ValueError naming it."""
-    if not isinstance(value, int) or isinstance(value, bool) or value < 1:
-        raise ConfigError(f"{name} must be a positive integer, got {value!r}")
+def check_count(name: str, value: Any, zero: bool = False) -> int:
+    """`value` if it is an integer of at least 1 (at least 0 with `zero`; not a bool), else a
+    ValueError naming it."""
+    if not isinstance(value, int) or isinstance(value, bool) or value < (0 if zero else 1):
+        raise ConfigError(f"{name} must be a {'non-negative' if zero else 'positive'} integer, got {value!r}")
     return value
 
 

@@ -16,7 +16,7 @@ from torch.nn import functional as F
 
 from dronekt.pipeline.config import FINETUNE_OVERRIDES, PPOConfig, check_count, check_number, env_config, ppo_config
 from dronekt.pipeline.dataset import Dataset
-from dronekt.pipeline.errors import ConfigError, RunError
+from dronekt.pipeline.errors import RunError
 from dronekt.pipeline.policies import logits_and_value
 from dronekt.pipeline.pretrain import SENSORS, dataset_source
 from dronekt.pipeline.runinfo import read_json, sum_or_none, write_json
@@ -187,12 +187,10 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
     temperature back to 1 over the first N iterations (Anneal). 0 for all three, the default, is
     the paper's fine-tuning.
     `resume` continues a killed run in `out` from its checkpoint (train's `resume`)."""
-    if not isinstance(critic_warmup, int) or isinstance(critic_warmup, bool) or critic_warmup < 0:
-        raise ConfigError(f"finetune critic_warmup must be a non-negative integer, got {critic_warmup!r}")
+    check_count("finetune critic_warmup", critic_warmup, zero=True)
     check_number("finetune distill", distill, zero=True)
     check_count("finetune distill_iterations", distill_iterations)
-    if not isinstance(anneal, int) or isinstance(anneal, bool) or anneal < 0:
-        raise ConfigError(f"finetune anneal must be a non-negative integer, got {anneal!r}")
+    check_count("finetune anneal", anneal, zero=True)
     model, meta, pre = pretrained_run(pretrained, sensor)
     if sensor is not None and SENSORS[sensor] != meta["task"]:
         raise RunError(f"{pretrained}: a checkpoint of task {meta['task']}, not {SENSORS[sensor]}")

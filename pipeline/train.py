@@ -21,7 +21,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
-from dronekt.pipeline.config import EnvConfig, PPOConfig, check_number, env_config
+from dronekt.pipeline.config import EnvConfig, PPOConfig, check_count, check_number, env_config
 from dronekt.pipeline.env import TASKS, DroneEnv, check_task
 from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.policies import policy_spec
@@ -277,8 +277,7 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
     none. A resumed run goes on from the checkpoint's iteration, steps, streak and seconds; the
     iterations flown after the checkpoint are dropped and flown again (the summary's `resumed`)."""
     check_task(task)
-    if not isinstance(checkpoint_every, int) or isinstance(checkpoint_every, bool) or checkpoint_every < 0:
-        raise ConfigError(f"checkpoint_every must be a non-negative integer, got {checkpoint_every!r}")
+    check_count("checkpoint_every", checkpoint_every, zero=True)
     device = resolve_device(device, task)
     config = {"task": task, "seed": seed, "arch": arch, "env": env_cfg.to_dict(), "ppo": ppo.to_dict(),
               "device": device, **(extra_config or {})}
