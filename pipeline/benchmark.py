@@ -115,7 +115,7 @@ def check_source(dataset: Path, source: Path) -> str:
 def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, max_steps: int | None) -> dict:
     from dronekt.pipeline.train import train
 
-    out = _fresh(runs / "baseline" / task / f"s{seed}", resumable=True)
+    out = _fresh(baseline_dir(runs, task, seed), resumable=True)
     env, ppo = env_config(config), ppo_config(config, max_steps=max_steps)
     if (out / "summary.json").exists():
         check_settings(out, {"task": task, "seed": seed, "env": env.to_dict(), "ppo": ppo.to_dict()})
@@ -146,9 +146,18 @@ def pretrain_cell(folders: Path, method: str, dataset: Path, sensor: str, seed: 
     return pre
 
 
+def baseline_dir(runs: Path, task: str, seed: int) -> Path:
+    return runs / "baseline" / task / f"s{seed}"
+
+
+def method_dir(runs: Path, method: str) -> Path:
+    """Where a transfer method's Phase 2 and 3 folders go: the paper's in `runs`, ours beside it."""
+    return runs if method == "proposed" else runs / method
+
+
 def source_dir(runs: Path) -> Path:
     """The grid's source agent: the navigation baseline of seed 0."""
-    return runs / "baseline" / "navigation" / "s0"
+    return baseline_dir(runs, "navigation", 0)
 
 
 def dataset_cell(seed: int, runs: Path, results: Path, config: str, max_steps: int | None, episodes: int,
@@ -177,9 +186,9 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
     source = source_dir(runs)
     source_sha256 = check_source(dataset, source)
     pre = pretrain_cell(runs, "proposed", dataset, sensor, seed, config, workers)
+    folders = method_dir(runs, method)
     if method != "proposed":  # its round 0 is the proposed cell's Phase 2, whose seconds it counts
-        pre = pretrain_cell(runs / method, method, dataset, sensor, seed, config, workers, round0=str(pre))
-    folders = runs if method == "proposed" else runs / method
+        pre = pretrain_cell(folders, method, dataset, sensor, seed, config, workers, round0=str(pre))
     pre_summary, pre_config = read_json(pre / "summary.json"), read_json(pre / "config.json")
     fine = _fresh(folders / "finetune" / sensor / f"s{seed}", resumable=True)
     ppo = ppo_config(config, **FINETUNE_OVERRIDES, max_steps=max_steps)
@@ -338,7 +347,7 @@ def _phase2_progress(run: Path) -> str:
 
 def _transfer_progress(runs: Path, method: str, sensor: str, seed: int) -> str | None:
     """How far a transfer cell got, from its folders: its latest phase (None: not begun)."""
-    folders = runs if method == "proposed" else runs / method
+    folders = method_dir(runs, method)
     fine, pre = folders / "finetune" / sensor / f"s{seed}", folders / "pretrain" / sensor / f"s{seed}"
     if fine.is_dir():
         return f"Phase 3, {_ppo_progress(fine)}"
@@ -363,7 +372,7 @@ def grid_status(seeds: int, tasks: tuple[str, ...], methods: tuple[str, ...], ru
             lines.append(f"done     {name}: {outcome(read_json(path))}")
             continue
         if method == "baseline":
-            run = runs / "baseline" / task / f"s{seed}"
+            run = baseline_dir(runs, task, seed)
             where = _ppo_progress(run) if run.is_dir() else None
         else:
             where = _transfer_progress(runs, method, task.removeprefix("search-"), seed)
