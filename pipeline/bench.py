@@ -93,7 +93,7 @@ def bench_collect(source: str, episodes: int = 20, workers=(1, 2), ray: str | No
         for w in workers:
             per_shard = max(1, episodes // (2 * w))
             t0 = time.perf_counter()
-            m = collect(source, episodes, f"{tmp}/w{w}", workers=w, episodes_per_shard=per_shard)
+            m = collect(source, f"{tmp}/w{w}", episodes=episodes, workers=w, episodes_per_shard=per_shard)
             seconds = time.perf_counter() - t0
             steps = m["counts"]["steps"]
             # The same episodes' steps without logging: the env rendering every view, the source acting.
@@ -106,7 +106,7 @@ def bench_collect(source: str, episodes: int = 20, workers=(1, 2), ray: str | No
                                        "mb_per_1000_steps": round(m["bytes"] / 1e6 / steps * 1000, 3)}
             if ray:
                 t0 = time.perf_counter()
-                collect(source, episodes, f"{tmp}/ray{w}", workers=w, episodes_per_shard=per_shard, ray=ray)
+                collect(source, f"{tmp}/ray{w}", episodes=episodes, workers=w, episodes_per_shard=per_shard, ray=ray)
                 rate = steps / (time.perf_counter() - t0)
                 results[f"workers_{w}"].update(ray_steps_per_s=round(rate, 1), ray_overhead=round(
                     1 - rate / results[f"workers_{w}"]["collect_steps_per_s"], 3))

@@ -21,6 +21,7 @@ from dronekt.pipeline.config import (
     DAGGER,
     FINETUNE_OVERRIDES,
     WORKERS,
+    CollectConfig,
     PretrainConfig,
     env_config,
     ppo_config,
@@ -171,7 +172,7 @@ def dataset_cell(seed: int, runs: Path, results: Path, config: str, max_steps: i
     dataset = runs / "datasets" / f"s{seed}"
     manifest = read_json(dataset / "manifest.json") if (dataset / "manifest.json").exists() else {}
     if not manifest.get("complete"):
-        collect(source, episodes, dataset, workers=workers, seed=seed, resume=dataset.exists())
+        collect(source, dataset, CollectConfig(episodes, seed), workers=workers, resume=dataset.exists())
     return dataset
 
 

@@ -8,6 +8,7 @@ The same writer logs evaluation flights (`dronekt evaluate --log`).
 
 from __future__ import annotations
 
+import dataclasses
 import multiprocessing as mp
 import time
 from dataclasses import dataclass
@@ -18,7 +19,7 @@ import numpy as np
 import torch
 from filelock import FileLock, Timeout
 
-from dronekt.pipeline.config import WORKERS, EnvConfig, env_config, world_diff
+from dronekt.pipeline.config import ROUND_SEEDS, WORKERS, CollectConfig, EnvConfig, check_count, env_config, world_diff
 from dronekt.pipeline.dataset import FORMAT_VERSION, LOCK, MANIFEST, ShardWriter, write_manifest
 from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
 from dronekt.pipeline.errors import ConfigError, DatasetError, RunError
@@ -27,9 +28,6 @@ from dronekt.pipeline.runinfo import SEED_BASE, cpu_seconds, git_revision, read_
 from dronekt.pipeline.train import load_agent, model_path
 from dronekt.pipeline.views import IMAGE_VIEWS, NAV_DIM
 from dronekt.schemas.dronekt_pb2 import Step
-
-EPISODES_PER_SHARD = 10
-ROUND_SEEDS = 10_000  # episode seeds per relabel round: a seed's 100,000 hold ten rounds
 
 
 def policy_outputs(model, obs: np.ndarray) -> tuple[np.ndarray, float]:
@@ -124,15 +122,15 @@ def _collect_shard(args: tuple) -> tuple[dict, list[dict]]:
 
 
 def describe(source_zip: Path, meta: dict, cfg: EnvConfig, seed_base: int, kind: str,
-             actor: tuple[Path, dict] | None = None, deterministic: bool = False, episodes: int | None = None
-             ) -> dict[str, Any]:
+             actor: tuple[Path, dict] | None, settings: CollectConfig) -> dict[str, Any]:
     extra = {} if actor is None else {"actor": {"path": str(actor[0]), "sha256": sha256(actor[0]),
                                                  "task": actor[1]["task"], "arch": actor[1].get("arch")}}
     return {"kind": kind, "env_config": cfg.to_dict(), "source": {"path": str(source_zip), "sha256": sha256(source_zip),
             "task": meta["task"], "arch": meta.get("arch")}, **extra,
             "seed_base": seed_base, "n_actions": len(ACTION_NAMES), "action_names": list(ACTION_NAMES),
             "views": list(IMAGE_VIEWS), "source_obs_dim": NAV_DIM, "agent_hz": cfg.agent_hz,
-            "deterministic": deterministic, "target_episodes": episodes, "code_revision": git_revision()}
+            "deterministic": settings.deterministic, "target_episodes": settings.episodes,
+            "collect_config": settings.to_dict(), "code_revision": git_revision()}
 
 
 def _identity(d: dict[str, Any]) -> dict[str, Any]:
@@ -171,11 +169,11 @@ def _kept_shards(root: Path, old: dict[str, Any]) -> tuple[list[dict], list[dict
     return list(kept.values()), [e for e in old.get("episodes", []) if e["shard"] in kept]
 
 
-def collect(source: str | Path, episodes: int, out: str | Path, workers: int = WORKERS, seed: int = 0,
-            resume: bool = False, env_cfg: EnvConfig | None = None, episodes_per_shard: int = EPISODES_PER_SHARD,
-            progress: bool = False, deterministic: bool = False, kind: str = "collect",
-            actor: str | Path | None = None, round_index: int = 0, ray: str | None = None) -> dict[str, Any]:
-    """Collect `episodes` episodes with the source agent into the dataset folder `out`.
+def collect(source: str | Path, out: str | Path, settings: CollectConfig | None = None, *, workers: int = WORKERS,
+            resume: bool = False, env_cfg: EnvConfig | None = None, progress: bool = False, kind: str = "collect",
+            actor: str | Path | None = None, ray: str | None = None, **changes: Any) -> dict[str, Any]:
+    """Collect the episodes of `settings` (CollectConfig(), with `changes` to its fields, e.g.
+    `episodes=6`) with the source agent into the dataset folder `out`.
 
     The shards are collected by `workers` processes of this machine, or with `ray` ("local", "auto"
     or a cluster's HOST:PORT) by as many Ray tasks at a time (pipeline.cluster): the same bytes.
@@ -186,9 +184,12 @@ def collect(source: str | Path, episodes: int, out: str | Path, workers: int = W
     `round_index` k > 0 flies round k's own seeds (of the seed's relabel range; Phase 2's rounds).
     The folder is locked while it is written (a second writer is refused; a killed one lets go).
     """
-    for name, value in (("episodes", episodes), ("workers", workers)):
-        if not isinstance(value, int) or value < 1:
-            raise ConfigError(f"--{name} must be at least 1, got {value!r}")
+    unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(CollectConfig)})
+    if unknown:
+        raise ConfigError(f"collect: unknown settings {unknown}; CollectConfig has "
+                          f"{[f.name for f in dataclasses.fields(CollectConfig)]}")
+    settings = dataclasses.replace(settings or CollectConfig(), **changes)
+    check_count("collect workers", workers)
     source_zip = model_path(source)
     model, meta = load_agent(source_zip)
     cfg = env_cfg or env_config(meta["env_config"])
@@ -203,11 +204,10 @@ def collect(source: str | Path, episodes: int, out: str | Path, workers: int = W
                              f"{ {k: f'actor {a} vs source {b}' for k, (a, b) in diff.items()} }")
         cfg = actor_cfg  # the world is the same; the env must show the actor the frame stacks it expects
         kind = "relabel"
-    if not isinstance(round_index, int) or not 0 <= round_index < 10 or (round_index and episodes > ROUND_SEEDS):
-        raise ConfigError(f"round {round_index!r} of {episodes} episodes: rounds are 0-9, of at most {ROUND_SEEDS:,}")
-    seed_base = SEED_BASE[kind if kind in SEED_BASE else "collect"] + seed * 100_000 + round_index * ROUND_SEEDS
+    seed_base = (SEED_BASE[kind if kind in SEED_BASE else "collect"] + settings.seed * 100_000
+                 + settings.round_index * ROUND_SEEDS)
     description = describe(source_zip, meta, cfg, seed_base, kind, None if actor is None else (actor_zip, actor_meta),
-                           deterministic=deterministic, episodes=episodes)
+                           settings)
     root = Path(out)
     if root.exists() and not root.is_dir():
         raise DatasetError(f"{root}: a file, not a dataset folder; choose another --out")
@@ -219,15 +219,16 @@ def collect(source: str | Path, episodes: int, out: str | Path, workers: int = W
         raise DatasetError(f"{root}: another collection is writing this dataset (it holds {root / LOCK}); "
                            "wait for it to end or choose another --out") from None
     try:
-        return _collect_locked(root, resume, description, cfg, source_zip, actor_zip, seed_base, episodes,
-                               episodes_per_shard, workers, progress, deterministic, ray)
+        return _collect_locked(root, resume, description, cfg, source_zip, actor_zip, seed_base, settings,
+                               workers, progress, ray)
     finally:
         lock.release()
 
 
 def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig, source_zip: Path,
-                    actor_zip: Path | None, seed_base: int, episodes: int, episodes_per_shard: int, workers: int,
-                    progress: bool, deterministic: bool, ray: str | None = None) -> dict[str, Any]:
+                    actor_zip: Path | None, seed_base: int, settings: CollectConfig, workers: int,
+                    progress: bool, ray: str | None = None) -> dict[str, Any]:
+    episodes, episodes_per_shard, deterministic = settings.episodes, settings.episodes_per_shard, settings.deterministic
     old: dict[str, Any] = {}
     if (root / MANIFEST).exists() or any(root.glob("*.mcap")):
         if not resume:

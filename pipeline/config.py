@@ -6,7 +6,7 @@ import dataclasses
 import math
 import os
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 from dronekt.pipeline.errors import ConfigError
 
@@ -63,8 +63,7 @@ class EnvConfig:
     distractor_height: float = 2.5
     min_start_distance: float = 2.0  # from the drone's start to the target's centre
     max_steps: int = 200  # agent steps before truncation
-    # Flight.
-    altitude: float = 1.0
+    altitude: float = 1.0  # flight altitude above the floor
     forward_speed: float = 1.0  # m/s commanded by the forward actions
     yaw_rate: float = 90.0  # deg/s commanded by the yaw actions
     agent_hz: int = 10
@@ -235,6 +234,7 @@ MIN_DELTA = 0.02
 # change at rate 0); "constant" is the paper's Adam at 5e-4 under patience 30. A peak of 2e-3 over
 # 30 epochs under-fitted RGB-D seed 2 (57 % zero-shot); measured in docs/phase2.md.
 LR_SCHEDULES = ("cosine", "constant")
+Arch = Literal["nature_cnn", "impala"]  # the target's CNNs (policies.ARCHS)
 LR_SCHEDULE, LEARNING_RATE, WARMUP_EPOCHS, SCHEDULE_EPOCHS = "cosine", 5e-4, 1, 60
 
 
@@ -244,18 +244,19 @@ class PretrainConfig:
     MSE losses and early stopping, with the learning-rate schedule), the saved policy's temperature,
     the relabel rounds beyond the paper (0: the paper's Phase 2) and the evaluation after it."""
 
-    arch: str = "nature_cnn"
+    arch: Arch = "nature_cnn"
     max_epochs: int = 1000
     patience: int = 30  # the paper's early stopping on the validation loss
     min_delta: float = MIN_DELTA
     learning_rate: float = LEARNING_RATE
     batch_size: int = 256
-    precision: str = "bf16-mixed"  # bfloat16 autocast on channels-last frames; "32-true": float32
+    # bfloat16 autocast on channels-last frames (2.4x faster on a CPU with AMX or AVX512-BF16); or float32
+    precision: Literal["bf16-mixed", "32-true"] = "bf16-mixed"
     temperature: float = 1.0  # the saved policy samples from softmax(logits / T)
-    lr_schedule: str = LR_SCHEDULE
+    lr_schedule: Literal["cosine", "constant"] = LR_SCHEDULE
     warmup_epochs: int = WARMUP_EPOCHS
     schedule_epochs: int = SCHEDULE_EPOCHS
-    accelerator: str = "auto"  # Lightning's: a GPU where there is one
+    accelerator: Literal["auto", "cpu", "gpu", "cuda"] = "auto"  # Lightning's: a GPU where there is one
     rounds: int = 0  # relabel rounds (DAgger) after the fit
     round_episodes: int = 100
     round_epochs: int = 10  # each round's cosine schedule
@@ -277,6 +278,36 @@ class PretrainConfig:
             raise ConfigError(f"unknown lr_schedule {self.lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
         if not isinstance(self.eval_episodes, int) or self.eval_episodes < 0:
             raise ConfigError(f"pretrain eval_episodes must be a non-negative integer, got {self.eval_episodes!r}")
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+# Phase 1 writes a shard per EPISODES_PER_SHARD episodes; a relabel round k of a seed flies the
+# k-th block of ROUND_SEEDS world seeds of that seed's 100,000.
+EPISODES_PER_SHARD, ROUND_SEEDS = 10, 10_000
+
+
+@dataclass(frozen=True)
+class CollectConfig:
+    """Phase 1's settings (`collect`), as the dataset's manifest records them: what makes a dataset
+    its bytes (episodes, world seeds, how actions are drawn, shards). The processes that fly them
+    (`workers`, Ray) are not among them: every episode has its own world seed."""
+
+    episodes: int = 300
+    seed: int = 0  # selects the block of collection world seeds (a seed's 100,000)
+    round_index: int = 0  # with an actor: relabel round k (1-9) flies the k-th block of its seeds
+    deterministic: bool = False  # the flying agent's argmax instead of a sample of its policy
+    episodes_per_shard: int = EPISODES_PER_SHARD
+
+    def __post_init__(self) -> None:
+        for name in ("episodes", "episodes_per_shard"):
+            check_count(f"collect {name}", getattr(self, name))
+        check_count("collect seed", self.seed, zero=True)
+        if not isinstance(self.round_index, int) or not 0 <= self.round_index <= 9 or (
+                self.round_index and self.episodes > ROUND_SEEDS):
+            raise ConfigError(f"collect round {self.round_index!r} of {self.episodes} episodes: rounds are 0-9, "
+                              f"of at most {ROUND_SEEDS:,} episodes")
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
@@ -343,7 +374,8 @@ def pretrain_config(name: str = "default", **method: Any) -> PretrainConfig:
     return PretrainConfig(**{**method, **preset(name).pretrain})
 
 
-__all__ = ["DAGGER", "ENV_IDS", "LADDER", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "PretrainConfig",
+__all__ = ["CollectConfig", "EPISODES_PER_SHARD", "ROUND_SEEDS",
+           "DAGGER", "ENV_IDS", "LADDER", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "PretrainConfig",
            "MIN_DELTA",
            "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
            "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_number", "env_config",

@@ -6,7 +6,7 @@ weights load into PPO as they are.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, get_args
 
 import gymnasium as gym
 import torch
@@ -15,10 +15,10 @@ from stable_baselines3.common.preprocessing import is_image_space, preprocess_ob
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
 from torch import nn
 
-from dronekt.pipeline.config import check_number
+from dronekt.pipeline.config import Arch, check_number
 from dronekt.pipeline.errors import ConfigError
 
-ARCHS = ("nature_cnn", "impala")
+ARCHS = get_args(Arch)  # ("nature_cnn", "impala")
 
 
 class NatureCNNChannelsLast(NatureCNN):

@@ -29,6 +29,7 @@ from dronekt.pipeline.config import (
     SENSORS,
     WARMUP_EPOCHS,
     WORKERS,
+    CollectConfig,
     EnvConfig,
     PretrainConfig,
     check_count,
@@ -417,7 +418,8 @@ def fly_round(model, temperature: float, source: Path, folder: Path, episodes: i
     folder.mkdir(parents=True, exist_ok=True)
     save_agent(model, folder / "actor.zip")
     model.policy.load_state_dict(state)
-    collect(source, episodes, folder / "dataset", workers=workers, seed=seed, round_index=k, actor=folder / "actor.zip")
+    collect(source, folder / "dataset", CollectConfig(episodes, seed, round_index=k), workers=workers,
+            actor=folder / "actor.zip")
     return folder / "dataset"
 
 

@@ -10,7 +10,14 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-from dronekt.pipeline.config import EnvConfig, PPOConfig, PretrainConfig
+from dronekt.pipeline.config import (
+    EPISODES_PER_SHARD,
+    ROUND_SEEDS,
+    CollectConfig,
+    EnvConfig,
+    PPOConfig,
+    PretrainConfig,
+)
 from dronekt.pipeline.errors import RunError
 from dronekt.pipeline.runinfo import SEED_BASE, read_json, sha256
 
@@ -24,18 +31,22 @@ def phase_of(config: dict[str, Any], run: Path) -> str:
 
 def recollect(dataset: Path, out: str | Path, progress: bool = False) -> dict[str, Any]:
     """A dataset's collection again, from its manifest: the same agents, world, seeds and shards."""
-    from dronekt.pipeline.collect import EPISODES_PER_SHARD, ROUND_SEEDS, collect
+    from dronekt.pipeline.collect import collect
     from dronekt.pipeline.dataset import MANIFEST
 
     m = read_json(dataset / MANIFEST)
     try:
-        seed, rest = divmod(m["seed_base"] - SEED_BASE[m["kind"]], 100_000)
         agents = {"source": m["source"], **({"actor": m["actor"]} if m.get("actor") else {})}
-        shards = max((len(s["episodes"]) for s in m["shards"]), default=EPISODES_PER_SHARD)
-        call = dict(source=m["source"]["path"], episodes=m.get("target_episodes") or m["counts"]["episodes"],
-                    seed=seed, round_index=rest // ROUND_SEEDS, env_cfg=EnvConfig.from_dict(m["env_config"]),
-                    episodes_per_shard=shards, deterministic=m.get("deterministic", False), kind=m["kind"],
-                    actor=m["actor"]["path"] if m.get("actor") else None)
+        if "collect_config" in m:
+            settings = CollectConfig(**m["collect_config"])
+        else:  # a manifest from before CollectConfig: its settings from what it recorded
+            seed, rest = divmod(m["seed_base"] - SEED_BASE[m["kind"]], 100_000)
+            shards = max((len(s["episodes"]) for s in m["shards"]), default=EPISODES_PER_SHARD)
+            settings = CollectConfig(episodes=m.get("target_episodes") or m["counts"]["episodes"], seed=seed,
+                                     round_index=rest // ROUND_SEEDS, episodes_per_shard=shards,
+                                     deterministic=m.get("deterministic", False))
+        call = dict(source=m["source"]["path"], settings=settings, env_cfg=EnvConfig.from_dict(m["env_config"]),
+                    kind=m["kind"], actor=m["actor"]["path"] if m.get("actor") else None)
     except (KeyError, TypeError) as err:
         raise RunError(f"{dataset / MANIFEST}: cannot collect this dataset again from it ({type(err).__name__}: "
                        f"{err})") from None

@@ -1,6 +1,8 @@
 """The command line: bad input is one line naming the culprit (exit code 2); a bug keeps its traceback."""
 
+import dataclasses
 import json
+import re
 
 import pytest
 
@@ -13,11 +15,35 @@ def test_every_phase_error_is_bad_input_and_a_value_error():
         assert issubclass(kind, DronektError) and issubclass(kind, ValueError)
 
 
-def test_bad_input_is_one_line_that_names_the_setting(tmp_path, capsys):
-    assert main(["train", "--task", "navigation", "--out", str(tmp_path / "run"), "--set", "room_size=-1"]) == 2
-    err = capsys.readouterr().err.strip()
-    assert err.count("\n") == 0 and "room_size" in err and "Traceback" not in err
+def test_a_bad_setting_is_refused_by_the_parser_naming_it(tmp_path, capsys):
+    # EnvConfig's own check, run as tyro builds it from the flags: tyro's error box, like a bad flag
+    assert main(["train", "--task", "navigation", "--out", str(tmp_path / "run"), "--env.room-size", "-1"]) == 2
+    err = " ".join(re.sub("[│╭╮╰╯─]", " ", capsys.readouterr().err).split())
+    assert "EnvConfig.room_size must be a positive number, got -1.0" in err and "Traceback" not in err
     assert not (tmp_path / "run").exists()  # refused before anything was written
+
+
+def test_a_preset_gives_the_defaults_that_flags_change():
+    from dronekt.pipeline.cli import parse
+    from dronekt.pipeline.config import FINETUNE_OVERRIDES, env_config, ppo_config, pretrain_config
+
+    tiny = parse(["train", "--task", "navigation", "--config", "tiny", "--env.n-pillars", "2",
+                  "--learning-rate", "1e-4"])
+    assert tiny.env == dataclasses.replace(env_config("tiny"), n_pillars=2)
+    assert tiny.ppo == dataclasses.replace(ppo_config("tiny"), learning_rate=1e-4)
+    assert parse(["train", "--task", "navigation"]).ppo == ppo_config("default")  # the preset's, not tiny's
+    fine = parse(["finetune", "--pretrained", "p", "--config=tiny", "--target-kl", "None"])
+    assert fine.ppo == dataclasses.replace(ppo_config("tiny", **FINETUNE_OVERRIDES), target_kl=None)
+    pre = parse(["pretrain", "--dataset", "a", "b", "--sensor", "rgb", "--config", "tiny", "--max-epochs", "5"])
+    assert pre.dataset == ("a", "b") and pre.settings == dataclasses.replace(pretrain_config("tiny"), max_epochs=5)
+    col = parse(["collect", "--source", "s", "--out", "o", "--episodes", "7", "--round-index", "2"])
+    assert (col.settings.episodes, col.settings.round_index, col.settings.seed) == (7, 2, 0)
+
+
+def test_help_and_unknown_flags_are_exit_codes_not_exceptions(capsys):
+    assert main(["pretrain", "--help"]) == 0
+    assert "--max-epochs" in capsys.readouterr().out  # Phase 2's settings are flags of their own
+    assert main(["train", "--task", "navigation", "--set", "room_size=5"]) == 2  # the flag before tyro
 
 
 def test_a_run_folder_of_the_wrong_kind_is_one_line_that_names_it(tmp_path, capsys):

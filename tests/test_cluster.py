@@ -73,7 +73,7 @@ def test_the_same_through_a_head_node(tiny_source, local_dataset, tmp_path):
 def test_a_killed_ray_task_leaves_no_half_file_and_is_reported(tiny_source, tmp_path):
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "dronekt.pipeline.cli", "collect", "--source", str(tiny_source), "--episodes", "40",
-           "--workers", "1", "--out", str(out), "--no-progress", "--ray"]
+           "--workers", "1", "--out", str(out), "--no-progress", "--ray", "local"]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=RAY_ENV)
     victim, deadline = None, time.time() + 600
     while victim is None and time.time() < deadline and proc.poll() is None:

@@ -2,6 +2,7 @@
 naming the culprit, or done correctly, and nothing written before is lost (real files, real processes)."""
 
 import json
+import re
 import shutil
 import signal
 import subprocess
@@ -31,11 +32,16 @@ def _edit(ds, **changes):
     return m
 
 
-def _error(argv, capsys, match):
-    """The CLI exits 2 with one line that matches."""
+def _error(argv, capsys, match, parsing=False):
+    """The CLI exits 2 with one line that matches; a setting refused while the command line is parsed
+    (`parsing`) is tyro's error box, like any bad flag, whose text (unwrapped) matches."""
     assert main(argv) == 2
     err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert "Traceback" not in err
+    if parsing:
+        err = " ".join(re.sub("[│╭╮╰╯─]", " ", err).split())
+    else:
+        assert len(err.splitlines()) == 1
     assert match in err, err
 
 
@@ -179,12 +185,12 @@ def test_export_into_a_folder_is_refused_and_leaves_nothing(tiny_dataset, tmp_pa
 
 
 @pytest.mark.parametrize("argv, match", [
-    (["train", "--task", "navigation", "--workers", "0"], "PPOConfig.n_envs must be a positive integer, got 0"),
+    (["train", "--task", "navigation", "--n-envs", "0"], "PPOConfig.n_envs must be a positive integer, got 0"),
     (["train", "--task", "navigation", "--max-steps", "0"], "PPOConfig.max_steps must be a positive integer, got 0"),
-    (["train", "--task", "navigation", "--ppo", "gamma=1.5"], "PPOConfig.gamma must be at most 1, got 1.5"),
+    (["train", "--task", "navigation", "--gamma", "1.5"], "PPOConfig.gamma must be at most 1, got 1.5"),
 ])
 def test_nonsense_ppo_settings_are_refused_before_anything_runs(argv, match, tmp_path, capsys):
-    _error([*argv, "--out", str(tmp_path / "r")], capsys, match)
+    _error([*argv, "--out", str(tmp_path / "r")], capsys, match, parsing=True)
     assert not (tmp_path / "r").exists()
 
 
@@ -194,7 +200,7 @@ def test_nonsense_ppo_settings_are_refused_before_anything_runs(argv, match, tmp
 ])
 def test_nonsense_phase2_settings_are_refused(tiny_dataset, tmp_path, capsys, flags, match):
     _error(["pretrain", "--dataset", str(tiny_dataset), "--sensor", "rgb", "--out", str(tmp_path / "r"), *flags],
-           capsys, match)
+           capsys, match, parsing=True)
     assert not (tmp_path / "r").exists()
 
 

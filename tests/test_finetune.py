@@ -83,12 +83,14 @@ def test_finetune_cli_changes_ppo_fields_over_the_finetune_defaults(pretrained, 
 
     out = tmp_path / "plain-ppo"
     assert main(["finetune", "--pretrained", str(pretrained), "--config", "tiny", "--max-steps", "128", "--out",
-                 str(out), "--no-progress", "--ppo", "learning_rate=3e-4", "target_kl=none", "ent_coef=0.01"]) == 0
+                 str(out), "--no-progress", "--learning-rate", "3e-4", "--target-kl", "None",
+                 "--ent-coef", "0.01"]) == 0
     ppo = json.loads((out / "config.json").read_text())["ppo"]
     assert ppo["learning_rate"] == 3e-4 and ppo["target_kl"] is None and ppo["ent_coef"] == 0.01
-    for bad, named in [("lr=1", "lr"), ("target_kl=small", "target_kl"), ("share_features=yes", "share_features")]:
+    for bad, named in [(["--lr", "1"], "--lr"), (["--target-kl", "small"], "target-kl"),
+                       (["--share-features", "yes"], "yes")]:
         assert main(["finetune", "--pretrained", str(pretrained), "--config", "tiny", "--out", str(tmp_path / "bad"),
-                     "--ppo", bad]) == 2
+                     *bad]) == 2
         assert named in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
 

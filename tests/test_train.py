@@ -108,8 +108,8 @@ def test_tiny_run_writes_every_file(tiny_run):
 
 def test_a_killed_run_resumes_from_its_checkpoint_without_losing_or_repeating_an_iteration(tmp_path):
     out, n = tmp_path / "killed", 12  # 12 iterations of 128 steps; the rule cannot end it first
-    args = ["train", "--task", "navigation", "--config", "tiny", "--max-steps", str(n * 128), "--ppo",
-            "patience=100", "--out", str(out), "--no-progress"]
+    args = ["train", "--task", "navigation", "--config", "tiny", "--max-steps", str(n * 128),
+            "--patience", "100", "--out", str(out), "--no-progress"]
     proc = subprocess.Popen([sys.executable, "-m", "dronekt.pipeline.cli", *args], stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL)
     state = out / "checkpoint" / "state.json"
@@ -202,22 +202,21 @@ def test_bad_checkpoints_and_tasks(tiny_run, tmp_path, capsys):
     junk.write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="junk.zip"):
         load_agent(junk)
-    with pytest.raises(SystemExit):
-        main(["train", "--task", "search-thermal"])
+    assert main(["train", "--task", "search-thermal"]) == 2
     assert "search-thermal" in capsys.readouterr().err
     with pytest.raises(ValueError, match="search-thermal"):
         train("search-thermal", 0, tmp_path / "x", env_config("tiny"), ppo_config("tiny"))
 
 
-def test_train_cli_changes_the_world_with_set(tmp_path, capsys):
+def test_train_cli_changes_the_world_with_env_flags(tmp_path, capsys):
     out = tmp_path / "wide"
-    assert main(["train", "--task", "navigation", "--config", "tiny", "--set", "room_size=5", "n_pillars=2",
+    assert main(["train", "--task", "navigation", "--config", "tiny", "--env.room-size", "5", "--env.n-pillars", "2",
                  "--out", str(out), "--no-progress"]) == 0
     env = json.loads((out / "config.json").read_text())["env"]
     assert env["room_size"] == 5.0 and env["n_pillars"] == 2 and env["max_steps"] == env_config("tiny").max_steps
-    for bad, named in [("nope=1", "nope"), ("n_pillars=two", "n_pillars"), ("room_size=-3", "room_size")]:
-        assert main(["train", "--task", "navigation", "--config", "tiny", "--set", bad,
-                     "--out", str(tmp_path / "bad")]) == 2
+    for bad, named in [(["--env.nope", "1"], "nope"), (["--env.n-pillars", "two"], "n-pillars"),
+                       (["--env.room-size", "-3"], "room_size")]:
+        assert main(["train", "--task", "navigation", "--config", "tiny", *bad, "--out", str(tmp_path / "bad")]) == 2
         assert named in capsys.readouterr().err
     assert not (tmp_path / "bad").exists()
 

@@ -221,6 +221,7 @@ def record_rollouts(checkpoint: str | Path, episodes: int, out: str | Path, dete
     from dronekt.pipeline.collect import collect
 
     with tempfile.TemporaryDirectory(prefix="dronekt-rollout-") as tmp:
-        collect(checkpoint, episodes, Path(tmp) / "log", workers=1, deterministic=deterministic, kind="eval")
+        collect(checkpoint, Path(tmp) / "log", episodes=episodes, deterministic=deterministic, workers=1,
+                kind="eval")
         ds = Dataset(Path(tmp) / "log")
         return record_episodes(ds, [e.index for e in ds.episodes], out, recording_id=recording_id)
