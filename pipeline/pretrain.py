@@ -454,6 +454,24 @@ def fit_summary(history: list[dict[str, Any]], dm: TransferDataModule, inputs: l
             "rounds": history}
 
 
+def _settings(settings: PretrainConfig | None, changes: dict[str, Any]) -> PretrainConfig:
+    """`settings` (default PretrainConfig()) with `changes` to its fields, which PretrainConfig checks."""
+    unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(PretrainConfig)})
+    if unknown:
+        raise ConfigError(f"pretrain: unknown setting(s) {unknown}; PretrainConfig has "
+                          f"{[f.name for f in dataclasses.fields(PretrainConfig)]}")
+    return dataclasses.replace(settings or PretrainConfig(), **changes)
+
+
+def _world(dm: TransferDataModule, env_cfg: EnvConfig | None) -> EnvConfig:
+    """The datasets' world, which must be the target task's (`env_cfg`, if given)."""
+    diff = world_diff(env_cfg, dm.env_config) if env_cfg else {}
+    if diff:
+        raise DatasetError(f"{dm.paths[0]}: collected in another env config than the target task's: "
+                           f"{ {k: f'task {a} vs dataset {b}' for k, (a, b) in diff.items()} }")
+    return dm.env_config
+
+
 def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str | Path,
              settings: PretrainConfig | None = None, seed: int = 0, env_cfg: EnvConfig | None = None,
              frame_stack: int | None = None, init: str | Path | None = None, round0: str | Path | None = None,
@@ -484,22 +502,14 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     (with rounds 0, the run is that fit at another temperature).
     """
     task = SENSORS[check_sensor(sensor)]
-    unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(PretrainConfig)})
-    if unknown:
-        raise ConfigError(f"pretrain: unknown setting(s) {unknown}; PretrainConfig has "
-                          f"{[f.name for f in dataclasses.fields(PretrainConfig)]}")
-    settings = dataclasses.replace(settings or PretrainConfig(), **changes)  # PretrainConfig checks them
+    settings = _settings(settings, changes)
     check_count("pretrain workers", workers)
+    if round0 is not None and init is not None:
+        raise ConfigError("pretrain round0 does not go with init: round0 is the fit that init would start from")
     t0, cpu0 = time.perf_counter(), cpu_seconds()
     dm = TransferDataModule(dataset, sensor, batch_size=settings.batch_size, seed=seed, frame_stack=frame_stack,
                             gap_weight=settings.gap_weight)
-    cfg = dm.env_config
-    diff = world_diff(env_cfg, cfg) if env_cfg else {}
-    if diff:
-        raise DatasetError(f"{dm.paths[0]}: collected in another env config than the target task's: "
-                           f"{ {k: f'task {a} vs dataset {b}' for k, (a, b) in diff.items()} }")
-    if round0 is not None and init is not None:
-        raise ConfigError("pretrain round0 does not go with init: round0 is the fit that init would start from")
+    cfg = _world(dm, env_cfg)
     earlier = check_round0(round0, dm, seed) if round0 is not None else {}
     source = dataset_source(dm.datasets[0]) if settings.rounds else None
     names = [str(p) for p in dm.paths]
