@@ -29,7 +29,7 @@ from dronekt.pipeline.config import (
     pretrain_config,
 )
 from dronekt.pipeline.errors import ConfigError, GridError
-from dronekt.pipeline.runinfo import CHECKPOINT, read_json, read_progress, sha256, write_json
+from dronekt.pipeline.runinfo import CHECKPOINT, read_json, read_progress, same_agent, weights_sha256, write_json
 
 BASELINE_TASKS = ("navigation", "search-depth", "search-rgbd", "search-rgb")
 METHODS = ("baseline", "proposed", "dagger")
@@ -101,16 +101,16 @@ def pretrain_settings(config: str, method: str = "proposed") -> PretrainConfig:
 
 
 def check_source(dataset: Path, source: Path) -> str:
-    """The source agent's sha256, if the dataset was collected with it: a dataset of a source agent
-    since retrained (a lost runs/ folder) would mix two sources in one table."""
+    """The source agent's weights' sha256, if the dataset was collected with it: a dataset of a source
+    agent since trained again into other weights would mix two sources in one table (trained again
+    with the same seed and code, it is the same agent)."""
     from dronekt.pipeline.train import model_path
 
-    current = sha256(model_path(source))
-    recorded = read_json(dataset / "manifest.json")["source"]["sha256"]
-    if recorded != current:
-        raise GridError(f"{dataset}: collected with another source agent (sha256 {recorded[:12]}) than "
-                         f"{source} ({current[:12]}); move the dataset away to collect it again with this source")
-    return current
+    zip_path, recorded = model_path(source), read_json(dataset / "manifest.json")["source"]
+    if not same_agent(zip_path, recorded):
+        raise GridError(f"{dataset}: collected with another source agent (sha256 {recorded['sha256'][:12]}) than "
+                         f"{source}; move the dataset away to collect it again with this source")
+    return weights_sha256(zip_path)
 
 
 def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, max_steps: int | None) -> dict:
@@ -185,7 +185,7 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
 
     dataset = dataset_cell(seed, runs, results, config, max_steps, episodes, workers)
     source = source_dir(runs)
-    source_sha256 = check_source(dataset, source)
+    source_weights = check_source(dataset, source)
     pre = pretrain_cell(runs, "proposed", dataset, sensor, seed, config, workers)
     folders = method_dir(runs, method)
     if method != "proposed":  # its round 0 is the proposed cell's Phase 2, whose seconds it counts
@@ -214,7 +214,8 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
               "pretrain_lr_schedule": pre_config.get("lr_schedule", "constant"),
               "pretrain_temperature": pre_config.get("temperature", 1.0), "config": config,
               "env": _world(fine), "curve": _curve(fine), "cpu_steal": s.get("cpu_steal"), "machine": s["machine"],
-              "git_revision": _revision(fine), "pretrain_git_revision": _revision(pre), "source_sha256": source_sha256,
+              "git_revision": _revision(fine), "pretrain_git_revision": _revision(pre),
+              "source_weights_sha256": source_weights,
               "finished_utc": finished_utc(fine)}
     write_json(result_path(results, method, f"search-{sensor}", seed), result)
     return result

@@ -24,7 +24,7 @@ from dronekt.pipeline.dataset import FORMAT_VERSION, LOCK, MANIFEST, ShardWriter
 from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
 from dronekt.pipeline.errors import ConfigError, DatasetError, RunError
 from dronekt.pipeline.policies import logits_and_value
-from dronekt.pipeline.runinfo import SEED_BASE, cpu_seconds, git_revision, read_json, sha256
+from dronekt.pipeline.runinfo import SEED_BASE, agent_record, cpu_seconds, git_revision, read_json, sha256
 from dronekt.pipeline.train import load_agent, model_path
 from dronekt.pipeline.views import IMAGE_VIEWS, NAV_DIM
 from dronekt.schemas.dronekt_pb2 import Step
@@ -123,9 +123,9 @@ def _collect_shard(args: tuple) -> tuple[dict, list[dict]]:
 
 def describe(source_zip: Path, meta: dict, cfg: EnvConfig, seed_base: int, kind: str,
              actor: tuple[Path, dict] | None, settings: CollectConfig) -> dict[str, Any]:
-    extra = {} if actor is None else {"actor": {"path": str(actor[0]), "sha256": sha256(actor[0]),
-                                                 "task": actor[1]["task"], "arch": actor[1].get("arch")}}
-    return {"kind": kind, "env_config": cfg.to_dict(), "source": {"path": str(source_zip), "sha256": sha256(source_zip),
+    extra = {} if actor is None else {"actor": {**agent_record(actor[0]), "task": actor[1]["task"],
+                                                 "arch": actor[1].get("arch")}}
+    return {"kind": kind, "env_config": cfg.to_dict(), "source": {**agent_record(source_zip),
             "task": meta["task"], "arch": meta.get("arch")}, **extra,
             "seed_base": seed_base, "n_actions": len(ACTION_NAMES), "action_names": list(ACTION_NAMES),
             "views": list(IMAGE_VIEWS), "source_obs_dim": NAV_DIM, "agent_hz": cfg.agent_hz,
@@ -133,18 +133,20 @@ def describe(source_zip: Path, meta: dict, cfg: EnvConfig, seed_base: int, kind:
             "collect_config": settings.to_dict(), "code_revision": git_revision()}
 
 
-def _identity(d: dict[str, Any]) -> dict[str, Any]:
-    """What makes two collections one dataset; None where an older manifest did not record it."""
+def _identity(d: dict[str, Any], agent_key: str) -> dict[str, Any]:
+    """What makes two collections one dataset; None where an older manifest did not record it.
+    The agents are compared by `agent_key`: their weights, or their zips' bytes in older manifests."""
     return {"format_version": d.get("format_version", FORMAT_VERSION), "kind": d.get("kind"),
             "env_config": d.get("env_config"), "seed_base": d.get("seed_base"),
-            "source sha256": (d.get("source") or {}).get("sha256"),
-            "actor sha256": (d.get("actor") or {}).get("sha256"),
+            f"source {agent_key}": (d.get("source") or {}).get(agent_key),
+            f"actor {agent_key}": (d.get("actor") or {}).get(agent_key),
             "deterministic": d.get("deterministic"), "episodes": d.get("target_episodes")}
 
 
 def _check_resume(root: Path, old: dict[str, Any], description: dict[str, Any]) -> None:
     """--resume finishes the very collection that started: anything of its identity that differs is refused."""
-    was, now = _identity(old), _identity(description)
+    key = "weights_sha256" if "weights_sha256" in (old.get("source") or {}) else "sha256"
+    was, now = _identity(old, key), _identity(description, key)
     unrecorded_ok = ("deterministic", "episodes")  # absent from manifests written before they were recorded
     diff = [f"{k}: {was[k]!r} there, {now[k]!r} now" for k in now
             if was[k] != now[k] and not (was[k] is None and k in unrecorded_ok)]

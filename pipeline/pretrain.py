@@ -42,7 +42,7 @@ from dronekt.pipeline.dataset import Dataset, DatasetError
 from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
 from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.policies import logits_and_value, sharpen
-from dronekt.pipeline.runinfo import cpu_seconds, machine, read_json, sha256, start_run, sum_or_none, write_json
+from dronekt.pipeline.runinfo import cpu_seconds, machine, read_json, same_agent, start_run, sum_or_none, write_json
 from dronekt.pipeline.train import build_model, evaluate, save_agent
 from dronekt.pipeline.views import stack_index, target_in_view
 
@@ -404,8 +404,8 @@ def dataset_source(dataset: Dataset) -> Path:
     if not path.is_file():
         raise FileNotFoundError(f"{path}: the source agent of {dataset.root} is not there; relabel rounds and "
                                 "distillation need it")
-    if sha256(path) != src["sha256"]:
-        raise DatasetError(f"{path}: not the source agent that collected {dataset.root} (another sha256)")
+    if not same_agent(path, src):
+        raise DatasetError(f"{path}: not the source agent that collected {dataset.root} (other weights)")
     return path
 
 

@@ -19,7 +19,7 @@ from dronekt.pipeline.config import (
     PretrainConfig,
 )
 from dronekt.pipeline.errors import RunError
-from dronekt.pipeline.runinfo import SEED_BASE, read_json, sha256
+from dronekt.pipeline.runinfo import SEED_BASE, read_json, same_agent
 
 
 def phase_of(config: dict[str, Any], run: Path) -> str:
@@ -51,7 +51,7 @@ def recollect(dataset: Path, out: str | Path, progress: bool = False) -> dict[st
         raise RunError(f"{dataset / MANIFEST}: cannot collect this dataset again from it ({type(err).__name__}: "
                        f"{err})") from None
     for role, agent in agents.items():  # another agent at the same path would fly another dataset
-        if not Path(agent["path"]).is_file() or sha256(agent["path"]) != agent["sha256"]:
+        if not Path(agent["path"]).is_file() or not same_agent(agent["path"], agent):
             raise RunError(f"{dataset / MANIFEST}: its {role}, {agent['path']}, is gone or is another agent now "
                            f"(sha256 {agent['sha256'][:12]}... recorded)")
     return collect(out=out, progress=progress, **call)

@@ -10,6 +10,7 @@ import platform
 import shutil
 import subprocess
 import sys
+import zipfile
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -103,6 +104,30 @@ def sha256(path: str | Path) -> str:
         for block in iter(lambda: f.read(1 << 20), b""):
             h.update(block)
     return h.hexdigest()
+
+
+def weights_sha256(zip_path: str | Path) -> str:
+    """An agent's identity: the sha256 of its weights (`policy.pth` inside SB3's zip). The zip's own
+    bytes change with every training (SB3 stores the start time and episode timings in it); the
+    weights do not: a source trained again with the same seed and code is the same agent."""
+    try:
+        with zipfile.ZipFile(zip_path) as z:
+            return hashlib.sha256(z.read("policy.pth")).hexdigest()
+    except (zipfile.BadZipFile, KeyError) as err:
+        raise RunError(f"{zip_path}: not an SB3 checkpoint with policy.pth ({err})") from None
+
+
+def agent_record(zip_path: str | Path) -> dict[str, str]:
+    """What a dataset records of an agent it was flown or labelled by (with its task and arch)."""
+    return {"path": str(zip_path), "sha256": sha256(zip_path), "weights_sha256": weights_sha256(zip_path)}
+
+
+def same_agent(zip_path: str | Path, recorded: dict[str, Any]) -> bool:
+    """Whether the checkpoint at `zip_path` is the agent of `recorded` (agent_record's): by its
+    weights, or by the zip's bytes where only they were recorded (datasets before weights_sha256)."""
+    if "weights_sha256" in recorded:
+        return weights_sha256(zip_path) == recorded["weights_sha256"]
+    return sha256(zip_path) == recorded["sha256"]
 
 
 CARD_FIELDS = ("task", "view", "arch", "share_features", "env_config", "trained_from")

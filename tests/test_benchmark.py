@@ -254,15 +254,20 @@ def test_every_preset_sets_the_world_ppo_and_phase_2():
             make("huge")
 
 
-def test_a_dataset_of_another_source_agent_is_refused(tiny_dataset, tiny_source, tmp_path):
-    assert check_source(tiny_dataset, tiny_source) == json.loads((tiny_dataset / "manifest.json").read_text())[
-        "source"]["sha256"]
-    retrained = tmp_path / "navigation"
-    shutil.copytree(tiny_source, retrained)
-    with open(retrained / "model.zip", "ab") as f:
-        f.write(b"another agent")
+def test_a_dataset_of_another_source_agent_is_refused_and_the_same_one_trained_again_is_not(
+        tiny_dataset, tiny_source, tmp_path):
+    from dronekt.pipeline.runinfo import sha256
+    from dronekt.pipeline.train import train
+
+    recorded = json.loads((tiny_dataset / "manifest.json").read_text())["source"]
+    assert check_source(tiny_dataset, tiny_source) == recorded["weights_sha256"]
+    # the fixture's training again (a lost runs/ folder): another zip (SB3 stores times), the same weights
+    again = train("navigation", 0, tmp_path / "again", env_config("tiny"), ppo_config("tiny", max_steps=256))
+    assert sha256(again.run_dir / "model.zip") != recorded["sha256"]
+    assert check_source(tiny_dataset, again.run_dir) == recorded["weights_sha256"]
+    other = train("navigation", 1, tmp_path / "other", env_config("tiny"), ppo_config("tiny", max_steps=256))
     with pytest.raises(ValueError, match="collected with another source agent"):
-        check_source(tiny_dataset, retrained)
+        check_source(tiny_dataset, other.run_dir)
 
 
 def test_a_proposed_run_records_every_phase_and_is_skipped_after(tiny_dataset, tiny_source, tmp_path):
@@ -272,7 +277,7 @@ def test_a_proposed_run_records_every_phase_and_is_skipped_after(tiny_dataset, t
     [r] = run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),
                    log=lambda _: None)
     manifest = json.loads((tiny_dataset / "manifest.json").read_text())
-    assert r["source_sha256"] == manifest["source"]["sha256"]
+    assert r["source_weights_sha256"] == manifest["source"]["weights_sha256"]
     assert r["dataset_steps"] == manifest["counts"]["steps"] and r["pretrain_epochs"] == 2  # the tiny preset's Phase 2
     assert r["timesteps"] == r["dataset_steps"] + r["finetune_timesteps"] > r["finetune_timesteps"] > 0
     assert r["wall_seconds"] == pytest.approx(r["collect_seconds"] + r["pretrain_seconds"] + r["finetune_seconds"],

@@ -54,7 +54,7 @@ def test_manifest_episodes_and_time_ranges(tiny_dataset):
     m = ds.manifest
     assert m["complete"] and m["counts"]["episodes"] == 6 and m["counts"]["shards"] == 2
     assert m["counts"]["steps"] == len(ds) == sum(e.length for e in ds.episodes)
-    assert m["source"]["sha256"] and m["format_version"] == 1
+    assert m["source"]["sha256"] and len(m["source"]["weights_sha256"]) == 64 and m["format_version"] == 1
     for shard in ["shard-00000.mcap", "shard-00001.mcap"]:
         eps = [e for e in ds.episodes if e.shard == shard]
         for a, b in zip(eps, eps[1:]):

@@ -95,7 +95,7 @@ def test_resume_with_other_episodes_or_seed_is_refused(partial, tiny_source):
 def test_resume_with_another_source_is_refused(partial, tmp_path):
     other = train("navigation", 7, tmp_path / "other", env_config("tiny"), ppo_config("tiny", max_steps=128)).run_dir
     before = (partial / MANIFEST).read_bytes()
-    with pytest.raises(DatasetError, match=r"source sha256: '[0-9a-f]+' there, '[0-9a-f]+' now"):
+    with pytest.raises(DatasetError, match=r"source weights_sha256: '[0-9a-f]+' there, '[0-9a-f]+' now"):
         collect(other, episodes=6, out=partial, workers=1, episodes_per_shard=3, resume=True)
     assert (partial / MANIFEST).read_bytes() == before
 

@@ -61,7 +61,7 @@ def test_a_dataset_collected_again_from_its_manifest_is_the_same_bytes(tiny_data
     moved = tmp_path / "moved"  # the source at the recorded path is another agent now: refused
     shutil.copytree(tiny_dataset, moved)
     manifest = json.loads((moved / "manifest.json").read_text())
-    manifest["source"]["sha256"] = "0" * 64
+    manifest["source"]["weights_sha256"] = "0" * 64
     (moved / "manifest.json").write_text(json.dumps(manifest))
     with pytest.raises(RunError, match="its source, .* is gone or is another agent"):
         rerun(moved, tmp_path / "other")
