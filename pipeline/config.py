@@ -358,6 +358,8 @@ FINETUNE_OVERRIDES: dict[str, Any] = dict(learning_rate=1e-4, ent_coef=0.001, ta
 # flies one round of 50 episodes, the labels of its states that hide the target are left out of the
 # policy loss, and the critic warms up for 2 iterations. T = 0.25 lifted zero-shot success more but
 # stalled Phase 3 on half the cells; distillation (weight 1 over 10 updates) made it worse, so it is off.
+# Annealing T back to 1 in Phase 3 (finetune's `anneal`) halved RGB's Phase 3 (3 seeds) but lengthened
+# depth's and RGB-D's (seed 0; docs/dagger.md), so it is off too.
 DAGGER: dict[str, Any] = {"pretrain": dict(temperature=0.5, rounds=1, round_episodes=50, round_epochs=10,
                                            gap_weight=0.0),
                           "finetune": dict(critic_warmup=2, distill=0.0, distill_iterations=10)}
