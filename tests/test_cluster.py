@@ -127,7 +127,7 @@ def test_a_failed_grid_run_is_retried_once_then_reported_with_the_runs_that_need
     shutil.copytree(tiny_source, runs / "baseline" / "navigation" / "s0")
     shutil.copytree(tiny_dataset, runs / "datasets" / "s0")
     manifest = json.loads((runs / "datasets" / "s0" / MANIFEST).read_text())
-    manifest["source"]["sha256"] = "0" * 64  # collected by another source: the proposed cell refuses it
+    manifest["source"]["weights_sha256"] = "0" * 64  # collected by another source: the proposed cell refuses it
     (runs / "datasets" / "s0" / MANIFEST).write_text(json.dumps(manifest))
     lines = []
     try:
