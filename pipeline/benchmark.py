@@ -20,6 +20,7 @@ from typing import Any
 from dronekt.pipeline.config import (
     DAGGER,
     FINETUNE_OVERRIDES,
+    TASKS,
     WORKERS,
     CollectConfig,
     PretrainConfig,
@@ -31,7 +32,7 @@ from dronekt.pipeline.config import (
 from dronekt.pipeline.errors import ConfigError, GridError
 from dronekt.pipeline.runinfo import CHECKPOINT, read_json, read_progress, same_agent, weights_sha256, write_json
 
-BASELINE_TASKS = ("navigation", "search-depth", "search-rgbd", "search-rgb")
+BASELINE_TASKS = tuple(TASKS)
 METHODS = ("baseline", "proposed", "dagger")
 PAPER_METHODS = ("baseline", "proposed")  # the grid by default: "dagger" goes beyond the paper
 RESULTS = Path("reports/results")

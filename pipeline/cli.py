@@ -15,12 +15,14 @@ from typing import Annotated, Literal, Union
 
 import tyro
 
+from dronekt.pipeline.benchmark import BASELINE_TASKS, METHODS, PAPER_METHODS
 from dronekt.pipeline.config import (
     FINETUNE_OVERRIDES,
     PRESETS,
     SENSORS,
     TASKS,
     WORKERS,
+    Arch,
     CollectConfig,
     EnvConfig,
     PPOConfig,
@@ -36,8 +38,6 @@ Sensor = Literal[tuple(SENSORS)]  # type: ignore[valid-type]
 PresetName = Literal[tuple(PRESETS)]  # type: ignore[valid-type]
 Flat = tyro.conf.OmitArgPrefixes  # a phase's settings as plain flags: --max-epochs, not --settings.max-epochs
 Pos = tyro.conf.Positional
-GRID_TASKS = tuple(TASKS)
-GRID_METHODS = ("baseline", "proposed", "dagger")
 
 
 def _bar(progress: bool, stream=sys.stdout) -> bool:
@@ -54,7 +54,7 @@ class Train:
     """run folder (default runs/source|baseline/TASK-CONFIG-sSEED)"""
     config: PresetName = "default"
     """the world and PPO preset; the --env.* and PPO flags change it"""
-    arch: Literal["mlp", "nature_cnn", "impala"] | None = None
+    arch: Literal["mlp", Arch] | None = None
     """network (default navigation: mlp; search: nature_cnn)"""
     env: EnvConfig = EnvConfig()
     ppo: Flat[PPOConfig] = PPOConfig()
@@ -368,8 +368,8 @@ class Benchmark:
     action: Pos[Literal["run", "status", "report"]]
     """run: the grid's missing runs; status: how far each run got; report: reports/REPORT.md"""
     seeds: int = 3
-    tasks: tuple[Task, ...] = GRID_TASKS
-    methods: tuple[Literal[GRID_METHODS], ...] = ("baseline", "proposed")  # type: ignore[valid-type]
+    tasks: tuple[Task, ...] = BASELINE_TASKS
+    methods: tuple[Literal[METHODS], ...] = PAPER_METHODS  # type: ignore[valid-type]
     """this part of the grid (baselines do not depend on the transfer method; dagger goes beyond the paper)"""
     config: PresetName = "default"
     """the world and its PPO settings"""
@@ -449,11 +449,10 @@ COMMANDS = {"train": Train, "evaluate": Evaluate, "collect": Collect, "dataset":
 def _preset_name(argv: list[str]) -> str:
     """The `--config NAME` of a command line, read ahead of parsing: its preset gives the defaults that
     the command's other flags change (an unknown name is left to the parser to refuse)."""
-    for i, arg in enumerate(argv):
-        value = argv[i + 1] if arg == "--config" and i + 1 < len(argv) else arg.partition("=")[2] \
-            if arg.startswith("--config=") else None
-        if value in PRESETS:
-            return value
+    for arg, following in zip(argv, [*argv[1:], None]):
+        flag, _, value = arg.partition("=")
+        if flag == "--config" and (value or following) in PRESETS:
+            return value or following
     return "default"
 
 

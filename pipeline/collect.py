@@ -8,7 +8,6 @@ The same writer logs evaluation flights (`dronekt evaluate --log`).
 
 from __future__ import annotations
 
-import dataclasses
 import multiprocessing as mp
 import time
 from dataclasses import dataclass
@@ -19,10 +18,19 @@ import numpy as np
 import torch
 from filelock import FileLock, Timeout
 
-from dronekt.pipeline.config import ROUND_SEEDS, WORKERS, CollectConfig, EnvConfig, check_count, env_config, world_diff
+from dronekt.pipeline.config import (
+    ROUND_SEEDS,
+    WORKERS,
+    CollectConfig,
+    EnvConfig,
+    check_count,
+    env_config,
+    with_changes,
+    world_diff,
+)
 from dronekt.pipeline.dataset import FORMAT_VERSION, LOCK, MANIFEST, ShardWriter, write_manifest
 from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
-from dronekt.pipeline.errors import ConfigError, DatasetError, RunError
+from dronekt.pipeline.errors import DatasetError, RunError
 from dronekt.pipeline.policies import logits_and_value
 from dronekt.pipeline.runinfo import SEED_BASE, agent_record, cpu_seconds, git_revision, read_json, sha256
 from dronekt.pipeline.train import load_agent, model_path
@@ -186,11 +194,7 @@ def collect(source: str | Path, out: str | Path, settings: CollectConfig | None 
     `round_index` k > 0 flies round k's own seeds (of the seed's relabel range; Phase 2's rounds).
     The folder is locked while it is written (a second writer is refused; a killed one lets go).
     """
-    unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(CollectConfig)})
-    if unknown:
-        raise ConfigError(f"collect: unknown settings {unknown}; CollectConfig has "
-                          f"{[f.name for f in dataclasses.fields(CollectConfig)]}")
-    settings = dataclasses.replace(settings or CollectConfig(), **changes)
+    settings = with_changes(settings or CollectConfig(), changes, "collect")
     check_count("collect workers", workers)
     source_zip = model_path(source)
     model, meta = load_agent(source_zip)

@@ -34,6 +34,16 @@ def check_number(name: str, value: Any, zero: bool = False) -> Any:
     return value
 
 
+def with_changes(settings: Any, changes: dict[str, Any], what: str) -> Any:
+    """`settings` (a frozen settings dataclass) with `changes` to its fields, which it checks itself;
+    a name it does not have is refused, naming `what` was asked and the fields there are."""
+    names = [f.name for f in dataclasses.fields(settings)]
+    unknown = sorted(set(changes) - set(names))
+    if unknown:
+        raise ConfigError(f"{what}: unknown setting(s) {unknown}; {type(settings).__name__} has {names}")
+    return dataclasses.replace(settings, **changes)
+
+
 def check_count(name: str, value: Any, zero: bool = False) -> int:
     """`value` if it is an integer of at least 1 (at least 0 with `zero`; not a bool), else a
     ValueError naming it."""
@@ -380,5 +390,5 @@ __all__ = ["CollectConfig", "EPISODES_PER_SHARD", "ROUND_SEEDS",
            "DAGGER", "ENV_IDS", "LADDER", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "PretrainConfig",
            "MIN_DELTA",
            "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
-           "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_number", "env_config",
+           "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_number", "env_config", "with_changes",
            "ppo_config", "preset", "pretrain_config"]

@@ -36,6 +36,7 @@ from dronekt.pipeline.config import (
     check_number,
     env_config,
     ppo_config,
+    with_changes,
     world_diff,
 )
 from dronekt.pipeline.dataset import Dataset, DatasetError
@@ -454,15 +455,6 @@ def fit_summary(history: list[dict[str, Any]], dm: TransferDataModule, inputs: l
             "rounds": history}
 
 
-def _settings(settings: PretrainConfig | None, changes: dict[str, Any]) -> PretrainConfig:
-    """`settings` (default PretrainConfig()) with `changes` to its fields, which PretrainConfig checks."""
-    unknown = sorted(set(changes) - {f.name for f in dataclasses.fields(PretrainConfig)})
-    if unknown:
-        raise ConfigError(f"pretrain: unknown setting(s) {unknown}; PretrainConfig has "
-                          f"{[f.name for f in dataclasses.fields(PretrainConfig)]}")
-    return dataclasses.replace(settings or PretrainConfig(), **changes)
-
-
 def _world(dm: TransferDataModule, env_cfg: EnvConfig | None) -> EnvConfig:
     """The datasets' world, which must be the target task's (`env_cfg`, if given)."""
     diff = world_diff(env_cfg, dm.env_config) if env_cfg else {}
@@ -502,7 +494,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     (with rounds 0, the run is that fit at another temperature).
     """
     task = SENSORS[check_sensor(sensor)]
-    settings = _settings(settings, changes)
+    settings = with_changes(settings or PretrainConfig(), changes, "pretrain")
     check_count("pretrain workers", workers)
     if round0 is not None and init is not None:
         raise ConfigError("pretrain round0 does not go with init: round0 is the fit that init would start from")

@@ -32,7 +32,7 @@ def test_settings_and_changes_to_them_are_one_collection(tiny_source, tmp_path):
     ({"seed": -1}, "collect seed must be a non-negative integer, got -1"),
     ({"round_index": 10}, "rounds are 0-9"),
     ({"round_index": 1, "episodes": ROUND_SEEDS + 1}, f"of at most {ROUND_SEEDS:,} episodes"),
-    ({"nope": 1}, "unknown settings ['nope']"),
+    ({"nope": 1}, "collect: unknown setting(s) ['nope']; CollectConfig has"),
 ])
 def test_bad_settings_are_refused_before_a_folder_is_made(tiny_source, tmp_path, changes, named):
     with pytest.raises(ConfigError) as err:
