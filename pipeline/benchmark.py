@@ -24,6 +24,7 @@ from dronekt.pipeline.config import (
     WORKERS,
     CollectConfig,
     PretrainConfig,
+    dagger_finetune,
     env_config,
     ppo_config,
     preset,
@@ -180,7 +181,7 @@ def dataset_cell(seed: int, runs: Path, results: Path, config: str, max_steps: i
 def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path, config: str,
                  max_steps: int | None, episodes: int, workers: int) -> dict:
     """One cell of a transfer method: "proposed" (the paper's three phases) or "dagger" (the same
-    dataset, then Phase 2's relabel rounds and Phase 3's critic warm-up: config.DAGGER), each in its
+    dataset, then Phase 2's relabel rounds and Phase 3's aids: config.DAGGER, dagger_finetune), each in its
     own run folders."""
     from dronekt.pipeline.finetune import finetune
 
@@ -194,7 +195,7 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
     pre_summary, pre_config = read_json(pre / "summary.json"), read_json(pre / "config.json")
     fine = _fresh(folders / "finetune" / sensor / f"s{seed}", resumable=True)
     ppo = ppo_config(config, **FINETUNE_OVERRIDES, max_steps=max_steps)
-    aids = DAGGER["finetune"] if method == "dagger" else {"critic_warmup": 0}  # the paper's: none
+    aids = dagger_finetune(sensor) if method == "dagger" else {"critic_warmup": 0}  # the paper's: none
     if (fine / "summary.json").exists():
         check_settings(fine, {"pretrained": str(pre), "seed": seed, "ppo": ppo.to_dict(), **aids})
         s = read_json(fine / "summary.json")

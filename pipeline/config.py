@@ -368,11 +368,17 @@ FINETUNE_OVERRIDES: dict[str, Any] = dict(learning_rate=1e-4, ent_coef=0.001, ta
 # flies one round of 50 episodes, the labels of its states that hide the target are left out of the
 # policy loss, and the critic warms up for 2 iterations. T = 0.25 lifted zero-shot success more but
 # stalled Phase 3 on half the cells; distillation (weight 1 over 10 updates) made it worse, so it is off.
-# Annealing T back to 1 in Phase 3 (finetune's `anneal`) halved RGB's Phase 3 (3 seeds) but lengthened
-# depth's and RGB-D's (seed 0; docs/dagger.md), so it is off too.
 DAGGER: dict[str, Any] = {"pretrain": dict(temperature=0.5, rounds=1, round_episodes=50, round_epochs=10,
                                            gap_weight=0.0),
                           "finetune": dict(critic_warmup=2, distill=0.0, distill_iterations=10)}
+# Phase 3's aids per sensor, over DAGGER's: annealing T back to 1 over 6 iterations halved RGB's Phase 3
+# (3 seeds: 32.3 to 16.0 iterations) but lengthened depth's (seeds 0 and 1) and RGB-D's (seed 0).
+DAGGER_FINETUNE: dict[str, dict[str, Any]] = {"rgb": dict(anneal=6)}
+
+
+def dagger_finetune(sensor: str) -> dict[str, Any]:
+    """The `dagger` method's Phase 3 aids for one sensor (finetune's keyword arguments)."""
+    return {**DAGGER["finetune"], **DAGGER_FINETUNE.get(sensor, {})}
 
 
 def ppo_config(name: str = "default", **overrides: Any) -> PPOConfig:
@@ -387,7 +393,7 @@ def pretrain_config(name: str = "default", **method: Any) -> PretrainConfig:
 
 
 __all__ = ["CollectConfig", "EPISODES_PER_SHARD", "ROUND_SEEDS",
-           "DAGGER", "ENV_IDS", "LADDER", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "PretrainConfig",
+           "DAGGER", "DAGGER_FINETUNE", "dagger_finetune", "ENV_IDS", "LADDER", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "PretrainConfig",
            "MIN_DELTA",
            "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
            "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_number", "env_config", "with_changes",

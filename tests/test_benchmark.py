@@ -7,7 +7,7 @@ import shutil
 import pytest
 
 from dronekt.pipeline.benchmark import check_source, grid_status, plan, run_grid
-from dronekt.pipeline.config import DAGGER, PRESETS, env_config, ppo_config, pretrain_config
+from dronekt.pipeline.config import DAGGER, PRESETS, dagger_finetune, env_config, ppo_config, pretrain_config
 from dronekt.viz.report import build_report, load_results, mean_seconds
 
 
@@ -154,7 +154,8 @@ def test_a_dagger_cell_counts_its_rounds_and_warms_up_the_critic(tiny_dataset, t
     manifest = json.loads((tiny_dataset / "manifest.json").read_text())
     relabel = json.loads((runs / "dagger" / "pretrain" / "depth" / "s0" / "round-1" / "dataset" /
                           "manifest.json").read_text())
-    assert r["method"] == "dagger" and all(r[k] == v for k, v in DAGGER["finetune"].items())
+    assert r["method"] == "dagger" and all(r[k] == v for k, v in dagger_finetune("depth").items())
+    assert "anneal" not in r  # annealing is RGB's alone
     assert [x["round"] for x in r["rounds"]] == list(range(1, DAGGER["pretrain"]["rounds"] + 1))
     # Every env step counts: the source's dataset, the agent's own flights, and Phase 3.
     assert r["relabel_steps"] == relabel["counts"]["steps"] > 0
@@ -167,6 +168,13 @@ def test_a_dagger_cell_counts_its_rounds_and_warms_up_the_critic(tiny_dataset, t
     dagger = json.loads((runs / "dagger" / "pretrain" / "depth" / "s0" / "summary.json").read_text())
     assert dagger["rounds"][0]["from"] == str(runs / "pretrain" / "depth" / "s0") and not paper["rounds"][1:]
     assert r["pretrain_seconds"] == dagger["wall_seconds"] > paper["wall_seconds"]
+
+
+def test_dagger_anneals_rgb_alone():
+    # Annealing halved RGB's Phase 3 and lengthened depth's and RGB-D's (docs/dagger.md).
+    assert dagger_finetune("rgb")["anneal"] > 0
+    assert "anneal" not in dagger_finetune("depth") and "anneal" not in dagger_finetune("rgbd")
+    assert all(dagger_finetune(s)["critic_warmup"] == DAGGER["finetune"]["critic_warmup"] for s in ("depth", "rgb"))
 
 
 def test_runner_skips_finished_runs_and_redoes_half_finished_ones(tmp_path):
