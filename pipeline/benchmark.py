@@ -10,6 +10,7 @@ run folder (or phase) is reused only if its config.json has the settings the gri
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 import shutil
@@ -343,8 +344,11 @@ def _phase2_progress(run: Path) -> str:
     where, metrics = ("Phase 2", run / "logs" / "metrics.csv")
     if rounds:
         where, metrics = (f"Phase 2, round {rounds[-1].name.split('-')[1]}", rounds[-1] / "logs" / "metrics.csv")
-    epochs = [line.split(",", 1)[0] for line in metrics.read_text().splitlines()[1:]] if metrics.is_file() else []
-    if epochs and epochs[-1]:
+    epochs = []
+    if metrics.is_file():  # Lightning's CSVLogger; rows of the learning rate alone have no epoch
+        with open(metrics, newline="") as f:
+            epochs = [row["epoch"] for row in csv.DictReader(f) if row.get("epoch")]
+    if epochs:
         return f"{where}, epoch {int(epochs[-1]) + 1}"
     return f"{where}, its agent flying" if rounds else f"{where}, started"
 

@@ -67,6 +67,14 @@ def _collect_shard_task(job, description: dict, cfg: dict, source: bytes, actor:
         return entry, episodes, Path(tmp, job.shard).read_bytes()
 
 
+def failure(err: Exception) -> str:
+    """A failed Ray task's reason in one line: its own exception's type and last line (a RayTaskError
+    wraps the task's exception, whose traceback ends with that line)."""
+    cause = getattr(err, "cause", None) or err
+    last = (str(cause).strip().splitlines() or [""])[-1]
+    return f"{type(cause).__name__}: {last[:300]}" if last else type(cause).__name__
+
+
 def write_shard(root: Path, entry: dict[str, Any], data: bytes) -> None:
     """A shard's bytes from a worker, written as the local writer does: under `<name>.tmp`, synced,
     checked against its entry, then renamed, so that no half file ever has a final name."""
@@ -109,8 +117,7 @@ def collect_shards(address: str, root: Path, args: list[tuple], workers: int) ->
         except ray.exceptions.RayError as err:
             for ref in running:
                 ray.cancel(ref, force=True)
-            first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-            raise DatasetError(f"{root / job.shard}: its Ray task failed ({type(err).__name__}: {first[:200]}); "
+            raise DatasetError(f"{root / job.shard}: its Ray task failed ({failure(err)}); "
                                "the shards written so far are kept, `dronekt collect --resume` collects the "
                                "rest") from None
         write_shard(root, entry, data)
@@ -180,14 +187,12 @@ def run_jobs(address: str, graph: dict[tuple, tuple[tuple, ...]], settings: dict
         try:
             result = ray.get(ref)
         except ray.exceptions.RayError as err:
-            cause = getattr(err, "cause", None) or err
-            first = (str(cause).strip().splitlines() or [type(cause).__name__])[-1]
             tries[job] += 1
             if tries[job] <= retries:
-                log(f"retry {describe(job)}: {type(cause).__name__}: {first[:300]}")
+                log(f"retry {describe(job)}: {failure(err)}")
                 pending[job] = graph[job]
             else:
-                failed[job] = f"{type(cause).__name__}: {first[:300]}"
+                failed[job] = failure(err)
                 log(f"failed {describe(job)} after {tries[job]} tries: {failed[job]}")
             continue
         finished.add(job)

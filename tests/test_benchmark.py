@@ -170,6 +170,24 @@ def test_a_dagger_cell_counts_its_rounds_and_warms_up_the_critic(tiny_dataset, t
     assert r["pretrain_seconds"] == dagger["wall_seconds"] > paper["wall_seconds"]
 
 
+def test_status_reads_phase_2s_epoch_from_lightnings_metrics(tmp_path):
+    runs = tmp_path / "runs"
+    logs = runs / "dagger" / "pretrain" / "rgb" / "s0" / "logs"
+    logs.mkdir(parents=True)
+    rows = ["epoch,lr-Adam,step,val/loss", ",1e-05,0,", "0,,49,3.2", ",2e-05,50,", "1,,99,2.9", ",3e-05,100,"]
+    (logs / "metrics.csv").write_text("\n".join(rows) + "\n")
+
+    def status() -> str:
+        return grid_status(1, ("search-rgb",), ("dagger",), runs, tmp_path / "results")[0]
+
+    assert status() == "begun    dagger search-rgb seed 0: Phase 2, epoch 2"  # the last epoch logged, 1-based
+    (logs.parent / "round-1").mkdir()
+    assert status() == "begun    dagger search-rgb seed 0: Phase 2, round 1, its agent flying"
+    (logs.parent / "round-1" / "logs").mkdir()
+    (logs.parent / "round-1" / "logs" / "metrics.csv").write_text("\n".join(rows[:3]) + "\n")
+    assert status() == "begun    dagger search-rgb seed 0: Phase 2, round 1, epoch 1"
+
+
 def test_dagger_anneals_rgb_alone():
     # Annealing halved RGB's Phase 3 and lengthened depth's and RGB-D's (docs/dagger.md).
     assert dagger_finetune("rgb")["anneal"] > 0
