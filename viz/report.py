@@ -325,9 +325,9 @@ def table2(rs, runs, transfer_rows) -> list[str]:
               "file predates them. " + when(rs), ""]
     if any(r["method"] == "dagger" for r in rs):
         lines += ["Rows \"SENSOR, dagger\": the method beyond the paper (docs/dagger.md, settings in "
-                  "`dronekt.pipeline.config.DAGGER`): the same dataset and Phase 2 fit, then relabel rounds (the agent "
-                  "flies, the source labels its states), the policy sharpened to a temperature, and Phase 3's "
-                  "aids (a critic warm-up). Its steps count the rounds' flights, its Phase 2 seconds the fit's, "
+                  "`dronekt.pipeline.config.DAGGER` and `dagger_finetune`): the same dataset and Phase 2 fit, then relabel "
+                  "rounds (the agent flies, the source labels its states), the policy sharpened to a temperature, "
+                  "and Phase 3's aids (a critic warm-up; for RGB also the temperature annealed back to 1). Its steps count the rounds' flights, its Phase 2 seconds the fit's, "
                   "the rounds' flights and their fits, and Table 5 gives its agent after the last round.", ""]
     return lines
 
