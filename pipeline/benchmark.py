@@ -81,10 +81,14 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+# Settings added after runs were recorded, with the value that behaves as the code before them did.
+ADDED_LATER: dict[str, Any] = {"gap_labels": "source"}
+
+
 def check_settings(run_dir: Path, expected: dict[str, Any]) -> None:
     """A finished run folder is reused only if its config.json has the settings this grid asks for:
     a default changed since (e.g. Phase 2's min_delta) would otherwise mix two settings in one table."""
-    recorded = _flat(read_json(run_dir / "config.json"))
+    recorded = {**ADDED_LATER, **_flat(read_json(run_dir / "config.json"))}
     expected = json.loads(json.dumps(expected))  # as config.json holds it: tuples become lists
     diff = [f"{k} {recorded.get(k, 'not recorded')!r} (grid: {v!r})" for k, v in _flat(expected).items()
             if k not in recorded or recorded[k] != v]

@@ -271,6 +271,9 @@ class PretrainConfig:
     round_episodes: int = 100
     round_epochs: int = 10  # each round's cosine schedule
     gap_weight: float = 1.0  # policy-loss weight of relabelled states whose frames never show the target
+    # The policy labels of states whose frames never show the target: the source's own ("source"), or
+    # ("marginal") its action distribution averaged over the target's bearing, which the student cannot see
+    gap_labels: Literal["source", "marginal"] = "source"
     eval_episodes: int = 100  # the pre-trained agent's success rate (Table 5); 0: none
 
     def __post_init__(self) -> None:
@@ -284,6 +287,8 @@ class PretrainConfig:
         if not isinstance(self.warmup_epochs, int) or not 0 <= self.warmup_epochs < limit:
             raise ConfigError(f"pretrain warmup_epochs must be an integer below schedule_epochs and round_epochs "
                               f"({limit}), got {self.warmup_epochs!r}")
+        if self.gap_labels not in ("source", "marginal"):
+            raise ConfigError(f"pretrain gap_labels must be 'source' or 'marginal', got {self.gap_labels!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"unknown lr_schedule {self.lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
         if not isinstance(self.eval_episodes, int) or self.eval_episodes < 0:

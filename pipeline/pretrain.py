@@ -44,7 +44,7 @@ from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
 from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.policies import logits_and_value, sharpen
 from dronekt.pipeline.runinfo import cpu_seconds, machine, read_json, same_agent, start_run, sum_or_none, write_json
-from dronekt.pipeline.train import build_model, evaluate, save_agent
+from dronekt.pipeline.train import build_model, evaluate, load_agent, save_agent
 from dronekt.pipeline.views import stack_index, target_in_view
 
 
@@ -86,11 +86,13 @@ class TransferDataModule(L.LightningDataModule):
     an episode trained on into validation.
     `gap_weight` weighs the policy loss of relabelled samples whose frames never show the target:
     there the source turns towards a target the student cannot see (the imitation gap).
+    `gap_labels` "marginal" replaces the policy labels of every such sample by the source's action
+    distribution averaged over the target's bearing (marginal_logits); "source" keeps its own.
     """
 
     def __init__(self, datasets: str | Path | Sequence[str | Path], sensor: str, batch_size: int = 256,
                  val_fraction: float = 0.1, seed: int = 0, frame_stack: int | None = None,
-                 gap_weight: float = 1.0) -> None:
+                 gap_weight: float = 1.0, gap_labels: str = "source") -> None:
         super().__init__()
         self.paths = [Path(datasets)] if isinstance(datasets, (str, Path)) else [Path(d) for d in datasets]
         if not self.paths:
@@ -104,6 +106,9 @@ class TransferDataModule(L.LightningDataModule):
         self.val_fraction = val_fraction
         self.seed = seed
         self.gap_weight = check_number("gap_weight", gap_weight, zero=True)
+        if gap_labels not in ("source", "marginal"):
+            raise ConfigError(f"gap_labels must be 'source' or 'marginal', got {gap_labels!r}")
+        self.gap_labels = gap_labels
         self.datasets = [Dataset(p) for p in self.paths]
         first = self.datasets[0].env_config
         # The target task's config: the datasets' world with this stack depth (EnvConfig checks it).
@@ -148,7 +153,7 @@ class TransferDataModule(L.LightningDataModule):
         if self.loaded:
             return
         t0 = time.perf_counter()
-        frames, stacks, logits, values, is_val, seen, relabel, offset = [], [], [], [], [], [], [], 0
+        frames, stacks, logits, values, is_val, seen, relabel, nav, offset = [], [], [], [], [], [], [], [], 0
         for ds, val_episodes in zip(self.datasets, self.val_episodes):
             f = ds.load()  # one pass over the shards for both splits
             if not (np.isfinite(f.logits).all() and np.isfinite(f.value).all()):
@@ -163,6 +168,7 @@ class TransferDataModule(L.LightningDataModule):
             stacks.append(stack + offset)
             logits.append(f.logits)
             values.append(f.value)
+            nav.append(f.source_obs)
             is_val.append(np.isin(f.episode, val_episodes))
             offset += len(f.episode)
         # NCHW, C-contiguous: batch() gathers whole frames as rows of (N, C*H*W).
@@ -171,6 +177,11 @@ class TransferDataModule(L.LightningDataModule):
         self.logits, self.value = torch.from_numpy(np.concatenate(logits)), torch.from_numpy(np.concatenate(values))
         self.seen, self.relabel = torch.from_numpy(np.concatenate(seen)), torch.from_numpy(np.concatenate(relabel))
         self.weight = torch.where(self.relabel & ~self.seen, self.gap_weight, 1.0).float()
+        if self.gap_labels == "marginal":
+            hidden = ~self.seen
+            source, _ = load_agent(dataset_source(self.datasets[0]))
+            self.logits[hidden] = torch.from_numpy(marginal_logits(source, np.concatenate(nav)[hidden.numpy()],
+                                                                   self.logits[hidden].numpy()))
         val = np.concatenate(is_val)
         self.train_rows = torch.from_numpy(np.flatnonzero(~val))
         self.val_rows = torch.from_numpy(np.flatnonzero(val))
@@ -192,6 +203,25 @@ class TransferDataModule(L.LightningDataModule):
 
     def val_dataloader(self):
         return Batches(self, self.val_rows, 1024, shuffle=False, seed=self.seed)
+
+
+def marginal_logits(source, nav: np.ndarray, logits: np.ndarray, bearings: int = 36) -> np.ndarray:
+    """(N, A) logits of the source's action distribution at each state of `nav` (its views) averaged
+    over `bearings` target bearings spread evenly around the drone: what the source does there not
+    knowing where the target is (its way round the obstacles it sees, and its turns on average),
+    which the student's frames can tell. The logits are log-probabilities shifted to the mean of
+    the source's own `logits` at each state, as eq. 2's squared error compares logits, not their
+    softmax."""
+    turns = np.linspace(-1.0, 1.0, bearings, endpoint=False, dtype=np.float32)  # bearing / pi
+    out = np.empty_like(logits)
+    for start in range(0, len(nav), 2048):
+        x = np.repeat(nav[start:start + 2048, None], bearings, 1)  # (n, K, D)
+        x[..., -1] = turns  # the view's last entry is the bearing (views.nav_view)
+        with torch.no_grad():
+            lg, _ = logits_and_value(source.policy, torch.from_numpy(x.reshape(-1, nav.shape[1])))
+        p = torch.softmax(lg.float(), -1).view(len(x), bearings, -1).mean(1)
+        out[start:start + 2048] = p.clamp_min(1e-8).log().numpy()
+    return out - out.mean(-1, keepdims=True) + logits.mean(-1, keepdims=True)
 
 
 def build_policy(task: str, cfg: EnvConfig, arch: str, seed: int, share_features: bool = False):
@@ -433,7 +463,7 @@ def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: Pretrain
     folder = out / f"round-{k}"
     flown = Dataset(fly_round(model, fs.temperature, source, folder, fs.round_episodes, seed, k, workers))
     dm = TransferDataModule([*dm.paths, flown.root], dm.sensor, batch_size=dm.batch_size, seed=seed,
-                            frame_stack=dm.frame_stack, gap_weight=dm.gap_weight)
+                            frame_stack=dm.frame_stack, gap_weight=dm.gap_weight, gap_labels=dm.gap_labels)
     fitted = fit(model.policy, dm, folder, dataclasses.replace(fs, schedule_epochs=fs.round_epochs), progress)
     return dm, {"round": k, "dataset": str(flown.root), "episodes": len(flown.episodes), "steps": len(flown),
                 "flight_success_rate": flown.manifest["success_rate"],
@@ -500,7 +530,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
         raise ConfigError("pretrain round0 does not go with init: round0 is the fit that init would start from")
     t0, cpu0 = time.perf_counter(), cpu_seconds()
     dm = TransferDataModule(dataset, sensor, batch_size=settings.batch_size, seed=seed, frame_stack=frame_stack,
-                            gap_weight=settings.gap_weight)
+                            gap_weight=settings.gap_weight, gap_labels=settings.gap_labels)
     cfg = _world(dm, env_cfg)
     earlier = check_round0(round0, dm, seed) if round0 is not None else {}
     source = dataset_source(dm.datasets[0]) if settings.rounds else None

@@ -10,7 +10,7 @@ import torch
 from dronekt.pipeline.dataset import Dataset
 from dronekt.pipeline.finetune import pretrained_run
 from dronekt.pipeline.policies import logits_and_value
-from dronekt.pipeline.pretrain import PretrainModule, TransferDataModule, pretrain, val_losses
+from dronekt.pipeline.pretrain import PretrainModule, TransferDataModule, marginal_logits, pretrain, val_losses
 from dronekt.pipeline.runinfo import SEED_BASE
 from dronekt.pipeline.train import load_agent
 from dronekt.pipeline.views import target_in_view
@@ -119,6 +119,32 @@ def test_the_gap_weight_drops_relabelled_states_that_hide_the_target(round_run, 
     assert policy_loss == pytest.approx(float(each[~hidden].mean()), rel=1e-5)
     with pytest.raises(ValueError, match="gap_weight"):
         TransferDataModule(paths, "depth", gap_weight=-1.0)
+
+
+def test_marginal_labels_are_the_sources_actions_averaged_over_the_bearing(tiny_dataset, tiny_source):
+    source, _ = load_agent(tiny_source)
+    plain, dm = TransferDataModule(tiny_dataset, "depth"), TransferDataModule(tiny_dataset, "depth", gap_labels="marginal")
+    plain.setup(), dm.setup()
+    hidden = ~dm.seen
+    assert hidden.any() and dm.seen.any()
+    assert torch.equal(dm.logits[dm.seen], plain.logits[dm.seen])  # where the target shows: the source's own
+    assert not torch.allclose(dm.logits[hidden], plain.logits[hidden])
+    # By hand for one hidden state: the mean of the source's softmax over 36 bearings around the drone.
+    row = int(hidden.nonzero()[0, 0])
+    nav = Dataset(tiny_dataset).load().source_obs[row]
+    views = np.repeat(nav[None], 36, 0)
+    views[:, -1] = np.arange(36) / 18 - 1
+    with torch.no_grad():
+        p = torch.softmax(logits_and_value(source.policy, torch.from_numpy(views))[0], -1).mean(0)
+    assert torch.allclose(torch.softmax(dm.logits[row], -1), p, atol=1e-5)
+    assert dm.logits[row].mean() == pytest.approx(float(plain.logits[row].mean()), abs=1e-5)  # eq. 2's offset kept
+    # The label cannot tell where the target is: another bearing in the source's view gives the same.
+    turned = nav.copy()[None]
+    turned[0, -1] = -turned[0, -1] + 0.3
+    assert np.allclose(marginal_logits(source, turned, plain.logits[row][None].numpy()), dm.logits[row].numpy(),
+                       atol=1e-5)
+    with pytest.raises(ValueError, match="gap_labels"):
+        TransferDataModule(tiny_dataset, "depth", gap_labels="mean")
 
 
 def test_target_in_view_agrees_with_the_bearing(tiny_dataset):
