@@ -163,18 +163,31 @@ def method_dir(runs: Path, method: str) -> Path:
     return runs if method == "proposed" else runs / method
 
 
-def source_dir(runs: Path) -> Path:
-    """The grid's source agent: the navigation baseline of seed 0."""
-    return baseline_dir(runs, "navigation", 0)
+def source_dir(runs: Path, source: str | Path | None = None) -> Path:
+    """The grid's source agent: `source`, a navigation run trained apart (e.g. on past the rule, to a
+    higher success rate: docs/dagger.md, "A better teacher"), else the navigation baseline of seed 0."""
+    return Path(source) if source is not None else baseline_dir(runs, "navigation", 0)
+
+
+def check_source_run(source: str | Path) -> None:
+    """A source given to the grid is a finished navigation run, before any run starts."""
+    summary = Path(source) / "summary.json"
+    if not summary.is_file():
+        raise GridError(f"{summary}: no such file; --source takes a finished `dronekt train --task navigation` "
+                        "run folder")
+    task = read_json(summary).get("task")
+    if task != "navigation":
+        raise GridError(f"{source}: a run of task {task!r}; the source agent is a navigation run")
 
 
 def dataset_cell(seed: int, runs: Path, results: Path, config: str, max_steps: int | None, episodes: int,
-                 workers: int) -> Path:
-    """Seed's dataset, flown by the source (trained first if it is not), serving all three sensors."""
+                 workers: int, source: str | None = None) -> Path:
+    """Seed's dataset, flown by the source (the navigation baseline trained first if it is not, or
+    `source`), serving all three sensors."""
     from dronekt.pipeline.collect import collect
 
-    source = source_dir(runs)
-    if not (source / "summary.json").exists():
+    given, source = source, source_dir(runs, source)
+    if given is None and not (source / "summary.json").exists():
         run_baseline("navigation", 0, runs, results, config, max_steps)
     dataset = runs / "datasets" / f"s{seed}"
     manifest = read_json(dataset / "manifest.json") if (dataset / "manifest.json").exists() else {}
@@ -184,14 +197,14 @@ def dataset_cell(seed: int, runs: Path, results: Path, config: str, max_steps: i
 
 
 def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path, config: str,
-                 max_steps: int | None, episodes: int, workers: int) -> dict:
+                 max_steps: int | None, episodes: int, workers: int, source: str | None = None) -> dict:
     """One cell of a transfer method: "proposed" (the paper's three phases) or "dagger" (the same
     dataset, then Phase 2's relabel rounds and Phase 3's aids: config.DAGGER, dagger_finetune), each in its
     own run folders."""
     from dronekt.pipeline.finetune import finetune
 
-    dataset = dataset_cell(seed, runs, results, config, max_steps, episodes, workers)
-    source = source_dir(runs)
+    dataset = dataset_cell(seed, runs, results, config, max_steps, episodes, workers, source)
+    source = source_dir(runs, source)
     source_weights = check_source(dataset, source)
     pre = pretrain_cell(runs, "proposed", dataset, sensor, seed, config, workers)
     folders = method_dir(runs, method)
@@ -222,7 +235,8 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
               "pretrain_temperature": pre_config.get("temperature", 1.0), "config": config,
               "env": _world(fine), "curve": _curve(fine), "cpu_steal": s.get("cpu_steal"), "machine": s["machine"],
               "git_revision": _revision(fine), "pretrain_git_revision": _revision(pre),
-              "source_weights_sha256": source_weights,
+              "source_weights_sha256": source_weights, "source_run": str(source),
+              "source_success_threshold": read_json(source / "config.json").get("ppo", {}).get("success_threshold"),
               "finished_utc": finished_utc(fine)}
     write_json(result_path(results, method, f"search-{sensor}", seed), result)
     return result
@@ -246,26 +260,26 @@ Job = tuple[str, str, int]  # (method, task, seed); method "dataset" is Phase 1 
 
 
 def run_job(job: Job, runs: Path, results: Path, config: str, max_steps: int | None, episodes: int,
-            workers: int) -> dict | None:
+            workers: int, source: str | None = None) -> dict | None:
     """One job of the grid, here or on a Ray worker: its result (None for a dataset)."""
     method, task, seed = job
     if method == "baseline":
         return run_baseline(task, seed, runs, results, config, max_steps)
     if method == "dataset":
-        dataset_cell(seed, runs, results, config, max_steps, episodes, workers)
+        dataset_cell(seed, runs, results, config, max_steps, episodes, workers, source)
         return None
     return run_transfer(method, task.removeprefix("search-"), seed, runs, results, config, max_steps, episodes,
-                        workers)
+                        workers, source)
 
 
-def dependencies(jobs: list[Job], runs: Path) -> dict[Job, tuple[Job, ...]]:
+def dependencies(jobs: list[Job], runs: Path, source: str | None = None) -> dict[Job, tuple[Job, ...]]:
     """What each job must wait for on a cluster, in an order that lists a job after what it needs:
     a seed's dataset waits for the source agent, the transfer cells for their seed's dataset, and a
     dagger cell for the proposed cell whose Phase 2 is its round 0 (they would fit it twice at once)."""
     source: Job = ("baseline", "navigation", 0)
     graph: dict[Job, tuple[Job, ...]] = {}
     transfers = [job for job in jobs if job[0] != "baseline"]
-    needs_source = bool(transfers) and not (source_dir(runs) / "summary.json").exists()
+    needs_source = bool(transfers) and source is None and not (source_dir(runs) / "summary.json").exists()
     if needs_source:
         graph[source] = ()
     for job in jobs:
@@ -288,9 +302,10 @@ def job_cpus(job: Job, config: str, workers: int) -> int:
 def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str | Path = "runs/benchmark",
              results: str | Path = RESULTS, config: str = "default", max_steps: int | None = None,
              episodes: int = 300, workers: int = WORKERS, methods: tuple[str, ...] = PAPER_METHODS,
-             ray: str | None = None, log=print) -> list[dict[str, Any]]:
+             ray: str | None = None, source: str | Path | None = None, log=print) -> list[dict[str, Any]]:
     """The grid's runs not finished yet, one after another, or with `ray` ("local", "auto" or HOST:PORT)
-    as Ray tasks, as many at a time as the cluster's CPUs allow (pipeline.cluster.run_jobs)."""
+    as Ray tasks, as many at a time as the cluster's CPUs allow (pipeline.cluster.run_jobs).
+    `source`: a navigation run folder to use as the source agent instead of the navigation baseline."""
     runs, results = Path(runs), Path(results)
     results.mkdir(parents=True, exist_ok=True)
     unknown = sorted(set(tasks) - set(BASELINE_TASKS))
@@ -300,6 +315,9 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
     if unknown:
         raise ConfigError(f"unknown benchmark method(s) {unknown}; choose from {list(METHODS)}")
     preset(config)  # an unknown preset fails here, before any run
+    if source is not None:
+        check_source_run(source)
+        source = str(source)
     jobs = []
     for method, task, seed in plan(seeds, tasks, methods):
         path = result_path(results, method, task, seed)
@@ -308,11 +326,11 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
         else:
             jobs.append((method, task, seed))
     settings = dict(runs=runs, results=results, config=config, max_steps=max_steps, episodes=episodes,
-                    workers=workers)
+                    workers=workers, source=source)
     if ray is not None:
         from dronekt.pipeline.cluster import run_jobs
 
-        graph = dependencies(jobs, runs)
+        graph = dependencies(jobs, runs, source)
         return run_jobs(ray, graph, settings, {job: job_cpus(job, config, workers) for job in graph}, log)
     done = []
     for job in jobs:

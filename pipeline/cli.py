@@ -386,6 +386,8 @@ class Benchmark:
     ray: str | None = None
     """each run as a Ray task: local (a Ray instance started for this command), auto or HOST:PORT (a cluster;
     --runs on storage every node mounts)"""
+    source: str | None = None
+    """run: a navigation run folder as the source agent instead of the navigation baseline of seed 0"""
     out: str = "reports/REPORT.md"
     """report: the Markdown file to write"""
 
@@ -395,7 +397,7 @@ class Benchmark:
 
             run_grid(self.seeds, self.tasks, runs=self.runs, results=self.results, config=self.config,
                      max_steps=self.max_steps, episodes=self.episodes, workers=self.workers, methods=self.methods,
-                     ray=self.ray, log=lambda line: print(line, flush=True))
+                     ray=self.ray, source=self.source, log=lambda line: print(line, flush=True))
         elif self.action == "status":
             from dronekt.pipeline.benchmark import grid_status
 

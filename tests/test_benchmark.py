@@ -7,6 +7,7 @@ import shutil
 import pytest
 
 from dronekt.pipeline.benchmark import check_source, grid_status, plan, run_grid
+from dronekt.pipeline.errors import GridError
 from dronekt.pipeline.config import DAGGER, PRESETS, dagger_finetune, env_config, ppo_config, pretrain_config
 from dronekt.viz.report import build_report, load_results, mean_seconds
 
@@ -168,6 +169,19 @@ def test_a_dagger_cell_counts_its_rounds_and_warms_up_the_critic(tiny_dataset, t
     dagger = json.loads((runs / "dagger" / "pretrain" / "depth" / "s0" / "summary.json").read_text())
     assert dagger["rounds"][0]["from"] == str(runs / "pretrain" / "depth" / "s0") and not paper["rounds"][1:]
     assert r["pretrain_seconds"] == dagger["wall_seconds"] > paper["wall_seconds"]
+
+
+def test_a_source_trained_apart_flies_the_grids_datasets(tiny_dataset, tiny_source, tmp_path):
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    with pytest.raises(GridError, match="summary.json"):  # refused before any run
+        run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),
+                 source=tmp_path / "nowhere", log=lambda _: None)
+    assert not runs.exists()
+    shutil.copytree(tiny_dataset, runs / "datasets" / "s0")  # the tiny source's
+    [r] = run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),
+                   workers=1, source=tiny_source, log=lambda _: None)
+    assert r["source_run"] == str(tiny_source) and not (runs / "baseline").exists()  # no navigation baseline trained
+    assert r["source_success_threshold"] == ppo_config("tiny").success_threshold
 
 
 def test_status_reads_phase_2s_epoch_from_lightnings_metrics(tmp_path):
