@@ -186,9 +186,9 @@ def dataset_cell(seed: int, runs: Path, results: Path, config: str, max_steps: i
     `source`), serving all three sensors."""
     from dronekt.pipeline.collect import collect
 
-    given, source = source, source_dir(runs, source)
-    if given is None and not (source / "summary.json").exists():
+    if source is None and not (source_dir(runs) / "summary.json").exists():
         run_baseline("navigation", 0, runs, results, config, max_steps)
+    source = source_dir(runs, source)
     dataset = runs / "datasets" / f"s{seed}"
     manifest = read_json(dataset / "manifest.json") if (dataset / "manifest.json").exists() else {}
     if not manifest.get("complete"):
@@ -276,19 +276,19 @@ def dependencies(jobs: list[Job], runs: Path, source: str | None = None) -> dict
     """What each job must wait for on a cluster, in an order that lists a job after what it needs:
     a seed's dataset waits for the source agent, the transfer cells for their seed's dataset, and a
     dagger cell for the proposed cell whose Phase 2 is its round 0 (they would fit it twice at once)."""
-    source: Job = ("baseline", "navigation", 0)
+    trainer: Job = ("baseline", "navigation", 0)  # trains the source, unless one is given
     graph: dict[Job, tuple[Job, ...]] = {}
     transfers = [job for job in jobs if job[0] != "baseline"]
     needs_source = bool(transfers) and source is None and not (source_dir(runs) / "summary.json").exists()
     if needs_source:
-        graph[source] = ()
+        graph[trainer] = ()
     for job in jobs:
         method, task, seed = job
         if method == "baseline":
             graph.setdefault(job, ())
             continue
         dataset: Job = ("dataset", "datasets", seed)
-        graph.setdefault(dataset, (source,) if needs_source else ())
+        graph.setdefault(dataset, (trainer,) if needs_source else ())
         proposed: Job = ("proposed", task, seed)
         graph[job] = (proposed,) if method == "dagger" and proposed in jobs else (dataset,)
     return graph

@@ -44,6 +44,16 @@ def with_changes(settings: Any, changes: dict[str, Any], what: str) -> Any:
     return dataclasses.replace(settings, **changes)
 
 
+GAP_LABELS = ("source", "marginal")  # PretrainConfig.gap_labels
+
+
+def check_gap_labels(value: Any) -> str:
+    """`value` if it is one of GAP_LABELS, else a ValueError naming it."""
+    if value not in GAP_LABELS:
+        raise ConfigError(f"pretrain gap_labels must be one of {list(GAP_LABELS)}, got {value!r}")
+    return value
+
+
 def check_count(name: str, value: Any, zero: bool = False) -> int:
     """`value` if it is an integer of at least 1 (at least 0 with `zero`; not a bool), else a
     ValueError naming it."""
@@ -287,8 +297,7 @@ class PretrainConfig:
         if not isinstance(self.warmup_epochs, int) or not 0 <= self.warmup_epochs < limit:
             raise ConfigError(f"pretrain warmup_epochs must be an integer below schedule_epochs and round_epochs "
                               f"({limit}), got {self.warmup_epochs!r}")
-        if self.gap_labels not in ("source", "marginal"):
-            raise ConfigError(f"pretrain gap_labels must be 'source' or 'marginal', got {self.gap_labels!r}")
+        check_gap_labels(self.gap_labels)
         if self.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"unknown lr_schedule {self.lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
         if not isinstance(self.eval_episodes, int) or self.eval_episodes < 0:
@@ -401,5 +410,5 @@ __all__ = ["CollectConfig", "EPISODES_PER_SHARD", "ROUND_SEEDS",
            "DAGGER", "DAGGER_FINETUNE", "dagger_finetune", "ENV_IDS", "LADDER", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "PretrainConfig",
            "MIN_DELTA",
            "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
-           "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_number", "env_config", "with_changes",
+           "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_gap_labels", "check_number", "env_config", "with_changes",
            "ppo_config", "preset", "pretrain_config"]

@@ -33,6 +33,7 @@ from dronekt.pipeline.config import (
     EnvConfig,
     PretrainConfig,
     check_count,
+    check_gap_labels,
     check_number,
     env_config,
     ppo_config,
@@ -106,9 +107,7 @@ class TransferDataModule(L.LightningDataModule):
         self.val_fraction = val_fraction
         self.seed = seed
         self.gap_weight = check_number("gap_weight", gap_weight, zero=True)
-        if gap_labels not in ("source", "marginal"):
-            raise ConfigError(f"gap_labels must be 'source' or 'marginal', got {gap_labels!r}")
-        self.gap_labels = gap_labels
+        self.gap_labels = check_gap_labels(gap_labels)
         self.datasets = [Dataset(p) for p in self.paths]
         first = self.datasets[0].env_config
         # The target task's config: the datasets' world with this stack depth (EnvConfig checks it).

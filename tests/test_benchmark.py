@@ -6,7 +6,7 @@ import shutil
 
 import pytest
 
-from dronekt.pipeline.benchmark import check_source, grid_status, plan, run_grid
+from dronekt.pipeline.benchmark import check_source, dependencies, grid_status, plan, run_grid
 from dronekt.pipeline.errors import GridError
 from dronekt.pipeline.config import DAGGER, PRESETS, dagger_finetune, env_config, ppo_config, pretrain_config
 from dronekt.viz.report import build_report, load_results, mean_seconds
@@ -182,6 +182,15 @@ def test_a_source_trained_apart_flies_the_grids_datasets(tiny_dataset, tiny_sour
                    workers=1, source=tiny_source, log=lambda _: None)
     assert r["source_run"] == str(tiny_source) and not (runs / "baseline").exists()  # no navigation baseline trained
     assert r["source_success_threshold"] == ppo_config("tiny").success_threshold
+
+
+def test_on_a_cluster_datasets_wait_for_the_source_unless_one_is_given(tmp_path):
+    jobs = [("proposed", "search-depth", 0)]
+    trainer, dataset = ("baseline", "navigation", 0), ("dataset", "datasets", 0)
+    graph = dependencies(jobs, tmp_path)  # no source trained yet in these runs
+    assert graph[trainer] == () and graph[dataset] == (trainer,) and graph[jobs[0]] == (dataset,)
+    graph = dependencies(jobs, tmp_path, source=str(tmp_path / "nav"))
+    assert trainer not in graph and graph[dataset] == ()
 
 
 def test_status_reads_phase_2s_epoch_from_lightnings_metrics(tmp_path):
