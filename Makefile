@@ -10,6 +10,9 @@ EPISODES ?= 300
 WORKERS ?= $(shell nproc 2>/dev/null || echo 2)
 RUNS ?= runs
 SOURCE ?= $(RUNS)/source/navigation-$(CONFIG)-s$(SEED)
+# The source trains on past the stopping rule, as the grid's does (config.SOURCE_SUCCESS_THRESHOLD):
+# a better teacher makes better pre-trained agents (docs/dagger.md, "A better teacher").
+SOURCE_THRESHOLD ?= 0.96
 # Named by its source agent, which also gives the block of collection seeds.
 DATASET ?= datasets/navigation-$(CONFIG)-s$(SEED)
 PRETRAINED ?= $(RUNS)/pretrain/$(SENSOR)-$(ARCH)-$(CONFIG)-s$(SEED)
@@ -44,7 +47,8 @@ bench-ppo: install
 	$(DRONEKT) bench ppo --task search-$(SENSOR) --config $(CONFIG)
 
 source: install
-	$(DRONEKT) train --task navigation --seed $(SEED) --config $(CONFIG) --out $(SOURCE)
+	$(DRONEKT) train --task navigation --seed $(SEED) --config $(CONFIG) --success-threshold $(SOURCE_THRESHOLD) \
+		--out $(SOURCE)
 
 baseline: install
 	$(DRONEKT) train --task search-$(SENSOR) --seed $(SEED) --config $(CONFIG) \
@@ -56,7 +60,8 @@ schemas: install
 
 # The three phases; each trains what it needs first if it is not there (the source, a dataset, ...).
 $(SOURCE)/model.zip:
-	$(DRONEKT) train --task navigation --seed $(SEED) --config $(CONFIG) --out $(SOURCE)
+	$(DRONEKT) train --task navigation --seed $(SEED) --config $(CONFIG) --success-threshold $(SOURCE_THRESHOLD) \
+		--out $(SOURCE)
 
 collect: install $(SOURCE)/model.zip
 	$(DRONEKT) collect --source $(SOURCE) --seed $(SEED) --episodes $(EPISODES) --workers $(WORKERS) --out $(DATASET) \

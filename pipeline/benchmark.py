@@ -1,9 +1,9 @@
 """The paper's experiment grid, resumable: one result file per finished run under reports/results/.
 
 Cells: PPO from scratch (baseline) for navigation and the three target-search sensors
-(Table 1), and the proposed method for the three sensors (Tables 2-6): the navigation
-baseline of seed 0 is the source; each seed collects one dataset that serves all three
-sensors; each (sensor, seed) pre-trains and fine-tunes. A finished run leaves its result
+(Table 1), and the proposed method for the three sensors (Tables 2-6): the source is navigation,
+seed 0, trained on past the rule (config.SOURCE_SUCCESS_THRESHOLD); each seed collects one dataset
+that serves all three sensors; each (sensor, seed) pre-trains and fine-tunes. A finished run leaves its result
 file and is skipped on a re-run; a run interrupted half-way is deleted and redone; a finished
 run folder (or phase) is reused only if its config.json has the settings the grid asks for.
 """
@@ -21,6 +21,7 @@ from typing import Any
 from dronekt.pipeline.config import (
     DAGGER,
     FINETUNE_OVERRIDES,
+    SOURCE_SUCCESS_THRESHOLD,
     TASKS,
     WORKERS,
     CollectConfig,
@@ -117,7 +118,7 @@ def check_source(dataset: Path, source: Path) -> str:
     if not same_agent(zip_path, recorded):
         raise GridError(f"{dataset}: collected with another source agent (sha256 {recorded['sha256'][:12]}) than "
                          f"{source}; move the dataset away to collect it again with this source")
-    return weights_sha256(zip_path)
+    return recorded.get("weights_sha256") or weights_sha256(zip_path)  # same_agent compared them already
 
 
 def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, max_steps: int | None) -> dict:
@@ -164,9 +165,32 @@ def method_dir(runs: Path, method: str) -> Path:
 
 
 def source_dir(runs: Path, source: str | Path | None = None) -> Path:
-    """The grid's source agent: `source`, a navigation run trained apart (e.g. on past the rule, to a
-    higher success rate: docs/dagger.md, "A better teacher"), else the navigation baseline of seed 0."""
-    return Path(source) if source is not None else baseline_dir(runs, "navigation", 0)
+    """The grid's source agent: `source`, a navigation run trained apart, else the grid's own."""
+    return Path(source) if source is not None else runs / "source" / "navigation-s0"
+
+
+def train_source(runs: Path, results: Path, config: str, max_steps: int | None) -> dict:
+    """The grid's source agent: navigation, seed 0, PPO until SOURCE_SUCCESS_THRESHOLD holds for the
+    rule's iterations (or max_steps). Its result file says what it cost; no transfer total counts it,
+    as in the paper: the old task's agent is trained once, for every target."""
+    from dronekt.pipeline.train import train
+
+    out = _fresh(source_dir(runs), resumable=True)
+    env = env_config(config)
+    ppo = ppo_config(config, max_steps=max_steps, success_threshold=SOURCE_SUCCESS_THRESHOLD)
+    if (out / "summary.json").exists():  # max_steps only bounds it: a source that met its rule is reused under any
+        check_settings(out, {"task": "navigation", "seed": 0, "env": env.to_dict(),
+                             "ppo": {k: v for k, v in ppo.to_dict().items() if k != "max_steps"}})
+        s = read_json(out / "summary.json")
+    else:
+        s = train("navigation", 0, out, env, ppo, resume=True).summary
+    result = {"task": "navigation", "method": "source", "seed": 0, "converged": s["converged"],
+              "success_threshold": SOURCE_SUCCESS_THRESHOLD, "timesteps": s["timesteps"],
+              "wall_seconds": s["wall_seconds"], "cpu_seconds": s.get("cpu_seconds"), "iterations": s["iterations"],
+              "resumed": s.get("resumed", []), "config": config, "env": _world(out), "curve": _curve(out),
+              "machine": s["machine"], "git_revision": _revision(out), "finished_utc": finished_utc(out)}
+    write_json(result_path(results, "source", "navigation", 0), result)
+    return result
 
 
 def check_source_run(source: str | Path) -> None:
@@ -182,12 +206,12 @@ def check_source_run(source: str | Path) -> None:
 
 def dataset_cell(seed: int, runs: Path, results: Path, config: str, max_steps: int | None, episodes: int,
                  workers: int, source: str | None = None) -> Path:
-    """Seed's dataset, flown by the source (the navigation baseline trained first if it is not, or
-    `source`), serving all three sensors."""
+    """Seed's dataset, flown by the source (the grid's, trained first if it is not, or `source`),
+    serving all three sensors."""
     from dronekt.pipeline.collect import collect
 
-    if source is None and not (source_dir(runs) / "summary.json").exists():
-        run_baseline("navigation", 0, runs, results, config, max_steps)
+    if source is None and not (source_dir(runs) / "summary.json").exists():  # a dataset job run alone
+        train_source(runs, results, config, max_steps)
     source = source_dir(runs, source)
     dataset = runs / "datasets" / f"s{seed}"
     manifest = read_json(dataset / "manifest.json") if (dataset / "manifest.json").exists() else {}
@@ -256,7 +280,7 @@ def plan(seeds: int, tasks: tuple[str, ...], methods: tuple[str, ...] = PAPER_ME
     return [job for job in jobs if job[0] in methods]
 
 
-Job = tuple[str, str, int]  # (method, task, seed); method "dataset" is Phase 1 of a seed
+Job = tuple[str, str, int]  # (method, task, seed); "dataset": Phase 1 of a seed; "source": the grid's source
 
 
 def run_job(job: Job, runs: Path, results: Path, config: str, max_steps: int | None, episodes: int,
@@ -265,6 +289,8 @@ def run_job(job: Job, runs: Path, results: Path, config: str, max_steps: int | N
     method, task, seed = job
     if method == "baseline":
         return run_baseline(task, seed, runs, results, config, max_steps)
+    if method == "source":
+        return train_source(runs, results, config, max_steps)
     if method == "dataset":
         dataset_cell(seed, runs, results, config, max_steps, episodes, workers, source)
         return None
@@ -272,23 +298,23 @@ def run_job(job: Job, runs: Path, results: Path, config: str, max_steps: int | N
                         workers, source)
 
 
-def dependencies(jobs: list[Job], runs: Path, source: str | None = None) -> dict[Job, tuple[Job, ...]]:
+SOURCE_JOB: Job = ("source", "navigation", 0)  # the grid's source agent: train_source
+
+
+def dependencies(jobs: list[Job]) -> dict[Job, tuple[Job, ...]]:
     """What each job must wait for on a cluster, in an order that lists a job after what it needs:
-    a seed's dataset waits for the source agent, the transfer cells for their seed's dataset, and a
-    dagger cell for the proposed cell whose Phase 2 is its round 0 (they would fit it twice at once)."""
-    trainer: Job = ("baseline", "navigation", 0)  # trains the source, unless one is given
+    a seed's dataset waits for the source agent where the grid trains it (SOURCE_JOB in `jobs`), the
+    transfer cells for their seed's dataset, and a dagger cell for the proposed cell whose Phase 2 is
+    its round 0 (they would fit it twice at once)."""
     graph: dict[Job, tuple[Job, ...]] = {}
-    transfers = [job for job in jobs if job[0] != "baseline"]
-    needs_source = bool(transfers) and source is None and not (source_dir(runs) / "summary.json").exists()
-    if needs_source:
-        graph[trainer] = ()
+    trains_source = SOURCE_JOB in jobs
     for job in jobs:
         method, task, seed = job
-        if method == "baseline":
+        if method in ("baseline", "source"):
             graph.setdefault(job, ())
             continue
         dataset: Job = ("dataset", "datasets", seed)
-        graph.setdefault(dataset, (trainer,) if needs_source else ())
+        graph.setdefault(dataset, (SOURCE_JOB,) if trains_source else ())
         proposed: Job = ("proposed", task, seed)
         graph[job] = (proposed,) if method == "dagger" and proposed in jobs else (dataset,)
     return graph
@@ -305,7 +331,7 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
              ray: str | None = None, source: str | Path | None = None, log=print) -> list[dict[str, Any]]:
     """The grid's runs not finished yet, one after another, or with `ray` ("local", "auto" or HOST:PORT)
     as Ray tasks, as many at a time as the cluster's CPUs allow (pipeline.cluster.run_jobs).
-    `source`: a navigation run folder to use as the source agent instead of the navigation baseline."""
+    `source`: a navigation run folder to use as the source agent instead of the grid's own (train_source)."""
     runs, results = Path(runs), Path(results)
     results.mkdir(parents=True, exist_ok=True)
     unknown = sorted(set(tasks) - set(BASELINE_TASKS))
@@ -325,12 +351,15 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
             log(f"skip {method} {task} seed {seed}: {path} exists")
         else:
             jobs.append((method, task, seed))
+    transfers = any(job[0] != "baseline" for job in jobs)
+    if source is None and transfers and not result_path(results, *SOURCE_JOB).exists():
+        jobs.insert(0, SOURCE_JOB)  # its result file says what the transfer's teacher cost
     settings = dict(runs=runs, results=results, config=config, max_steps=max_steps, episodes=episodes,
                     workers=workers, source=source)
     if ray is not None:
         from dronekt.pipeline.cluster import run_jobs
 
-        graph = dependencies(jobs, runs, source)
+        graph = dependencies(jobs)
         return run_jobs(ray, graph, settings, {job: job_cpus(job, config, workers) for job in graph}, log)
     done = []
     for job in jobs:
@@ -396,7 +425,14 @@ def grid_status(seeds: int, tasks: tuple[str, ...], methods: tuple[str, ...], ru
     """A line per run of the grid: its result, how far a half-finished run got (from its folders),
     or that it waits; for a grid running in the background, or killed, before resuming it."""
     runs, results, lines = Path(runs), Path(results), []
-    for method, task, seed in plan(seeds, tasks, methods):
+    jobs = plan(seeds, tasks, methods)
+    if any(job[0] != "baseline" for job in jobs):  # the grid's source (none where --source gave one)
+        path, run = result_path(results, *SOURCE_JOB), source_dir(runs)
+        if path.is_file():
+            lines.append(f"done     {describe(SOURCE_JOB)}: {outcome(read_json(path))}")
+        elif run.is_dir():
+            lines.append(f"begun    {describe(SOURCE_JOB)}: {_ppo_progress(run)}")
+    for method, task, seed in jobs:
         name, path = describe((method, task, seed)), result_path(results, method, task, seed)
         if path.is_file():
             lines.append(f"done     {name}: {outcome(read_json(path))}")

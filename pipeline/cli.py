@@ -387,7 +387,7 @@ class Benchmark:
     """each run as a Ray task: local (a Ray instance started for this command), auto or HOST:PORT (a cluster;
     --runs on storage every node mounts)"""
     source: str | None = None
-    """run: a navigation run folder as the source agent instead of the navigation baseline of seed 0"""
+    """run: a navigation run folder as the source agent instead of the grid's own (runs/source/navigation-s0)"""
     out: str = "reports/REPORT.md"
     """report: the Markdown file to write"""
 

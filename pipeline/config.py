@@ -376,6 +376,12 @@ def preset(name: str) -> Preset:
 FINETUNE_OVERRIDES: dict[str, Any] = dict(learning_rate=1e-4, ent_coef=0.001, target_kl=0.03)
 
 
+# The grid's source agent trains on past the stopping rule, until this success rate holds for the
+# rule's 5 iterations: a better teacher lifted every sensor's pre-trained agent (docs/dagger.md, "A better
+# teacher": depth seed 0, 79 to 90 % zero-shot). The navigation baseline (PPO from scratch) keeps the rule.
+SOURCE_SUCCESS_THRESHOLD = 0.96
+
+
 # The `dagger` method of the grid (beyond the paper): the proposed method's dataset and Phase 2 fit
 # (round 0), then relabel rounds in Phase 2 (pretrain's keyword arguments) and fine-tuning aids in
 # Phase 3 (finetune's). Chosen in docs/dagger.md, "Measurements": the agent, sharpened to T = 0.5,
@@ -406,9 +412,8 @@ def pretrain_config(name: str = "default", **method: Any) -> PretrainConfig:
     return PretrainConfig(**{**method, **preset(name).pretrain})
 
 
-__all__ = ["CollectConfig", "EPISODES_PER_SHARD", "ROUND_SEEDS",
-           "DAGGER", "DAGGER_FINETUNE", "dagger_finetune", "ENV_IDS", "LADDER", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "PretrainConfig",
-           "MIN_DELTA",
-           "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
-           "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_gap_labels", "check_number", "env_config", "with_changes",
-           "ppo_config", "preset", "pretrain_config"]
+__all__ = ["CollectConfig", "EPISODES_PER_SHARD", "ROUND_SEEDS", "DAGGER", "DAGGER_FINETUNE", "dagger_finetune",
+           "ENV_IDS", "LADDER", "SOURCE_SUCCESS_THRESHOLD", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig",
+           "PretrainConfig", "MIN_DELTA", "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
+           "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_gap_labels", "check_number", "env_config",
+           "with_changes", "ppo_config", "preset", "pretrain_config"]

@@ -167,7 +167,8 @@ class TransferDataModule(L.LightningDataModule):
             stacks.append(stack + offset)
             logits.append(f.logits)
             values.append(f.value)
-            nav.append(f.source_obs)
+            if self.gap_labels == "marginal":  # the source's views, to label the hidden states with
+                nav.append(f.source_obs)
             is_val.append(np.isin(f.episode, val_episodes))
             offset += len(f.episode)
         # NCHW, C-contiguous: batch() gathers whole frames as rows of (N, C*H*W).

@@ -21,12 +21,14 @@ def layout():
 
 @pytest.fixture(scope="session")
 def tiny_source(tmp_path_factory):
-    """A navigation source agent on the tiny world (barely trained: labels need not be good here)."""
-    from dronekt.pipeline.config import env_config, ppo_config
+    """A navigation source agent on the tiny world (barely trained: labels need not be good here), under
+    the grid's source settings, so that a grid reuses it as its own."""
+    from dronekt.pipeline.config import SOURCE_SUCCESS_THRESHOLD, env_config, ppo_config
     from dronekt.pipeline.train import train
 
     out = tmp_path_factory.mktemp("source") / "navigation"
-    return train("navigation", 0, out, env_config("tiny"), ppo_config("tiny", max_steps=256)).run_dir
+    ppo = ppo_config("tiny", max_steps=256, success_threshold=SOURCE_SUCCESS_THRESHOLD)
+    return train("navigation", 0, out, env_config("tiny"), ppo).run_dir
 
 
 @pytest.fixture(scope="session")

@@ -6,9 +6,17 @@ import shutil
 
 import pytest
 
-from dronekt.pipeline.benchmark import check_source, dependencies, grid_status, plan, run_grid
+from dronekt.pipeline.benchmark import SOURCE_JOB, check_source, dependencies, grid_status, plan, run_grid
+from dronekt.pipeline.config import (
+    DAGGER,
+    PRESETS,
+    SOURCE_SUCCESS_THRESHOLD,
+    dagger_finetune,
+    env_config,
+    ppo_config,
+    pretrain_config,
+)
 from dronekt.pipeline.errors import GridError
-from dronekt.pipeline.config import DAGGER, PRESETS, dagger_finetune, env_config, ppo_config, pretrain_config
 from dronekt.viz.report import build_report, load_results, mean_seconds
 
 
@@ -40,8 +48,11 @@ def test_report_means_spreads_reductions_and_missing_cells(tmp_path):
         _result("proposed", "search-rgb", 0, seconds=100, steps=10_000),
         _result("proposed", "search-rgb", 1, seconds=300, steps=30_000),
         _result("baseline", "search-depth", 0, seconds=500, steps=50_000),
+        _result("source", "navigation", 0, seconds=400, steps=385_024, iterations=94, success_threshold=0.96),
     ])
     text = build_report(results, tmp_path / "REPORT.md").read_text()
+    assert "| navigation (the source: depth grid + target) | - |" in text  # the source is not a baseline
+    assert "until success >= 96 % held for 5 iterations" in text and "385,024 env steps, 94 iterations, 400 s." in text
     rgb = next(line for line in text.splitlines() if line.startswith("| rgb |") and "reduction" not in line
                and "%" in line and "missing" not in line.split("|")[2])
     assert "2,000 ± 1,414" in rgb  # baseline seconds: mean and sd of the two converged runs
@@ -148,10 +159,10 @@ def test_dagger_cells_come_after_proposed_and_only_when_asked():
 
 def test_a_dagger_cell_counts_its_rounds_and_warms_up_the_critic(tiny_dataset, tiny_source, tmp_path):
     runs, results = tmp_path / "runs", tmp_path / "results"
-    shutil.copytree(tiny_source, runs / "baseline" / "navigation" / "s0")
+    shutil.copytree(tiny_source, runs / "source" / "navigation-s0")
     shutil.copytree(tiny_dataset, runs / "datasets" / "s0")
-    [r] = run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("dagger",),
-                   workers=1, log=lambda _: None)
+    [_, r] = run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("dagger",),
+                      workers=1, log=lambda _: None)  # the source's result (the fixture's run), then the cell's
     manifest = json.loads((tiny_dataset / "manifest.json").read_text())
     relabel = json.loads((runs / "dagger" / "pretrain" / "depth" / "s0" / "round-1" / "dataset" /
                           "manifest.json").read_text())
@@ -181,16 +192,36 @@ def test_a_source_trained_apart_flies_the_grids_datasets(tiny_dataset, tiny_sour
     [r] = run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),
                    workers=1, source=tiny_source, log=lambda _: None)
     assert r["source_run"] == str(tiny_source) and not (runs / "baseline").exists()  # no navigation baseline trained
-    assert r["source_success_threshold"] == ppo_config("tiny").success_threshold
+    assert r["source_success_threshold"] == SOURCE_SUCCESS_THRESHOLD  # the fixture's, trained as the grid's
+    assert not (results / "source-navigation-s0.json").exists()  # the grid trained no source of its own
 
 
-def test_on_a_cluster_datasets_wait_for_the_source_unless_one_is_given(tmp_path):
-    jobs = [("proposed", "search-depth", 0)]
-    trainer, dataset = ("baseline", "navigation", 0), ("dataset", "datasets", 0)
-    graph = dependencies(jobs, tmp_path)  # no source trained yet in these runs
-    assert graph[trainer] == () and graph[dataset] == (trainer,) and graph[jobs[0]] == (dataset,)
-    graph = dependencies(jobs, tmp_path, source=str(tmp_path / "nav"))
-    assert trainer not in graph and graph[dataset] == ()
+def test_the_grid_trains_its_source_on_past_the_rule_and_says_what_it_cost(tiny_dataset, tmp_path):
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    shutil.copytree(tiny_dataset, runs / "datasets" / "s0")  # flown by the tiny source: trained again, the same agent
+    lines = []
+    [source, r] = run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),
+                           max_steps=256, workers=1, log=lines.append)
+    assert lines[0] == "run  source navigation seed 0"  # a job of its own, first
+    assert json.loads((results / "source-navigation-s0.json").read_text()) == source
+    recorded = json.loads((runs / "source" / "navigation-s0" / "config.json").read_text())
+    assert recorded["task"] == "navigation" and recorded["seed"] == 0
+    assert recorded["ppo"]["success_threshold"] == source["success_threshold"] == SOURCE_SUCCESS_THRESHOLD
+    assert source["method"] == "source" and 0 < source["timesteps"] <= 256 and source["cpu_seconds"] > 0
+    assert r["source_run"] == str(runs / "source" / "navigation-s0")
+    assert r["source_success_threshold"] == SOURCE_SUCCESS_THRESHOLD != ppo_config("tiny").success_threshold
+    assert not (runs / "baseline").exists()  # the navigation baseline is a cell of its own, at the rule
+    # The transfer's totals count no step of the source's training, as in the paper.
+    assert r["timesteps"] == r["dataset_steps"] + r["finetune_timesteps"]
+
+
+def test_on_a_cluster_datasets_wait_for_the_source_where_the_grid_trains_it():
+    cell, dataset = ("proposed", "search-depth", 0), ("dataset", "datasets", 0)
+    graph = dependencies([SOURCE_JOB, cell])
+    assert list(graph) == [SOURCE_JOB, dataset, cell]  # each after what it needs
+    assert graph[SOURCE_JOB] == () and graph[dataset] == (SOURCE_JOB,) and graph[cell] == (dataset,)
+    graph = dependencies([cell])  # a source given, or trained and recorded already
+    assert SOURCE_JOB not in graph and graph[dataset] == ()
 
 
 def test_status_reads_phase_2s_epoch_from_lightnings_metrics(tmp_path):
@@ -321,10 +352,10 @@ def test_a_dataset_of_another_source_agent_is_refused_and_the_same_one_trained_a
 
 def test_a_proposed_run_records_every_phase_and_is_skipped_after(tiny_dataset, tiny_source, tmp_path):
     runs, results = tmp_path / "runs", tmp_path / "results"
-    shutil.copytree(tiny_source, runs / "baseline" / "navigation" / "s0")  # the source, trained by the fixture
+    shutil.copytree(tiny_source, runs / "source" / "navigation-s0")  # the source, trained by the fixture
     shutil.copytree(tiny_dataset, runs / "datasets" / "s0")  # its dataset: no collection here
-    [r] = run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),
-                   log=lambda _: None)
+    [_, r] = run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),
+                      log=lambda _: None)
     manifest = json.loads((tiny_dataset / "manifest.json").read_text())
     assert r["source_weights_sha256"] == manifest["source"]["weights_sha256"]
     assert r["dataset_steps"] == manifest["counts"]["steps"] and r["pretrain_epochs"] == 2  # the tiny preset's Phase 2
@@ -347,3 +378,11 @@ def test_a_proposed_run_records_every_phase_and_is_skipped_after(tiny_dataset, t
     with pytest.raises(ValueError, match=r"depth/s0: finished under other settings.*min_delta 0.0 \(grid: 0.02\)"):
         run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),
                  log=lambda _: None)
+
+
+def test_the_makefiles_source_trains_to_the_grids_threshold():
+    from pathlib import Path
+
+    makefile = (Path(__file__).parents[1] / "Makefile").read_text()
+    assert f"SOURCE_THRESHOLD ?= {SOURCE_SUCCESS_THRESHOLD}\n" in makefile
+    assert makefile.count("--success-threshold $(SOURCE_THRESHOLD)") == 2  # `make source` and the chain's rule

@@ -100,7 +100,7 @@ GRID_KEYS = ("converged", "timesteps", "iterations", "curve", "dataset_steps", "
 
 def _grid(tmp: Path, source: Path, ray_address: str | None, lines: list) -> dict[str, dict]:
     runs, results = tmp / "runs", tmp / "results"
-    shutil.copytree(source, runs / "baseline" / "navigation" / "s0")  # the grid's source: tiny, 256 steps
+    shutil.copytree(source, runs / "source" / "navigation-s0")  # the grid's source: tiny, 256 steps
     run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", episodes=4, workers=1,
              ray=ray_address, log=lines.append)
     return {p.name: json.loads(p.read_text()) for p in sorted(results.glob("*.json"))}
@@ -113,7 +113,8 @@ def test_a_tiny_grid_through_ray_writes_the_same_result_files(tiny_source, tmp_p
         got = _grid(tmp_path / "ray", tiny_source, "local", through_ray)
     finally:
         ray.shutdown()
-    assert set(got) == set(expected) == {"baseline-search-depth-s0.json", "proposed-search-depth-s0.json"}
+    assert set(got) == set(expected) == {"baseline-search-depth-s0.json", "proposed-search-depth-s0.json",
+                                         "source-navigation-s0.json"}
     for name, result in expected.items():
         assert {k: got[name].get(k) for k in GRID_KEYS} == {k: result.get(k) for k in GRID_KEYS}, name
     # Phase 1 of the seed ran as a task of its own, before the cell that needs it.
@@ -124,7 +125,7 @@ def test_a_tiny_grid_through_ray_writes_the_same_result_files(tiny_source, tmp_p
 def test_a_failed_grid_run_is_retried_once_then_reported_with_the_runs_that_need_it(
         tiny_source, tiny_dataset, tmp_path):
     runs, results = tmp_path / "runs", tmp_path / "results"
-    shutil.copytree(tiny_source, runs / "baseline" / "navigation" / "s0")
+    shutil.copytree(tiny_source, runs / "source" / "navigation-s0")
     shutil.copytree(tiny_dataset, runs / "datasets" / "s0")
     manifest = json.loads((runs / "datasets" / "s0" / MANIFEST).read_text())
     manifest["source"]["weights_sha256"] = "0" * 64  # collected by another source: the proposed cell refuses it
@@ -141,7 +142,8 @@ def test_a_failed_grid_run_is_retried_once_then_reported_with_the_runs_that_need
     assert any(line.startswith("retry proposed") for line in lines)
     assert any(line.startswith("failed proposed search-depth seed 0 after 2 tries") for line in lines)
     # The run that did not need it finished and kept its result; the failed ones left none.
-    assert [p.name for p in results.glob("*.json")] == ["baseline-search-depth-s0.json"]
+    assert sorted(p.name for p in results.glob("*.json")) == ["baseline-search-depth-s0.json",
+                                                               "source-navigation-s0.json"]
 
 
 def test_a_grid_task_refuses_a_runs_folder_it_does_not_share_with_the_driver(tmp_path):

@@ -123,7 +123,8 @@ def test_the_gap_weight_drops_relabelled_states_that_hide_the_target(round_run, 
 
 def test_marginal_labels_are_the_sources_actions_averaged_over_the_bearing(tiny_dataset, tiny_source):
     source, _ = load_agent(tiny_source)
-    plain, dm = TransferDataModule(tiny_dataset, "depth"), TransferDataModule(tiny_dataset, "depth", gap_labels="marginal")
+    plain = TransferDataModule(tiny_dataset, "depth")
+    dm = TransferDataModule(tiny_dataset, "depth", gap_labels="marginal")
     plain.setup(), dm.setup()
     hidden = ~dm.seen
     assert hidden.any() and dm.seen.any()

@@ -302,6 +302,14 @@ def table1(runs) -> list[str]:
     lines += ["", "(* not converged within its step budget.) CPU steal: the share of the VM's CPU that the "
               "hypervisor gave to other guests while the run trained (- where not recorded); it slows "
               "a run and leaves its steps as they are, so compare seconds with it in mind.", ""]
+    for r in runs("source", "navigation"):
+        cpu = "" if r.get("cpu_seconds") is None else f", {r['cpu_seconds']:,.0f} CPU s"
+        lines += [f"The source agent of the transfer cells: navigation, seed {r['seed']}, trained on past the rule "
+                  f"until success >= {100 * r['success_threshold']:.0f} % held for {RULE_ITERATIONS} iterations "
+                  f"(`dronekt.pipeline.config.SOURCE_SUCCESS_THRESHOLD`): {'' if r['converged'] else 'NOT met, '}"
+                  f"{r['timesteps']:,} env steps, {r['iterations']} iterations, {r['wall_seconds']:,.0f} s{cpu}. "
+                  "As in the paper, no transfer total counts it: the old task's agent is trained once, for every "
+                  "target.", ""]
     return lines
 
 
@@ -325,10 +333,11 @@ def table2(rs, runs, transfer_rows) -> list[str]:
               "file predates them. " + when(rs), ""]
     if any(r["method"] == "dagger" for r in rs):
         lines += ["Rows \"SENSOR, dagger\": the method beyond the paper (docs/dagger.md, settings in "
-                  "`dronekt.pipeline.config.DAGGER` and `dagger_finetune`): the same dataset and Phase 2 fit, then relabel "
-                  "rounds (the agent flies, the source labels its states), the policy sharpened to a temperature, "
-                  "and Phase 3's aids (a critic warm-up; for RGB also the temperature annealed back to 1). Its steps count the rounds' flights, its Phase 2 seconds the fit's, "
-                  "the rounds' flights and their fits, and Table 5 gives its agent after the last round.", ""]
+                  "`dronekt.pipeline.config.DAGGER` and `dagger_finetune`): the same dataset and Phase 2 fit, "
+                  "then relabel rounds (the agent flies, the source labels its states), the policy sharpened to a "
+                  "temperature, and Phase 3's aids (a critic warm-up; for RGB also the temperature annealed back "
+                  "to 1). Its steps count the rounds' flights, its Phase 2 seconds the fit's, the rounds' flights "
+                  "and their fits, and Table 5 gives its agent after the last round.", ""]
     return lines
 
 
