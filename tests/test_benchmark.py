@@ -51,7 +51,7 @@ def test_report_means_spreads_reductions_and_missing_cells(tmp_path):
         _result("source", "navigation", 0, seconds=400, steps=385_024, iterations=94, success_threshold=0.96),
     ])
     text = build_report(results, tmp_path / "REPORT.md").read_text()
-    assert "| navigation (the source: depth grid + target) | - |" in text  # the source is not a baseline
+    assert "| navigation (the source's task: depth grid + target) | - |" in text  # the source is not a baseline
     assert "until success >= 96 % held for 5 iterations" in text and "385,024 env steps, 94 iterations, 400 s." in text
     rgb = next(line for line in text.splitlines() if line.startswith("| rgb |") and "reduction" not in line
                and "%" in line and "missing" not in line.split("|")[2])

@@ -25,7 +25,8 @@ from dronekt.viz.curves import ema  # noqa: E402
 
 TRANSFER = ("proposed", "dagger")  # the paper's method; ours beyond it (relabel rounds, critic warm-up)
 RULE_ITERATIONS = PPOConfig().patience  # the stopping rule: success >= 90 % in 5 consecutive iterations
-TASK_NAMES = {"navigation": "navigation (the source: depth grid + target)", "search-depth": "target search, depth",
+TASK_NAMES = {"navigation": "navigation (the source's task: depth grid + target)",
+              "search-depth": "target search, depth",
               "search-rgbd": "target search, RGB-D", "search-rgb": "target search, RGB"}
 # The paper's numbers (Jang & Kim), for the columns beside ours.
 PAPER = {
