@@ -148,13 +148,14 @@ def _gather_4d(dm, rows):
 def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs=None) -> dict:
     """Seconds to load a dataset, then per sensor and architecture the training samples/s of whole
     Phase 2 steps (batch gather, forward, backward, Adam), alternated: "old" (the 4-D gather, bf16),
-    "new" (TransferDataModule.batch, bf16) and the new gather in float32; and the seconds of one epoch
-    at the new rate. What an epoch costs, times the epochs early stopping runs, is Phase 2's seconds."""
+    "new" (TransferDataModule.batch, bf16) and the new gather in float32; the seconds of one epoch
+    at the new gather's rates; and the precision Phase 2's "auto" picks on this CPU. What an epoch
+    costs, times the epochs early stopping runs, is Phase 2's seconds."""
     import torch
 
-    from dronekt.pipeline.config import SENSORS
+    from dronekt.pipeline.config import SENSORS, PretrainConfig
     from dronekt.pipeline.policies import ARCHS
-    from dronekt.pipeline.pretrain import PretrainModule, TransferDataModule, build_policy
+    from dronekt.pipeline.pretrain import PretrainModule, TransferDataModule, build_policy, precision
 
     torch.set_num_threads(max(1, __import__("os").cpu_count() or 1))
     results: dict = {}
@@ -185,8 +186,10 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs
                     if k >= 2:  # warm-up
                         timings[name].append(time.perf_counter() - t0)
             row = {f"samples_per_s_{name}": round(batch_size / float(np.median(t)), 1) for name, t in timings.items()}
-            row["epoch_seconds_new_bf16"] = round(len(dm.train_rows) / row["samples_per_s_new_bf16"], 2)
+            for side in ("new_bf16", "new_float32"):
+                row[f"epoch_seconds_{side}"] = round(len(dm.train_rows) / row[f"samples_per_s_{side}"], 2)
             results[f"{sensor}/{arch}"] = row
+    results["auto_precision"] = precision(PretrainConfig(accelerator="cpu"))  # what Phase 2 picks on this CPU
     return results
 
 

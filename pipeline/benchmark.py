@@ -121,6 +121,19 @@ def check_source(dataset: Path, source: Path) -> str:
     return recorded.get("weights_sha256") or weights_sha256(zip_path)  # same_agent compared them already
 
 
+def check_one_source(results: Path, weights: str, source: Path) -> None:
+    """A grid's transfer cells all learn from one source agent. The same seed and code train the same
+    agent on one kind of CPU, not across kinds (their floating point differs), so a grid resumed on
+    another machine could otherwise mix two teachers in one table."""
+    other = sorted(p.name for p in results.glob("*.json")
+                   if read_json(p).get("source_weights_sha256") not in (None, weights))
+    if other:
+        listed = ", ".join(other[:3]) + ", ..." * (len(other) > 3)
+        raise GridError(f"{results}: {len(other)} finished cell(s) ({listed}) learned from another source agent "
+                        f"than {source} (weights sha256 {weights[:12]}); pass that agent's run folder as "
+                        "--source, or move those files to an archive folder")
+
+
 def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, max_steps: int | None) -> dict:
     from dronekt.pipeline.train import train
 
@@ -185,7 +198,8 @@ def train_source(runs: Path, results: Path, config: str, max_steps: int | None) 
     else:
         s = train("navigation", 0, out, env, ppo, resume=True).summary
     result = {"task": "navigation", "method": "source", "seed": 0, "converged": s["converged"],
-              "success_threshold": SOURCE_SUCCESS_THRESHOLD, "timesteps": s["timesteps"],
+              "success_threshold": SOURCE_SUCCESS_THRESHOLD, "weights_sha256": weights_sha256(out / "model.zip"),
+              "timesteps": s["timesteps"],
               "wall_seconds": s["wall_seconds"], "cpu_seconds": s.get("cpu_seconds"), "iterations": s["iterations"],
               "resumed": s.get("resumed", []), "config": config, "env": _world(out), "curve": _curve(out),
               "machine": s["machine"], "git_revision": _revision(out), "finished_utc": finished_utc(out)}
@@ -230,6 +244,7 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
     dataset = dataset_cell(seed, runs, results, config, max_steps, episodes, workers, source)
     source = source_dir(runs, source)
     source_weights = check_source(dataset, source)
+    check_one_source(results, source_weights, source)
     pre = pretrain_cell(runs, "proposed", dataset, sensor, seed, config, workers)
     folders = method_dir(runs, method)
     if method != "proposed":  # its round 0 is the proposed cell's Phase 2, whose seconds it counts

@@ -270,8 +270,10 @@ class PretrainConfig:
     min_delta: float = MIN_DELTA
     learning_rate: float = LEARNING_RATE
     batch_size: int = 256
-    # bfloat16 autocast on channels-last frames (2.4x faster on a CPU with AMX or AVX512-BF16); or float32
-    precision: Literal["bf16-mixed", "32-true"] = "bf16-mixed"
+    # "auto": bfloat16 autocast where the device computes in it natively (a CUDA GPU that supports it, a CPU
+    # with AVX512-BF16 or AMX: 2.4x faster there), else float32, since a CPU without them emulates bfloat16
+    # about 20x slower (docs/phase2.md, "Precision"). Or either by name.
+    precision: Literal["auto", "bf16-mixed", "32-true"] = "auto"
     temperature: float = 1.0  # the saved policy samples from softmax(logits / T)
     lr_schedule: Literal["cosine", "constant"] = LR_SCHEDULE
     warmup_epochs: int = WARMUP_EPOCHS

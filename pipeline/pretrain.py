@@ -372,7 +372,7 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progre
     early_stopping = EarlyStopping(monitor="val/loss", patience=fs.patience, min_delta=fs.min_delta, mode="min")
     schedule_end = ScheduleEnd()
     trainer = L.Trainer(
-        max_epochs=fs.max_epochs, accelerator=fs.accelerator, devices=1, precision=fs.precision,
+        max_epochs=fs.max_epochs, accelerator=fs.accelerator, devices=1, precision=precision(fs),
         logger=CSVLogger(folder, name="", version="logs"),
         callbacks=[early_stopping, schedule_end, checkpoint, LearningRateMonitor("epoch")],
         enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0,
@@ -388,9 +388,27 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progre
                   "early stopping" if early_stopping.stopped_epoch else "max_epochs")
     return {"epochs": trainer.current_epoch, "best_epoch": int(best["epoch"]) + 1, "stopped_by": stopped_by,
             "seconds": round(time.perf_counter() - t0, 3), "device": str(trainer.strategy.root_device),
+            "precision": trainer.precision,
             "seconds_per_epoch": round(fit_seconds / max(1, trainer.current_epoch), 3),
             "samples": {"train": len(dm.train_rows), "val": len(dm.val_rows)},
             **val_losses(module, dm), **{f"untrained_{k}": v for k, v in before.items() if k.endswith("_loss")}}
+
+
+def native_bf16(device: str) -> bool:
+    """Whether `device` ("cpu" or "cuda") computes in bfloat16 natively, not emulated."""
+    if device == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    cpu = torch.cpu  # torch's own probes of the CPU's instruction sets
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(getattr(cpu, probe, lambda: False)() for probe in probes)
+
+
+def precision(fs: PretrainConfig) -> str:
+    """Lightning's precision for Phase 2: `fs.precision`, with "auto" resolved for the device it trains on."""
+    if fs.precision != "auto":
+        return fs.precision
+    on_gpu = fs.accelerator in ("gpu", "cuda") or (fs.accelerator == "auto" and torch.cuda.is_available())
+    return "bf16-mixed" if native_bf16("cuda" if on_gpu else "cpu") else "32-true"
 
 
 def load_init(model, init: str | Path, task: str, cfg: EnvConfig) -> str:
@@ -424,7 +442,7 @@ def round0_record(run: str | Path, summary: dict[str, Any]) -> dict[str, Any]:
     """Round 0's entry of `rounds`, taken from the finished run's summary."""
     fields = ("dataset", "epochs", "best_epoch", "stopped_by", "device", "seconds_per_epoch", "samples")
     return {"round": 0, "from": str(run), "seconds": summary["wall_seconds"],
-            "success_rate": summary.get("success_rate"),
+            "success_rate": summary.get("success_rate"), "precision": summary.get("precision"),
             **{k: summary[k] for k in fields}, **{k: v for k, v in summary.items() if k.startswith("val_")}}
 
 
@@ -478,7 +496,8 @@ def fit_summary(history: list[dict[str, Any]], dm: TransferDataModule, inputs: l
     totals = dataset_totals(inputs)
     relabel = sum(len(d) for d in flown)
     return {"epochs": sum(h["epochs"] for h in history), "best_epoch": last["best_epoch"],
-            "stopped_by": last["stopped_by"], "device": last["device"], "seconds_per_epoch": last["seconds_per_epoch"],
+            "stopped_by": last["stopped_by"], "device": last["device"], "precision": last.get("precision"),
+            "seconds_per_epoch": last["seconds_per_epoch"],
             "load_seconds": round(dm.load_seconds, 3), "samples": last["samples"], "frame_stack": dm.frame_stack,
             **{k: v for k, v in last.items() if k.startswith(("val_", "untrained_"))},
             **totals, "dataset_steps": totals["dataset_steps"] + relabel, "relabel_steps": relabel,
@@ -502,8 +521,9 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
 
     `settings` (default PretrainConfig()) with `changes` to its fields (e.g. `max_epochs=2`):
 
-    `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on
-    this project's CPU (1,630 against 675 samples/s, 3 RGB frames); "32-true" is plain float32.
+    `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on a
+    CPU with AVX512-BF16 or AMX (1,630 against 675 samples/s, 3 RGB frames) and about 20x slower on one
+    without (AVX2: emulated); "32-true" is plain float32; "auto" (the default) picks by the device.
     `min_delta` is the least fall of the validation loss that counts as better and resets the
     patience (0 is the paper's rule, any fall; see MIN_DELTA).
     `temperature` below 1 sharpens the saved policy (`sharpen`): it samples from softmax(logits / T),

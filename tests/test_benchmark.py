@@ -213,6 +213,14 @@ def test_the_grid_trains_its_source_on_past_the_rule_and_says_what_it_cost(tiny_
     assert not (runs / "baseline").exists()  # the navigation baseline is a cell of its own, at the rule
     # The transfer's totals count no step of the source's training, as in the paper.
     assert r["timesteps"] == r["dataset_steps"] + r["finetune_timesteps"]
+    assert source["weights_sha256"] == r["source_weights_sha256"]
+    # A cell that learned from another source agent (trained again on another kind of CPU): the grid
+    # refuses to add cells of this one beside it, before any Phase 2.
+    _write(results, [dict(r, seed=1, source_weights_sha256="0" * 64)])
+    with pytest.raises(GridError, match=r"1 finished cell\(s\) \(proposed-search-depth-s1.json\) learned from another"):
+        run_grid(1, ("search-depth", "search-rgb"), runs=runs, results=results, config="tiny", methods=("proposed",),
+                 max_steps=256, workers=1, log=lines.append)
+    assert not (results / "proposed-search-rgb-s0.json").exists() and not (runs / "pretrain" / "rgb").exists()
 
 
 def test_on_a_cluster_datasets_wait_for_the_source_where_the_grid_trains_it():

@@ -3,6 +3,7 @@
 import csv
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -13,7 +14,7 @@ from dronekt.pipeline.config import env_config
 from dronekt.pipeline.dataset import MANIFEST, DatasetError, ShardWriter, write_manifest
 from dronekt.pipeline.env import DroneEnv
 from dronekt.pipeline.policies import ARCHS, logits_and_value
-from dronekt.pipeline.pretrain import PretrainModule, TransferDataModule, build_policy, pretrain
+from dronekt.pipeline.pretrain import PretrainModule, TransferDataModule, build_policy, native_bf16, pretrain
 from dronekt.schemas.dronekt_pb2 import Step
 
 
@@ -297,6 +298,19 @@ def test_the_schedule_sets_adams_rate_at_every_step(tiny_dataset, tmp_path, sche
     config = json.loads((tmp_path / "r" / "config.json").read_text())
     assert (config["lr_schedule"], config["warmup_epochs"], config["schedule_epochs"]) == (schedule, 1, 3)
     assert s["device"] == "cpu" and 0 < s["cpu_seconds"] and s["seconds_per_epoch"] > 0
+
+
+def test_phase_2_computes_in_bfloat16_only_where_the_cpu_does_natively(tiny_dataset, tmp_path):
+    cpuinfo = Path("/proc/cpuinfo")
+    if not cpuinfo.is_file():
+        pytest.skip("reads the CPU's instruction sets from /proc/cpuinfo")
+    native = bool(set(cpuinfo.read_text().split()) & {"avx512_bf16", "amx_bf16"})
+    assert native_bf16("cpu") == native  # elsewhere (AVX2) bfloat16 is emulated, about 20x slower
+    s = pretrain(tiny_dataset, "depth", tmp_path / "auto", max_epochs=1, eval_episodes=0, accelerator="cpu")
+    assert s["precision"] == ("bf16-mixed" if native else "32-true")  # what it trained in, recorded
+    s = pretrain(tiny_dataset, "depth", tmp_path / "bf16", max_epochs=1, eval_episodes=0, accelerator="cpu",
+                 precision="bf16-mixed")
+    assert s["precision"] == "bf16-mixed"  # asked by name: as asked, on any CPU
 
 
 def test_bad_phase2_settings_are_refused_before_the_run_folder(tiny_dataset, tmp_path):
