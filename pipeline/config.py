@@ -272,7 +272,7 @@ class PretrainConfig:
     batch_size: int = 256
     # "auto": bfloat16 autocast where the device computes in it natively (a CUDA GPU that supports it, a CPU
     # with AVX512-BF16 or AMX: 2.4x faster there), else float32, since a CPU without them emulates bfloat16
-    # about 20x slower (docs/phase2.md, "Precision"). Or either by name.
+    # 9-15x slower than float32 (docs/phase2.md, "Precision"). Or either by name.
     precision: Literal["auto", "bf16-mixed", "32-true"] = "auto"
     temperature: float = 1.0  # the saved policy samples from softmax(logits / T)
     lr_schedule: Literal["cosine", "constant"] = LR_SCHEDULE

@@ -522,7 +522,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     `settings` (default PretrainConfig()) with `changes` to its fields (e.g. `max_epochs=2`):
 
     `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on a
-    CPU with AVX512-BF16 or AMX (1,630 against 675 samples/s, 3 RGB frames) and about 20x slower on one
+    CPU with AVX512-BF16 or AMX (1,630 against 675 samples/s, 3 RGB frames) and 9-15x slower on one
     without (AVX2: emulated); "32-true" is plain float32; "auto" (the default) picks by the device.
     `min_delta` is the least fall of the validation loss that counts as better and resets the
     patience (0 is the paper's rule, any fall; see MIN_DELTA).

@@ -305,7 +305,7 @@ def test_phase_2_computes_in_bfloat16_only_where_the_cpu_does_natively(tiny_data
     if not cpuinfo.is_file():
         pytest.skip("reads the CPU's instruction sets from /proc/cpuinfo")
     native = bool(set(cpuinfo.read_text().split()) & {"avx512_bf16", "amx_bf16"})
-    assert native_bf16("cpu") == native  # elsewhere (AVX2) bfloat16 is emulated, about 20x slower
+    assert native_bf16("cpu") == native  # elsewhere (AVX2) bfloat16 is emulated, 9-15x slower
     s = pretrain(tiny_dataset, "depth", tmp_path / "auto", max_epochs=1, eval_episodes=0, accelerator="cpu")
     assert s["precision"] == ("bf16-mixed" if native else "32-true")  # what it trained in, recorded
     s = pretrain(tiny_dataset, "depth", tmp_path / "bf16", max_epochs=1, eval_episodes=0, accelerator="cpu",
