@@ -186,7 +186,7 @@ def train_source(runs: Path, results: Path, config: str, max_steps: int | None) 
     """The grid's source agent: navigation, seed 0, PPO until SOURCE_SUCCESS_THRESHOLD holds for the
     rule's iterations (or max_steps). Its result file says what it cost; no transfer total counts it,
     as in the paper: the old task's agent is trained once, for every target."""
-    from dronekt.pipeline.train import train
+    from dronekt.pipeline.train import model_path, train
 
     out = _fresh(source_dir(runs), resumable=True)
     env = env_config(config)
@@ -198,7 +198,7 @@ def train_source(runs: Path, results: Path, config: str, max_steps: int | None) 
     else:
         s = train("navigation", 0, out, env, ppo, resume=True).summary
     result = {"task": "navigation", "method": "source", "seed": 0, "converged": s["converged"],
-              "success_threshold": SOURCE_SUCCESS_THRESHOLD, "weights_sha256": weights_sha256(out / "model.zip"),
+              "success_threshold": SOURCE_SUCCESS_THRESHOLD, "weights_sha256": weights_sha256(model_path(out)),
               "timesteps": s["timesteps"],
               "wall_seconds": s["wall_seconds"], "cpu_seconds": s.get("cpu_seconds"), "iterations": s["iterations"],
               "resumed": s.get("resumed", []), "config": config, "env": _world(out), "curve": _curve(out),
