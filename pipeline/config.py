@@ -244,7 +244,7 @@ class PPOConfig:
 
 
 # Phase 2: the least fall of the summed validation MSE that resets the patience. Replayed on the six
-# benchmark pre-trainings of session 7 (docs/calibration.md), 0.02 leaves five stopping at the same
+# benchmark pre-trainings of 2026-12-13 (docs/calibration.md), 0.02 leaves five stopping at the same
 # epoch with the same checkpoint and stops RGB seed 1 at 75 epochs instead of 246 (gains under 1 %
 # each kept resetting the paper's rule, which counts any fall), zero-shot 68 % against 66 %.
 MIN_DELTA = 0.02
