@@ -286,6 +286,9 @@ class PretrainConfig:
     # The policy labels of states whose frames never show the target: the source's own ("source"), or
     # ("marginal") its action distribution averaged over the target's bearing, which the student cannot see
     gap_labels: Literal["source", "marginal"] = "source"
+    # Training images moved by up to this many pixels each way, the edge rows repeated (DrQ's random
+    # shift, Kostrikov et al. 2020), a new shift per sample and batch; 0 is the paper's fit
+    shift: int = 0
     eval_episodes: int = 100  # the pre-trained agent's success rate (Table 5); 0: none
 
     def __post_init__(self) -> None:
@@ -300,6 +303,8 @@ class PretrainConfig:
             raise ConfigError(f"pretrain warmup_epochs must be an integer below schedule_epochs and round_epochs "
                               f"({limit}), got {self.warmup_epochs!r}")
         check_gap_labels(self.gap_labels)
+        if not isinstance(self.shift, int) or isinstance(self.shift, bool) or not 0 <= self.shift <= 16:
+            raise ConfigError(f"pretrain shift must be an integer from 0 to 16 pixels, got {self.shift!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"unknown lr_schedule {self.lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
         if not isinstance(self.eval_episodes, int) or self.eval_episodes < 0:

@@ -61,11 +61,12 @@ class Batches:
     Frames are kept once; each batch gathers its samples' frame stacks (the env's observations)."""
 
     def __init__(self, data: TransferDataModule, rows: torch.Tensor, batch_size: int, shuffle: bool,
-                 seed: int) -> None:
+                 seed: int, shift: int = 0) -> None:
         self.data = data
         self.rows = rows
         self.batch_size = batch_size
         self.shuffle = shuffle
+        self.shift = shift
         self.generator = torch.Generator().manual_seed(seed)
 
     def __len__(self) -> int:
@@ -74,7 +75,20 @@ class Batches:
     def __iter__(self):
         rows = self.rows[torch.randperm(len(self.rows), generator=self.generator)] if self.shuffle else self.rows
         for i in range(0, len(rows), self.batch_size):
-            yield self.data.batch(rows[i:i + self.batch_size])
+            yield self.data.batch(rows[i:i + self.batch_size], self.shift, self.generator)
+
+
+def random_shift(obs: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
+    """Each (k*C, H, W) sample of `obs` moved by its own (dy, dx) in [-pad, pad]^2, the whole frame
+    stack alike, the edge rows and columns repeated into the gap (DrQ's random shift, in integers:
+    uint8 frames stay exact)."""
+    n, _, h, w = obs.shape
+    edge = (-1, -1, pad, -1)
+    obs = torch.cat([obs[:, :, :1].expand(*edge), obs, obs[:, :, -1:].expand(*edge)], 2)
+    edge = (-1, -1, -1, pad)  # cat, not index_select: 11 against 165 ms for a batch of 256 RGB stacks
+    obs = torch.cat([obs[..., :1].expand(*edge), obs, obs[..., -1:].expand(*edge)], 3)
+    dy, dx = torch.randint(0, 2 * pad + 1, (2, n), generator=generator).tolist()
+    return torch.stack([obs[i, :, y:y + h, x:x + w] for i, (y, x) in enumerate(zip(dy, dx))])
 
 
 class TransferDataModule(L.LightningDataModule):
@@ -93,7 +107,7 @@ class TransferDataModule(L.LightningDataModule):
 
     def __init__(self, datasets: str | Path | Sequence[str | Path], sensor: str, batch_size: int = 256,
                  val_fraction: float = 0.1, seed: int = 0, frame_stack: int | None = None,
-                 gap_weight: float = 1.0, gap_labels: str = "source") -> None:
+                 gap_weight: float = 1.0, gap_labels: str = "source", shift: int = 0) -> None:
         super().__init__()
         self.paths = [Path(datasets)] if isinstance(datasets, (str, Path)) else [Path(d) for d in datasets]
         if not self.paths:
@@ -108,6 +122,7 @@ class TransferDataModule(L.LightningDataModule):
         self.seed = seed
         self.gap_weight = check_number("gap_weight", gap_weight, zero=True)
         self.gap_labels = check_gap_labels(gap_labels)
+        self.shift = shift  # random_shift of the training batches
         self.datasets = [Dataset(p) for p in self.paths]
         first = self.datasets[0].env_config
         # The target task's config: the datasets' world with this stack depth (EnvConfig checks it).
@@ -189,17 +204,21 @@ class TransferDataModule(L.LightningDataModule):
         self.frame_bytes = self.frames.numel()
         self.loaded = True
 
-    def batch(self, rows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(observations as the env shows them, channels first; logits; value; policy-loss weight)."""
+    def batch(self, rows: torch.Tensor, shift: int = 0, generator: torch.Generator | None = None
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(observations as the env shows them, channels first, each moved by up to `shift` pixels
+        (random_shift); logits; value; policy-loss weight)."""
         # index_select on (N, C*H*W) rows copies whole frames: 2x faster than indexing the 4-D tensor
         # with a 2-D index (RGB-D batch of 256: 5.9 against 12.4 ms, 17-19 % of a training step before).
         n, c, h, w = self.frames.shape
         obs = torch.index_select(self.frames.view(n, -1), 0, self.stack[rows].flatten())
         obs = obs.view(len(rows), self.frame_stack * c, h, w)  # (B, k*C, H, W), oldest frame first
+        if shift:
+            obs = random_shift(obs, shift, generator)
         return obs.contiguous(memory_format=torch.channels_last), self.logits[rows], self.value[rows], self.weight[rows]
 
     def train_dataloader(self):
-        return Batches(self, self.train_rows, self.batch_size, shuffle=True, seed=self.seed)
+        return Batches(self, self.train_rows, self.batch_size, shuffle=True, seed=self.seed, shift=self.shift)
 
     def val_dataloader(self):
         return Batches(self, self.val_rows, 1024, shuffle=False, seed=self.seed)
@@ -481,7 +500,8 @@ def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: Pretrain
     folder = out / f"round-{k}"
     flown = Dataset(fly_round(model, fs.temperature, source, folder, fs.round_episodes, seed, k, workers))
     dm = TransferDataModule([*dm.paths, flown.root], dm.sensor, batch_size=dm.batch_size, seed=seed,
-                            frame_stack=dm.frame_stack, gap_weight=dm.gap_weight, gap_labels=dm.gap_labels)
+                            frame_stack=dm.frame_stack, gap_weight=dm.gap_weight, gap_labels=dm.gap_labels,
+                            shift=dm.shift)
     fitted = fit(model.policy, dm, folder, dataclasses.replace(fs, schedule_epochs=fs.round_epochs), progress)
     return dm, {"round": k, "dataset": str(flown.root), "episodes": len(flown.episodes), "steps": len(flown),
                 "flight_success_rate": flown.manifest["success_rate"],
@@ -550,7 +570,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
         raise ConfigError("pretrain round0 does not go with init: round0 is the fit that init would start from")
     t0, cpu0 = time.perf_counter(), cpu_seconds()
     dm = TransferDataModule(dataset, sensor, batch_size=settings.batch_size, seed=seed, frame_stack=frame_stack,
-                            gap_weight=settings.gap_weight, gap_labels=settings.gap_labels)
+                            gap_weight=settings.gap_weight, gap_labels=settings.gap_labels, shift=settings.shift)
     cfg = _world(dm, env_cfg)
     earlier = check_round0(round0, dm, seed) if round0 is not None else {}
     source = dataset_source(dm.datasets[0]) if settings.rounds else None

@@ -124,6 +124,32 @@ def test_training_observations_are_the_envs(tiny_dataset):
     env.close()
 
 
+def test_shifted_training_stacks_are_the_envs_moved_whole_and_validation_is_not(tiny_dataset):
+    """--shift: every training sample is its frame stack moved by one (dy, dx) within the shift, the
+    edges repeated (np.pad "edge"); the shifts vary; validation batches and shift 0 are untouched."""
+    pad = 3
+    dm = TransferDataModule(tiny_dataset, "rgbd", batch_size=64, shift=pad)
+    dm.setup()
+    (obs, logits, *_), = [next(iter(dm.train_dataloader()))]
+    first = torch.randperm(len(dm.train_rows), generator=torch.Generator().manual_seed(dm.seed))
+    rows = dm.train_rows[first[:64]]  # the first batch's samples
+    plain = dm.batch(rows)[0].numpy()
+    assert torch.equal(logits, dm.logits[rows])
+    moves = set()
+    for x, y in zip(obs.numpy(), plain):
+        padded = np.pad(y, ((0, 0), (pad, pad), (pad, pad)), mode="edge")
+        found = [(dy, dx) for dy in range(2 * pad + 1) for dx in range(2 * pad + 1)
+                 if np.array_equal(padded[:, dy:dy + y.shape[1], dx:dx + y.shape[2]], x)]
+        assert found, "a sample is not its stack moved within the shift"
+        moves.add(found[0])
+    assert len(moves) > 10  # 49 possible moves over 64 samples
+    val = next(iter(dm.val_dataloader()))[0]
+    assert torch.equal(val, dm.batch(dm.val_rows[:1024])[0])
+    unshifted = TransferDataModule(tiny_dataset, "rgbd", batch_size=64)
+    unshifted.setup()
+    assert torch.equal(next(iter(unshifted.train_dataloader()))[0], dm.batch(rows)[0])
+
+
 def _edit_manifest(src, tmp_path, **changes):
     dst = tmp_path / "ds"
     shutil.copytree(src, dst)
@@ -317,7 +343,8 @@ def test_bad_phase2_settings_are_refused_before_the_run_folder(tiny_dataset, tmp
     for kwargs, message in [({"lr_schedule": "step"}, "unknown lr_schedule 'step'"),
                             ({"batch_size": 0}, "batch_size must be a positive integer, got 0"),
                             ({"max_epochs": 0}, "max_epochs must be a positive integer, got 0"),
-                            ({"warmup_epochs": 20, "schedule_epochs": 20}, "warmup_epochs must be an integer below")]:
+                            ({"warmup_epochs": 20, "schedule_epochs": 20}, "warmup_epochs must be an integer below"),
+                            ({"shift": -1}, "shift must be an integer from 0 to 16 pixels, got -1")]:
         with pytest.raises(ValueError, match=message):
             pretrain(tiny_dataset, "depth", tmp_path / "bad", **kwargs)
         assert not (tmp_path / "bad").exists()
