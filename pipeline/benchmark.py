@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Any
 
 from dronekt.pipeline.config import (
-    DAGGER,
     FINETUNE_OVERRIDES,
     SOURCE_SUCCESS_THRESHOLD,
     TASKS,
@@ -27,6 +26,7 @@ from dronekt.pipeline.config import (
     CollectConfig,
     PretrainConfig,
     dagger_finetune,
+    dagger_pretrain,
     env_config,
     ppo_config,
     preset,
@@ -103,9 +103,21 @@ def check_settings(run_dir: Path, expected: dict[str, Any]) -> None:
 CHECKED = tuple(f.name for f in dataclasses.fields(PretrainConfig) if f.name not in ("accelerator", "eval_episodes"))
 
 
-def pretrain_settings(config: str, method: str = "proposed") -> PretrainConfig:
-    """A method's Phase 2 settings under a preset: dagger's rounds, then the preset's (tiny keeps them tiny)."""
-    return pretrain_config(config, **(DAGGER["pretrain"] if method == "dagger" else {}))
+def pretrain_settings(config: str, method: str = "proposed", sensor: str = "depth") -> PretrainConfig:
+    """A method's Phase 2 settings under a preset: dagger's for the sensor, then the preset's (tiny keeps
+    its rounds tiny)."""
+    return pretrain_config(config, **(dagger_pretrain(sensor) if method == "dagger" else {}))
+
+
+# Phase 2's settings that only relabel rounds (and the saved policy's temperature) use.
+ROUND_ONLY = ("temperature", "rounds", "round_episodes", "round_epochs", "gap_weight")
+
+
+def shares_round0(config: str, method: str, sensor: str) -> bool:
+    """Whether a method's round 0 is the paper's Phase 2 fit (the proposed cell's, fitted once and counted
+    in both): its settings differ from the paper's in ROUND_ONLY alone."""
+    ours, paper = pretrain_settings(config, method, sensor), pretrain_settings(config, "proposed", sensor)
+    return all(getattr(ours, k) == getattr(paper, k) for k in CHECKED if k not in ROUND_ONLY)
 
 
 def check_source(dataset: Path, source: Path) -> str:
@@ -159,7 +171,7 @@ def pretrain_cell(folders: Path, method: str, dataset: Path, sensor: str, seed: 
     from dronekt.pipeline.pretrain import pretrain
 
     pre = _fresh(folders / "pretrain" / sensor / f"s{seed}")
-    settings = pretrain_settings(config, method)
+    settings = pretrain_settings(config, method, sensor)
     if (pre / "summary.json").exists():
         check_settings(pre, {"sensor": sensor, "seed": seed, "init": None,
                              **{k: getattr(settings, k) for k in CHECKED}, **extra})
@@ -237,7 +249,7 @@ def dataset_cell(seed: int, runs: Path, results: Path, config: str, max_steps: i
 def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path, config: str,
                  max_steps: int | None, episodes: int, workers: int, source: str | None = None) -> dict:
     """One cell of a transfer method: "proposed" (the paper's three phases) or "dagger" (the same
-    dataset, then Phase 2's relabel rounds and Phase 3's aids: config.DAGGER, dagger_finetune), each in its
+    dataset, then Phase 2's relabel rounds and Phase 3's aids: dagger_pretrain, dagger_finetune), each in its
     own run folders."""
     from dronekt.pipeline.finetune import finetune
 
@@ -247,8 +259,9 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
     check_one_source(results, source_weights, source)
     pre = pretrain_cell(runs, "proposed", dataset, sensor, seed, config, workers)
     folders = method_dir(runs, method)
-    if method != "proposed":  # its round 0 is the proposed cell's Phase 2, whose seconds it counts
-        pre = pretrain_cell(folders, method, dataset, sensor, seed, config, workers, round0=str(pre))
+    if method != "proposed":  # its round 0: the proposed cell's Phase 2, whose seconds it counts, or its own fit
+        round0 = str(pre) if shares_round0(config, method, sensor) else None
+        pre = pretrain_cell(folders, method, dataset, sensor, seed, config, workers, round0=round0)
     pre_summary, pre_config = read_json(pre / "summary.json"), read_json(pre / "config.json")
     fine = _fresh(folders / "finetune" / sensor / f"s{seed}", resumable=True)
     ppo = ppo_config(config, **FINETUNE_OVERRIDES, max_steps=max_steps)
@@ -271,7 +284,8 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
               "cpu_seconds": s.get("total_cpu_seconds"), "pretrain_best_epoch": pre_summary["best_epoch"],
               "pretrain_seconds_per_epoch": pre_summary.get("seconds_per_epoch"),
               "pretrain_lr_schedule": pre_config.get("lr_schedule", "constant"),
-              "pretrain_temperature": pre_config.get("temperature", 1.0), "config": config,
+              "pretrain_temperature": pre_config.get("temperature", 1.0),
+              "pretrain_shift": pre_config.get("shift", 0), "config": config,
               "env": _world(fine), "curve": _curve(fine), "cpu_steal": s.get("cpu_steal"), "machine": s["machine"],
               "git_revision": _revision(fine), "pretrain_git_revision": _revision(pre),
               "source_weights_sha256": source_weights, "source_run": str(source),

@@ -398,9 +398,18 @@ SOURCE_SUCCESS_THRESHOLD = 0.96
 DAGGER: dict[str, Any] = {"pretrain": dict(temperature=0.5, rounds=1, round_episodes=50, round_epochs=10,
                                            gap_weight=0.0),
                           "finetune": dict(critic_warmup=2, distill=0.0, distill_iterations=10)}
-# Phase 3's aids per sensor, over DAGGER's: annealing T back to 1 over 6 iterations halved RGB's Phase 3
-# (3 seeds: 32.3 to 16.0 iterations) but lengthened depth's (seeds 0 and 1) and RGB-D's (seed 0).
-DAGGER_FINETUNE: dict[str, dict[str, Any]] = {"rgb": dict(anneal=6)}
+# Phase 2's settings per sensor, over DAGGER's: shifting RGB's training images by up to 4 pixels lifted
+# its agent from 85 to 90 % before any round (seed 0, the same dataset and evaluation worlds; docs/dagger.md,
+# "Shifted images for RGB"). Its round 0 is then its own fit, not the paper's.
+DAGGER_PRETRAIN: dict[str, dict[str, Any]] = {"rgb": dict(shift=4)}
+# Phase 3's aids per sensor, over DAGGER's: none. Annealing T back to 1 halved RGB's Phase 3 when its agents
+# started at 64-80 %; from the better teacher (86-90 %) it took 10.75 iterations against 9.75 without (4 seeds).
+DAGGER_FINETUNE: dict[str, dict[str, Any]] = {}
+
+
+def dagger_pretrain(sensor: str) -> dict[str, Any]:
+    """The `dagger` method's Phase 2 settings for one sensor (PretrainConfig's fields)."""
+    return {**DAGGER["pretrain"], **DAGGER_PRETRAIN.get(sensor, {})}
 
 
 def dagger_finetune(sensor: str) -> dict[str, Any]:
@@ -419,7 +428,8 @@ def pretrain_config(name: str = "default", **method: Any) -> PretrainConfig:
     return PretrainConfig(**{**method, **preset(name).pretrain})
 
 
-__all__ = ["CollectConfig", "EPISODES_PER_SHARD", "ROUND_SEEDS", "DAGGER", "DAGGER_FINETUNE", "dagger_finetune",
+__all__ = ["CollectConfig", "EPISODES_PER_SHARD", "ROUND_SEEDS", "DAGGER", "DAGGER_PRETRAIN", "DAGGER_FINETUNE",
+           "dagger_pretrain", "dagger_finetune",
            "ENV_IDS", "LADDER", "SOURCE_SUCCESS_THRESHOLD", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig",
            "PretrainConfig", "MIN_DELTA", "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
            "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_gap_labels", "check_number", "env_config",

@@ -6,7 +6,16 @@ import shutil
 
 import pytest
 
-from dronekt.pipeline.benchmark import SOURCE_JOB, check_source, dependencies, grid_status, plan, run_grid
+from dronekt.pipeline.benchmark import (
+    SOURCE_JOB,
+    check_source,
+    dependencies,
+    grid_status,
+    plan,
+    pretrain_settings,
+    run_grid,
+    shares_round0,
+)
 from dronekt.pipeline.config import (
     DAGGER,
     PRESETS,
@@ -167,7 +176,6 @@ def test_a_dagger_cell_counts_its_rounds_and_warms_up_the_critic(tiny_dataset, t
     relabel = json.loads((runs / "dagger" / "pretrain" / "depth" / "s0" / "round-1" / "dataset" /
                           "manifest.json").read_text())
     assert r["method"] == "dagger" and all(r[k] == v for k, v in dagger_finetune("depth").items())
-    assert "anneal" not in r  # annealing is RGB's alone
     assert [x["round"] for x in r["rounds"]] == list(range(1, DAGGER["pretrain"]["rounds"] + 1))
     # Every env step counts: the source's dataset, the agent's own flights, and Phase 3.
     assert r["relabel_steps"] == relabel["counts"]["steps"] > 0
@@ -250,11 +258,15 @@ def test_status_reads_phase_2s_epoch_from_lightnings_metrics(tmp_path):
     assert status() == "begun    dagger search-rgb seed 0: Phase 2, round 1, epoch 1"
 
 
-def test_dagger_anneals_rgb_alone():
-    # Annealing halved RGB's Phase 3 and lengthened depth's and RGB-D's (docs/dagger.md).
-    assert dagger_finetune("rgb")["anneal"] > 0
-    assert "anneal" not in dagger_finetune("depth") and "anneal" not in dagger_finetune("rgbd")
-    assert all(dagger_finetune(s)["critic_warmup"] == DAGGER["finetune"]["critic_warmup"] for s in ("depth", "rgb"))
+def test_dagger_shifts_rgbs_images_and_fits_its_round_0_itself_there():
+    # Shifted images lifted RGB's agent (docs/dagger.md); depth and RGB-D keep the paper's fit as round 0.
+    assert pretrain_settings("default", "dagger", "rgb").shift == 4
+    for sensor in ("depth", "rgbd", "rgb"):
+        assert pretrain_settings("default", "proposed", sensor).shift == 0  # the paper's fit, unchanged
+        assert shares_round0("default", "dagger", sensor) == (sensor != "rgb")
+        assert "anneal" not in dagger_finetune(sensor)  # no per-sensor Phase 3 aid measured better
+        assert dagger_finetune(sensor)["critic_warmup"] == DAGGER["finetune"]["critic_warmup"]
+    assert shares_round0("default", "proposed", "rgb")
 
 
 def test_runner_skips_finished_runs_and_redoes_half_finished_ones(tmp_path):

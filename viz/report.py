@@ -332,14 +332,32 @@ def table2(rs, runs, transfer_rows) -> list[str]:
     lines += ["", "Reduction (CPU s): the same over CPU seconds (user + system, every process of the run), which "
               "a slower or shared host changes far less than wall seconds; \"not recorded\" where a result "
               "file predates them. " + when(rs), ""]
-    if any(r["method"] == "dagger" for r in rs):
+    dagger = [r for r in rs if r["method"] == "dagger"]
+    if dagger:
         lines += ["Rows \"SENSOR, dagger\": the method beyond the paper (docs/dagger.md, settings in "
-                  "`dronekt.pipeline.config.DAGGER` and `dagger_finetune`): the same dataset and Phase 2 fit, "
+                  "`dronekt.pipeline.config.DAGGER`, `dagger_pretrain` and `dagger_finetune`): the same dataset, "
                   "then relabel rounds (the agent flies, the source labels its states), the policy sharpened to a "
-                  "temperature, and Phase 3's aids (a critic warm-up; for RGB also the temperature annealed back "
-                  "to 1). Its steps count the rounds' flights, its Phase 2 seconds the fit's, the rounds' flights "
-                  "and their fits, and Table 5 gives its agent after the last round.", ""]
+                  "temperature, and Phase 3's aids. Its steps count the rounds' flights, its Phase 2 seconds the "
+                  "fit's, the rounds' flights and their fits, and Table 5 gives its agent after the last round. "
+                  "Per sensor, as its result files record: " + dagger_settings(dagger) + ".", ""]
     return lines
+
+
+def dagger_settings(dagger: list[dict]) -> str:
+    """What each sensor's dagger cells did beyond the paper's three phases, from their result files."""
+    out = []
+    for sensor, task in SENSORS.items():
+        rs = [r for r in dagger if r["task"] == task]
+        if not rs:
+            continue
+        parts = {f"{len(r.get('rounds', []))} round(s)" for r in rs}
+        parts |= {f"critic warm-up {r['critic_warmup']}" for r in rs if r.get('critic_warmup')}
+        parts |= {f"images shifted by up to {r['pretrain_shift']} px, its own round 0" for r in rs
+                  if r.get("pretrain_shift")}
+        parts |= {f"T = {r.get('pretrain_temperature', 1.0):g}" for r in rs}
+        parts |= {f"T annealed to 1 over {r['anneal']} iterations" for r in rs if r.get("anneal")}
+        out.append(f"{sensor}: {', '.join(sorted(parts))}")
+    return "; ".join(out)
 
 
 def rule_floor(runs: list[dict]) -> tuple[float, float] | None:
