@@ -215,7 +215,13 @@ def train_source(runs: Path, results: Path, config: str, max_steps: int | None) 
               "wall_seconds": s["wall_seconds"], "cpu_seconds": s.get("cpu_seconds"), "iterations": s["iterations"],
               "resumed": s.get("resumed", []), "config": config, "env": _world(out), "curve": _curve(out),
               "machine": s["machine"], "git_revision": _revision(out), "finished_utc": finished_utc(out)}
-    write_json(result_path(results, "source", "navigation", 0), result)
+    path = result_path(results, "source", "navigation", 0)
+    recorded = read_json(path).get("weights_sha256") if path.exists() else None
+    if recorded not in (None, result["weights_sha256"]):  # the folder's cells learned from the recorded one
+        raise GridError(f"{path}: the source trained again into other weights (sha256 {result['weights_sha256'][:12]} "
+                        f"against the recorded {recorded[:12]}; the same seed gives the same agent on one kind of CPU "
+                        f"only): results go on in another folder, or pass the recorded agent with --source")
+    write_json(path, result)
     return result
 
 
@@ -381,7 +387,8 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
         else:
             jobs.append((method, task, seed))
     transfers = any(job[0] != "baseline" for job in jobs)
-    if source is None and transfers and not result_path(results, *SOURCE_JOB).exists():
+    trained = result_path(results, *SOURCE_JOB).exists() and (source_dir(runs) / "summary.json").exists()
+    if source is None and transfers and not trained:  # trained again where its run folder is gone (a new machine)
         jobs.insert(0, SOURCE_JOB)  # its result file says what the transfer's teacher cost
     settings = dict(runs=runs, results=results, config=config, max_steps=max_steps, episodes=episodes,
                     workers=workers, source=source)

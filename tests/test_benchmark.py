@@ -229,6 +229,26 @@ def test_the_grid_trains_its_source_on_past_the_rule_and_says_what_it_cost(tiny_
         run_grid(1, ("search-depth", "search-rgb"), runs=runs, results=results, config="tiny", methods=("proposed",),
                  max_steps=256, workers=1, log=lines.append)
     assert not (results / "proposed-search-rgb-s0.json").exists() and not (runs / "pretrain" / "rgb").exists()
+    (results / "proposed-search-depth-s1.json").unlink()
+    # On a new machine the run folders are gone and the result files kept: the grid trains the source again,
+    # and goes on where its weights are the recorded ones...
+    shutil.rmtree(runs / "source")
+    (results / "proposed-search-depth-s0.json").unlink()  # a cell left to run (its folders reused)
+    lines.clear()
+    [again, cell] = run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),
+                             max_steps=256, workers=1, log=lines.append)
+    assert lines[0] == "run  source navigation seed 0"
+    assert again["weights_sha256"] == source["weights_sha256"] == cell["source_weights_sha256"]
+    # ...and refuses to, keeping the recorded file, where they are not (another kind of CPU).
+    shutil.rmtree(runs / "source")
+    (results / "proposed-search-depth-s0.json").unlink()
+    recorded = dict(source, weights_sha256="1" * 64)
+    (results / "source-navigation-s0.json").write_text(json.dumps(recorded))
+    with pytest.raises(GridError, match="source trained again into other weights"):
+        run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),
+                 max_steps=256, workers=1, log=lines.append)
+    assert json.loads((results / "source-navigation-s0.json").read_text()) == recorded
+    assert not (results / "proposed-search-depth-s0.json").exists()
 
 
 def test_on_a_cluster_datasets_wait_for_the_source_where_the_grid_trains_it():
