@@ -103,7 +103,7 @@ def check_settings(run_dir: Path, expected: dict[str, Any]) -> None:
 CHECKED = tuple(f.name for f in dataclasses.fields(PretrainConfig) if f.name not in ("accelerator", "eval_episodes"))
 
 
-def pretrain_settings(config: str, method: str = "proposed", sensor: str = "depth") -> PretrainConfig:
+def pretrain_settings(config: str, method: str, sensor: str) -> PretrainConfig:
     """A method's Phase 2 settings under a preset: dagger's for the sensor, then the preset's (tiny keeps
     its rounds tiny)."""
     return pretrain_config(config, **(dagger_pretrain(sensor) if method == "dagger" else {}))

@@ -47,6 +47,13 @@ def with_changes(settings: Any, changes: dict[str, Any], what: str) -> Any:
 GAP_LABELS = ("source", "marginal")  # PretrainConfig.gap_labels
 
 
+def check_shift(value: Any) -> int:
+    """`value` if it is a shift of Phase 2's images that fits them (0 to 16 pixels), else a ValueError naming it."""
+    if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= 16:
+        raise ConfigError(f"pretrain shift must be an integer from 0 to 16 pixels, got {value!r}")
+    return value
+
+
 def check_gap_labels(value: Any) -> str:
     """`value` if it is one of GAP_LABELS, else a ValueError naming it."""
     if value not in GAP_LABELS:
@@ -303,8 +310,7 @@ class PretrainConfig:
             raise ConfigError(f"pretrain warmup_epochs must be an integer below schedule_epochs and round_epochs "
                               f"({limit}), got {self.warmup_epochs!r}")
         check_gap_labels(self.gap_labels)
-        if not isinstance(self.shift, int) or isinstance(self.shift, bool) or not 0 <= self.shift <= 16:
-            raise ConfigError(f"pretrain shift must be an integer from 0 to 16 pixels, got {self.shift!r}")
+        check_shift(self.shift)
         if self.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"unknown lr_schedule {self.lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
         if not isinstance(self.eval_episodes, int) or self.eval_episodes < 0:
@@ -432,5 +438,6 @@ __all__ = ["CollectConfig", "EPISODES_PER_SHARD", "ROUND_SEEDS", "DAGGER", "DAGG
            "dagger_pretrain", "dagger_finetune",
            "ENV_IDS", "LADDER", "SOURCE_SUCCESS_THRESHOLD", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig",
            "PretrainConfig", "MIN_DELTA", "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
-           "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_gap_labels", "check_number", "env_config",
+           "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_gap_labels", "check_number", "check_shift",
+           "env_config",
            "with_changes", "ppo_config", "preset", "pretrain_config"]

@@ -35,6 +35,7 @@ from dronekt.pipeline.config import (
     check_count,
     check_gap_labels,
     check_number,
+    check_shift,
     env_config,
     ppo_config,
     with_changes,
@@ -122,7 +123,7 @@ class TransferDataModule(L.LightningDataModule):
         self.seed = seed
         self.gap_weight = check_number("gap_weight", gap_weight, zero=True)
         self.gap_labels = check_gap_labels(gap_labels)
-        self.shift = shift  # random_shift of the training batches
+        self.shift = check_shift(shift)  # random_shift of the training batches
         self.datasets = [Dataset(p) for p in self.paths]
         first = self.datasets[0].env_config
         # The target task's config: the datasets' world with this stack depth (EnvConfig checks it).
