@@ -263,11 +263,13 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
     source = source_dir(runs, source)
     source_weights = check_source(dataset, source)
     check_one_source(results, source_weights, source)
-    pre = pretrain_cell(runs, "proposed", dataset, sensor, seed, config, workers)
     folders = method_dir(runs, method)
-    if method != "proposed":  # its round 0: the proposed cell's Phase 2, whose seconds it counts, or its own fit
-        round0 = str(pre) if shares_round0(config, method, sensor) else None
-        pre = pretrain_cell(folders, method, dataset, sensor, seed, config, workers, round0=round0)
+    # dagger's round 0: the proposed cell's Phase 2 (fitted once, its seconds counted in both), or its own fit
+    paper = method == "proposed" or shares_round0(config, method, sensor)
+    pre = pretrain_cell(runs, "proposed", dataset, sensor, seed, config, workers) if paper else None
+    if method != "proposed":
+        pre = pretrain_cell(folders, method, dataset, sensor, seed, config, workers,
+                            round0=str(pre) if pre is not None else None)
     pre_summary, pre_config = read_json(pre / "summary.json"), read_json(pre / "config.json")
     fine = _fresh(folders / "finetune" / sensor / f"s{seed}", resumable=True)
     ppo = ppo_config(config, **FINETUNE_OVERRIDES, max_steps=max_steps)
@@ -336,11 +338,11 @@ def run_job(job: Job, runs: Path, results: Path, config: str, max_steps: int | N
 SOURCE_JOB: Job = ("source", "navigation", 0)  # the grid's source agent: train_source
 
 
-def dependencies(jobs: list[Job]) -> dict[Job, tuple[Job, ...]]:
+def dependencies(jobs: list[Job], config: str) -> dict[Job, tuple[Job, ...]]:
     """What each job must wait for on a cluster, in an order that lists a job after what it needs:
     a seed's dataset waits for the source agent where the grid trains it (SOURCE_JOB in `jobs`), the
     transfer cells for their seed's dataset, and a dagger cell for the proposed cell whose Phase 2 is
-    its round 0 (they would fit it twice at once)."""
+    its round 0 (they would fit it twice at once; shares_round0)."""
     graph: dict[Job, tuple[Job, ...]] = {}
     trains_source = SOURCE_JOB in jobs
     for job in jobs:
@@ -351,7 +353,8 @@ def dependencies(jobs: list[Job]) -> dict[Job, tuple[Job, ...]]:
         dataset: Job = ("dataset", "datasets", seed)
         graph.setdefault(dataset, (SOURCE_JOB,) if trains_source else ())
         proposed: Job = ("proposed", task, seed)
-        graph[job] = (proposed,) if method == "dagger" and proposed in jobs else (dataset,)
+        waits = method == "dagger" and proposed in jobs and shares_round0(config, method, task.removeprefix("search-"))
+        graph[job] = (proposed,) if waits else (dataset,)
     return graph
 
 
@@ -395,7 +398,7 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
     if ray is not None:
         from dronekt.pipeline.cluster import run_jobs
 
-        graph = dependencies(jobs)
+        graph = dependencies(jobs, config)
         return run_jobs(ray, graph, settings, {job: job_cpus(job, config, workers) for job in graph}, log)
     done = []
     for job in jobs:

@@ -95,7 +95,14 @@ def test_report_gives_the_reduction_in_cpu_seconds_and_when_runs_finished(tmp_pa
     text = build_report(results, tmp_path / "REPORT.md").read_text()
     rgb = next(line for line in text.splitlines() if line.startswith("| rgb |") and "50.00 %" in line)
     assert "| 50.00 % | 75.00 % |" in rgb  # 1 - 500 / 1000 in wall seconds, 1 - 1000 / 4000 in CPU seconds
-    assert "Dates (UTC): baseline: 1 runs, 1 finished 2026-12-01; proposed: 1 runs, 1 finished 2026-12-15." in text
+    assert ("Dates (UTC): baseline: 1 runs, 1 finished 2026-12-01, on test cpu; proposed: 1 runs, 1 finished "
+            "2026-12-15, on test cpu. Seconds compare best between runs made back to back on one machine.\n") in text
+    # A transfer run from another kind of CPU: the report says its seconds mix machines.
+    _write(results, [_result("proposed", "search-rgb", 1, machine={"cpu": "other cpu", "cores": 2},
+                                   finished_utc="2026-12-16T10:00")])
+    text = build_report(results, tmp_path / "REPORT.md").read_text()
+    assert "proposed: 2 runs, 2 finished 2026-12-15 to 2026-12-16, on other cpu and test cpu." in text
+    assert "from more than one kind of CPU" in text
 
 
 def test_report_gives_the_stopping_rules_floor(tmp_path):
@@ -253,11 +260,15 @@ def test_the_grid_trains_its_source_on_past_the_rule_and_says_what_it_cost(tiny_
 
 def test_on_a_cluster_datasets_wait_for_the_source_where_the_grid_trains_it():
     cell, dataset = ("proposed", "search-depth", 0), ("dataset", "datasets", 0)
-    graph = dependencies([SOURCE_JOB, cell])
+    graph = dependencies([SOURCE_JOB, cell], "default")
     assert list(graph) == [SOURCE_JOB, dataset, cell]  # each after what it needs
     assert graph[SOURCE_JOB] == () and graph[dataset] == (SOURCE_JOB,) and graph[cell] == (dataset,)
-    graph = dependencies([cell])  # a source given, or trained and recorded already
+    graph = dependencies([cell], "default")  # a source given, or trained and recorded already
     assert SOURCE_JOB not in graph and graph[dataset] == ()
+    # dagger waits for the proposed cell whose Phase 2 is its round 0; RGB's dagger fits its own
+    rgb = ("proposed", "search-rgb", 0)
+    graph = dependencies([cell, rgb, ("dagger", "search-depth", 0), ("dagger", "search-rgb", 0)], "default")
+    assert graph[("dagger", "search-depth", 0)] == (cell,) and graph[("dagger", "search-rgb", 0)] == (dataset,)
 
 
 def test_status_reads_phase_2s_epoch_from_lightnings_metrics(tmp_path):

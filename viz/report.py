@@ -109,8 +109,9 @@ def reduction(base: list[dict], prop: list[dict], key: str) -> str:
 
 
 def when(rs: list[dict]) -> str:
-    """When each method's runs finished, so that a reader sees whether times were measured back to back."""
-    parts = []
+    """When and on which CPU each method's runs finished, so that a reader sees whether times were measured
+    back to back on one machine."""
+    parts, cpus = [], set()
     for method in ("baseline", *TRANSFER):
         mine = [r for r in rs if r["method"] == method]
         dates = sorted(r["finished_utc"][:10] for r in mine if r.get("finished_utc"))
@@ -122,9 +123,16 @@ def when(rs: list[dict]) -> str:
             text += f", {len(dates)} finished {dates[0]}" + (f" to {dates[-1]}" if dates[-1] != dates[0] else "")
         if missing:
             text += f", {missing} from before dates were recorded"
-        parts.append(text)
-    return ("Dates (UTC): " + "; ".join(parts) + ". Seconds compare best between runs made back to back on one "
-            "machine.") if parts else ""
+        mine_cpus = sorted({r.get("machine", {}).get("cpu", "CPU not recorded") for r in mine})
+        cpus.update(mine_cpus)
+        parts.append(text + ", on " + " and ".join(mine_cpus))
+    if not parts:
+        return ""
+    text = "Dates (UTC): " + "; ".join(parts) + ". Seconds compare best between runs made back to back on one machine."
+    if len(cpus) > 1:
+        text += (" These runs come from more than one kind of CPU, so a reduction in seconds between them is the "
+                 "machines' difference as well as the methods'; env steps, iterations and success rates are not.")
+    return text
 
 
 def _rule_line(ax) -> None:
