@@ -47,6 +47,11 @@ def finished_utc(run_dir: Path) -> str:
     return datetime.fromtimestamp(mtime, timezone.utc).isoformat(timespec="seconds")
 
 
+def sensor_of(task: str) -> str:
+    """The target's sensor of a search task ("search-rgbd": "rgbd")."""
+    return task.removeprefix("search-")
+
+
 def result_path(results: Path, method: str, task: str, seed: int) -> Path:
     return results / f"{method}-{task}-s{seed}.json"
 
@@ -266,10 +271,9 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
     folders = method_dir(runs, method)
     # dagger's round 0: the proposed cell's Phase 2 (fitted once, its seconds counted in both), or its own fit
     paper = method == "proposed" or shares_round0(config, method, sensor)
-    pre = pretrain_cell(runs, "proposed", dataset, sensor, seed, config, workers) if paper else None
-    if method != "proposed":
-        pre = pretrain_cell(folders, method, dataset, sensor, seed, config, workers,
-                            round0=str(pre) if pre is not None else None)
+    round0 = pretrain_cell(runs, "proposed", dataset, sensor, seed, config, workers) if paper else None
+    pre = round0 if method == "proposed" else pretrain_cell(
+        folders, method, dataset, sensor, seed, config, workers, round0=round0 and str(round0))
     pre_summary, pre_config = read_json(pre / "summary.json"), read_json(pre / "config.json")
     fine = _fresh(folders / "finetune" / sensor / f"s{seed}", resumable=True)
     ppo = ppo_config(config, **FINETUNE_OVERRIDES, max_steps=max_steps)
@@ -331,7 +335,7 @@ def run_job(job: Job, runs: Path, results: Path, config: str, max_steps: int | N
     if method == "dataset":
         dataset_cell(seed, runs, results, config, max_steps, episodes, workers, source)
         return None
-    return run_transfer(method, task.removeprefix("search-"), seed, runs, results, config, max_steps, episodes,
+    return run_transfer(method, sensor_of(task), seed, runs, results, config, max_steps, episodes,
                         workers, source)
 
 
@@ -353,7 +357,7 @@ def dependencies(jobs: list[Job], config: str) -> dict[Job, tuple[Job, ...]]:
         dataset: Job = ("dataset", "datasets", seed)
         graph.setdefault(dataset, (SOURCE_JOB,) if trains_source else ())
         proposed: Job = ("proposed", task, seed)
-        waits = method == "dagger" and proposed in jobs and shares_round0(config, method, task.removeprefix("search-"))
+        waits = method == "dagger" and proposed in jobs and shares_round0(config, method, sensor_of(task))
         graph[job] = (proposed,) if waits else (dataset,)
     return graph
 
@@ -480,6 +484,6 @@ def grid_status(seeds: int, tasks: tuple[str, ...], methods: tuple[str, ...], ru
             run = baseline_dir(runs, task, seed)
             where = _ppo_progress(run) if run.is_dir() else None
         else:
-            where = _transfer_progress(runs, method, task.removeprefix("search-"), seed)
+            where = _transfer_progress(runs, method, sensor_of(task), seed)
         lines.append(f"begun    {name}: {where}" if where else f"waiting  {name}")
     return lines
