@@ -402,15 +402,15 @@ SOURCE_SUCCESS_THRESHOLD = 0.96
 # policy loss, and the critic warms up for 2 iterations. T = 0.25 lifted zero-shot success more but
 # stalled Phase 3 on half the cells; distillation (weight 1 over 10 updates) made it worse, so it is off.
 # The round's fit runs 3 epochs over all the data: 10 cost more seconds than the round saved where the
-# paper's agent already met the rule in 5-7 iterations (docs/dagger.md, "A cheaper round").
+# paper's agent already met the rule in 5-7 iterations, and flew depth's agents worse (docs/dagger.md,
+# "A cheaper round").
 DAGGER: dict[str, Any] = {"pretrain": dict(temperature=0.5, rounds=1, round_episodes=50, round_epochs=3,
                                            gap_weight=0.0),
                           "finetune": dict(critic_warmup=2, distill=0.0, distill_iterations=10)}
 # Phase 2's settings per sensor, over DAGGER's: shifting RGB's training images by up to 4 pixels lifted
 # its agent from 85 to 90 % before any round (seed 0, the same dataset and evaluation worlds; docs/dagger.md,
-# "Shifted images for RGB"). Its round 0 is then its own fit, not the paper's. Its round keeps 10 epochs,
-# the setting its 3 seeds were measured with: there the round saved 7.7 Phase 3 iterations.
-DAGGER_PRETRAIN: dict[str, dict[str, Any]] = {"rgb": dict(shift=4, round_epochs=10)}
+# "Shifted images for RGB"). Its round 0 is then its own fit, not the paper's.
+DAGGER_PRETRAIN: dict[str, dict[str, Any]] = {"rgb": dict(shift=4)}
 # Phase 3's aids per sensor, over DAGGER's: none. Annealing T back to 1 halved RGB's Phase 3 when its agents
 # started at 64-80 %; from the better teacher (86-90 %) it took 10.75 iterations against 9.75 without (4 seeds).
 DAGGER_FINETUNE: dict[str, dict[str, Any]] = {}
