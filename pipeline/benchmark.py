@@ -20,6 +20,7 @@ from typing import Any
 
 from dronekt.pipeline.config import (
     FINETUNE_OVERRIDES,
+    SENSORS,
     SOURCE_SUCCESS_THRESHOLD,
     TASKS,
     WORKERS,
@@ -48,8 +49,8 @@ def finished_utc(run_dir: Path) -> str:
 
 
 def sensor_of(task: str) -> str:
-    """The target's sensor of a search task ("search-rgbd": "rgbd")."""
-    return task.removeprefix("search-")
+    """The target's sensor of a search task ("search-rgbd": "rgbd"), the inverse of config.SENSORS."""
+    return {name: sensor for sensor, name in SENSORS.items()}[task]
 
 
 def result_path(results: Path, method: str, task: str, seed: int) -> Path:
@@ -289,7 +290,7 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
     cpu_keys = ["collect_cpu_seconds", "pretrain_cpu_seconds", "finetune_cpu_seconds"]  # None in older runs
     rounds = [{k: r.get(k) for k in ("round", "steps", "flight_success_rate", "epochs", "seconds")}
               for r in pre_summary.get("rounds", [])[1:]]
-    result = {"task": f"search-{sensor}", "method": method, "seed": seed, **{k: s[k] for k in keys},
+    result = {"task": SENSORS[sensor], "method": method, "seed": seed, **{k: s[k] for k in keys},
               "relabel_steps": pre_summary.get("relabel_steps", 0), "rounds": rounds, **aids,
               "resumed": s.get("resumed", []),
               **{k: s.get(k) for k in cpu_keys}, "timesteps": s["total_timesteps"], "wall_seconds": s["total_seconds"],
@@ -303,7 +304,7 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
               "source_weights_sha256": source_weights, "source_run": str(source),
               "source_success_threshold": read_json(source / "config.json").get("ppo", {}).get("success_threshold"),
               "finished_utc": finished_utc(fine)}
-    write_json(result_path(results, method, f"search-{sensor}", seed), result)
+    write_json(result_path(results, method, SENSORS[sensor], seed), result)
     return result
 
 
