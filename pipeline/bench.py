@@ -168,7 +168,7 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs
                                      "train_samples": len(dm.train_rows)}
         order = dm.train_rows[torch.randperm(len(dm.train_rows), generator=torch.Generator().manual_seed(0))]
         for arch in archs or ARCHS:
-            module = PretrainModule(build_policy(f"search-{sensor}", dm.env_config, arch, 0).policy)
+            module = PretrainModule(build_policy(SENSORS[sensor], dm.env_config, arch, 0).policy)
             opt = module.configure_optimizers()
             sides = {"old_bf16": (_gather_4d, True), "new_bf16": (TransferDataModule.batch, True),
                      "new_float32": (TransferDataModule.batch, False)}

@@ -167,7 +167,7 @@ def fig3_transfer(runs, folder: Path) -> list[str]:
     """Fig. 3: baseline and proposed method on one axis of env steps, the proposed runs' fine-tuning
     shifted right by their Phase 1 dataset, so that the gap between the curves is the saving."""
     title = "Fig. 3: from scratch against the transfer, in env steps"
-    present = [s for s in SENSORS if any(runs(m, f"search-{s}") for m in TRANSFER)]
+    present = [s for s in SENSORS if any(runs(m, SENSORS[s]) for m in TRANSFER)]
     if not present:
         return [f"## {title}", "", "missing: no result files yet", ""]
     fig, axes = plt.subplots(1, len(present), figsize=(4.2 * len(present), 3.4), dpi=110, squeeze=False)
@@ -176,7 +176,7 @@ def fig3_transfer(runs, folder: Path) -> list[str]:
               "proposed": "transfer (the paper's): Phase 1 dataset, then Phase 3 (Phase 2 takes no env steps)",
               "dagger": "transfer with relabel rounds: dataset and the agent's own flights, then Phase 3"}
     for ax, sensor in zip(axes[0], present):
-        task = f"search-{sensor}"
+        task = SENSORS[sensor]
         for method in ("baseline", *TRANSFER):
             for k, r in enumerate(runs(method, task)):
                 curve = r.get("curve") or []
@@ -222,12 +222,12 @@ def fig4_seconds(runs, folder: Path) -> list[str]:
     """Fig. 4: where the seconds go. Per sensor, the mean wall seconds of PPO from scratch against each
     transfer method's, stacked by phase, so that the time reduction the paper claims can be read off."""
     title = "Fig. 4: from scratch against the transfer, in seconds"
-    present = [s for s in SENSORS if any(runs(m, f"search-{s}") for m in TRANSFER)]
+    present = [s for s in SENSORS if any(runs(m, SENSORS[s]) for m in TRANSFER)]
     if not present:
         return [f"## {title}", "", "missing: no result files yet", ""]
     fig, axes = plt.subplots(1, len(present), figsize=(4.2 * len(present), 3.6), dpi=110, squeeze=False)
     for ax, sensor in zip(axes[0], present):
-        task = f"search-{sensor}"
+        task = SENSORS[sensor]
         seconds = mean_seconds(runs, task)
         base = seconds.pop("baseline", None)
         names = ["PPO from\nscratch", *("the paper's\ntransfer" if m == "proposed" else
@@ -331,7 +331,7 @@ def table2(rs, runs, transfer_rows) -> list[str]:
               "paper reduction |",
               "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for sensor, name, p in transfer_rows:
-        task = f"search-{sensor}"
+        task = SENSORS[sensor]
         b = runs("baseline", task)
         lines.append(f"| {name} | {cell(b, 'wall_seconds')} | {cell(p, 'collect_seconds', 1)} | "
                      f"{cell(p, 'pretrain_seconds')} | {cell(p, 'finetune_seconds')} | {cell(p, 'wall_seconds')} | "
@@ -387,7 +387,7 @@ def floor_table(runs, transfer_rows) -> list[str]:
               f"| sensor | iteration (env steps) | floor: dataset + {RULE_ITERATIONS} iterations | "
               "most reduction possible (steps) | measured |", "|---|---|---|---|---|"]
     for sensor, name, prop in transfer_rows:
-        base = runs("baseline", f"search-{sensor}")
+        base = runs("baseline", SENSORS[sensor])
         floored = rule_floor(prop)
         if floored is None:
             lines.append(f"| {name} | missing | missing | missing | missing |")
@@ -406,7 +406,7 @@ def table3(runs) -> list[str]:
               "| sensor | samples (steps) | success rate | collection s | paper samples / success / s |",
               "|---|---|---|---|---|"]
     for sensor in SENSORS:
-        p = runs("proposed", f"search-{sensor}")
+        p = runs("proposed", SENSORS[sensor])
         lines.append(f"| {sensor} | {fmt(stats([r['dataset_steps'] for r in p]))} | "
                      f"{fmt(stats([r['dataset_success_rate'] for r in p]), 1, pct=True)} | "
                      f"{fmt(stats([r['collect_seconds'] for r in p]), 1)} | {PAPER['dataset_steps'][sensor]:,} / "
@@ -422,7 +422,7 @@ def table4(runs) -> list[str]:
               "policy loss (eq. 2) | value loss (eq. 3) | paper epochs / s / L_pi / L_v |",
               "|---|---|---|---|---|---|---|---|"]
     for sensor in SENSORS:
-        p = runs("proposed", f"search-{sensor}")
+        p = runs("proposed", SENSORS[sensor])
         # Seconds per epoch compare Phase 2's speed across runs that stopped at different epochs;
         # the revision shows which code pre-trained (a resumed grid mixes them).
         per = ", ".join(f"s{r['seed']}: {r['pretrain_seconds'] / r['pretrain_epochs']:.1f}, "
@@ -471,7 +471,7 @@ def ladder_point(level: str, sensor: str, runs) -> dict[str, Any] | None:
     """What the best transfer method (dagger where it ran, else the paper's) saves against PPO from
     scratch for one sensor of one world, or None without both. A baseline that never met the rule
     within its budget gives a lower bound (`bound`): its steps and seconds are the least it would take."""
-    task = f"search-{sensor}"
+    task = SENSORS[sensor]
     base = runs("baseline", task)
     method = "dagger" if runs("dagger", task) else "proposed"
     moved = [r for r in runs(method, task) if r["converged"]]
@@ -577,7 +577,7 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
     runs = grid_runs(rs)
     shown = [m for m in TRANSFER if any(r["method"] == m for r in rs)] or ["proposed"]
     # (sensor, row label, that method's runs): "depth" is the paper's method, "depth, dagger" ours.
-    transfer_rows = [(sensor, sensor if m == "proposed" else f"{sensor}, {m}", runs(m, f"search-{sensor}"))
+    transfer_rows = [(sensor, sensor if m == "proposed" else f"{sensor}, {m}", runs(m, SENSORS[sensor]))
                      for sensor in SENSORS for m in shown]
     lines = (header(rs, results) + table1(runs) + table2(rs, runs, transfer_rows) + floor_table(runs, transfer_rows)
              + table3(runs) + table4(runs) + table5(transfer_rows) + table6(transfer_rows)
