@@ -48,9 +48,12 @@ def finished_utc(run_dir: Path) -> str:
     return datetime.fromtimestamp(mtime, timezone.utc).isoformat(timespec="seconds")
 
 
+_SENSOR_OF = {task: sensor for sensor, task in SENSORS.items()}
+
+
 def sensor_of(task: str) -> str:
     """The target's sensor of a search task ("search-rgbd": "rgbd"), the inverse of config.SENSORS."""
-    return {name: sensor for sensor, name in SENSORS.items()}[task]
+    return _SENSOR_OF[task]
 
 
 def result_path(results: Path, method: str, task: str, seed: int) -> Path:
