@@ -267,6 +267,8 @@ class Finetune:
     """weight of the KL to the source's actions inside PPO's loss at the first update (0: the paper's)"""
     distill_iterations: int = 10
     """updates over which the distillation weight falls linearly to 0"""
+    distill_gap_weight: float = 1.0
+    """weight in the distillation term of the states whose frames never show the target (0: left out)"""
     anneal: int = 0
     """take a policy pre-trained at temperature T < 1 back to 1 over the first N iterations (0: it stays sharp)"""
     device: str = "auto"
@@ -281,7 +283,8 @@ class Finetune:
         out = self.out or f"runs/finetune/{Path(self.pretrained).name}"
         s = finetune(self.pretrained, self.seed, out, self.ppo, sensor=self.sensor, progress_bar=_bar(self.progress),
                      device=self.device, overwrite=self.overwrite, critic_warmup=self.critic_warmup,
-                     distill=self.distill, distill_iterations=self.distill_iterations, anneal=self.anneal,
+                     distill=self.distill, distill_iterations=self.distill_iterations,
+                     distill_gap_weight=self.distill_gap_weight, anneal=self.anneal,
                      resume=self.resume).summary
         print(f"{s['task']}: {'converged' if s['converged'] else 'NOT converged'}; "
               f"phase 1 {s['collect_seconds']:.0f} s ({s['dataset_steps']} steps), phase 2 {s['pretrain_seconds']:.0f} "

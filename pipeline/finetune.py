@@ -16,7 +16,7 @@ from torch.nn import functional as F
 
 from dronekt.pipeline.config import FINETUNE_OVERRIDES, PPOConfig, check_count, check_number, env_config, ppo_config
 from dronekt.pipeline.dataset import Dataset
-from dronekt.pipeline.errors import RunError
+from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.policies import logits_and_value
 from dronekt.pipeline.pretrain import SENSORS, dataset_source
 from dronekt.pipeline.runinfo import read_json, sum_or_none, write_json
@@ -110,20 +110,26 @@ class Distillation(BaseCallback):
     spaces: on every visited state, weight x KL(source || agent), the source's action distribution
     from its own view of the state (`info["source_obs"]`, train.SourceView) at `temperature`
     against the agent's from its camera. The weight falls linearly from `weight` at the first
-    update to 0 after `iterations` updates, so PPO alone has the last word.
+    update to 0 after `iterations` updates, so PPO alone has the last word. `gap_weight` weighs the
+    states whose frames never show the target (`info["source_seen"]`), where the source turns
+    towards a target the agent cannot see: 1 is the plain term, 0 leaves them out of it (Phase 2's
+    `gap_weight`, in PPO); the term is a weighted mean either way.
 
     It uses SB3's PPO as it is: the source's logits are stored beside the rollout buffer by
     position, each minibatch's rows are read where the buffer draws them, and the term's gradient
     is added just before each optimiser step (after PPO's own gradient clipping)."""
 
-    def __init__(self, source, weight: float, iterations: int, temperature: float = 1.0) -> None:
+    def __init__(self, source, weight: float, iterations: int, temperature: float = 1.0,
+                 gap_weight: float = 1.0) -> None:
         super().__init__()
         self.source, self.weight, self.iterations, self.temperature = source, weight, iterations, temperature
+        self.gap_weight = gap_weight
         self.updates, self.current, self.weighed = 0, 0.0, []  # weighed: each weighed update's KL values
 
     def _on_training_start(self) -> None:
         buffer, policy = self.model.rollout_buffer, self.model.policy
         self.logits = np.zeros((buffer.buffer_size, buffer.n_envs, self.model.action_space.n), np.float32)
+        self.seen = np.ones((buffer.buffer_size, buffer.n_envs), bool)
         draw = buffer._get_samples
 
         def drawn(batch_inds, env=None):  # remember which rows the minibatch holds
@@ -139,6 +145,7 @@ class Distillation(BaseCallback):
         with torch.no_grad():
             logits, _ = logits_and_value(self.source.policy, nav)
         self.logits[self.model.rollout_buffer.pos] = logits.numpy() / self.temperature
+        self.seen[self.model.rollout_buffer.pos] = [info["source_seen"] for info in self.locals["infos"]]
         return True
 
     def _on_rollout_end(self) -> None:  # just before each update
@@ -146,6 +153,7 @@ class Distillation(BaseCallback):
         self.current = self.weight * max(0.0, 1 - (self.updates - 1) / self.iterations)
         # The rollout buffer flattens (step, env) rows env-major; so do the logits.
         self.targets = F.log_softmax(torch.as_tensor(self.logits.swapaxes(0, 1).reshape(-1, self.logits.shape[-1])), -1)
+        self.weights = torch.where(torch.as_tensor(self.seen.swapaxes(0, 1).reshape(-1)), 1.0, self.gap_weight)
         self.sums = []
         if self.current:
             self.weighed.append(self.sums)
@@ -155,9 +163,9 @@ class Distillation(BaseCallback):
         if not self.current or not policy.action_net.weight.requires_grad:  # decayed, or a frozen actor
             return
         obs, rows = self.batch
-        target = self.targets[rows].to(obs.device)
+        target, weight = self.targets[rows].to(obs.device), self.weights[rows].to(obs.device)
         agent = F.log_softmax(policy.get_distribution(obs).distribution.logits, -1)
-        kl = (target.exp() * (target - agent)).sum(-1).mean()
+        kl = ((target.exp() * (target - agent)).sum(-1) * weight).sum() / weight.sum().clamp_min(1e-8)
         (self.current * kl).backward()
         self.sums.append(kl.item())
 
@@ -180,16 +188,22 @@ def pretrained_source(pre: dict[str, Any]):
 def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig | None = None,
              sensor: str | None = None, progress_bar: bool = False, callbacks=None, device: str = "auto",
              overwrite: bool = False, critic_warmup: int = 0, distill: float = 0.0,
-             distill_iterations: int = 10, anneal: int = 0, resume: bool = False) -> RunResult:
+             distill_iterations: int = 10, distill_gap_weight: float = 1.0, anneal: int = 0,
+             resume: bool = False) -> RunResult:
     """Phase 3 from a Phase 2 run folder. `critic_warmup` N > 0 freezes the actor for the first N
     iterations (CriticWarmup); `distill` W > 0 adds the KL to the source, weighed W at first and
-    0 after `distill_iterations` (Distillation); `anneal` N > 0 takes a sharpened policy's
+    0 after `distill_iterations`, on the states that hide the target weighed `distill_gap_weight`
+    (Distillation); `anneal` N > 0 takes a sharpened policy's
     temperature back to 1 over the first N iterations (Anneal). 0 for all three, the default, is
     the paper's fine-tuning.
     `resume` continues a killed run in `out` from its checkpoint (train's `resume`)."""
     check_count("finetune critic_warmup", critic_warmup, zero=True)
     check_number("finetune distill", distill, zero=True)
     check_count("finetune distill_iterations", distill_iterations)
+    check_number("finetune distill_gap_weight", distill_gap_weight, zero=True)
+    if distill_gap_weight != 1 and not distill:
+        raise ConfigError(f"finetune distill_gap_weight {distill_gap_weight} weighs the distillation term, "
+                          "which is off (distill 0): give distill > 0 too")
     check_count("finetune anneal", anneal, zero=True)
     model, meta, pre = pretrained_run(pretrained, sensor)
     if sensor is not None and SENSORS[sensor] != meta["task"]:
@@ -198,10 +212,12 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
     ppo = ppo or ppo_config("default", **FINETUNE_OVERRIDES)
     aids = [CriticWarmup(critic_warmup)] if critic_warmup else []
     if distill:
-        aids.append(Distillation(pretrained_source(pre), distill, distill_iterations, pre.get("temperature", 1.0)))
+        aids.append(Distillation(pretrained_source(pre), distill, distill_iterations, pre.get("temperature", 1.0),
+                                 distill_gap_weight))
     if anneal:
         aids.append(Anneal(pre.get("temperature", 1.0), anneal))
     settings = {"critic_warmup": critic_warmup, "distill": distill, "distill_iterations": distill_iterations,
+                **({"distill_gap_weight": distill_gap_weight} if distill_gap_weight != 1 else {}),
                 **({"anneal": anneal} if anneal else {})}  # recorded where used: older checkpoints still resume
     result = train(meta["task"], seed, out, cfg, ppo, arch=meta["arch"], init_from=model, progress_bar=progress_bar,
                    extra_config={"phase": "finetune", "pretrained": str(pretrained), **settings},

@@ -40,7 +40,7 @@ from dronekt.pipeline.runinfo import (
     utc_now,
     write_json,
 )
-from dronekt.pipeline.views import observation_space
+from dronekt.pipeline.views import observation_space, target_in_view
 
 PROGRESS_COLUMNS = [
     "iteration", "timesteps", "wall_seconds", "success_rate", "episodes", "collision_rate", "ep_return_mean",
@@ -192,20 +192,31 @@ def resume_state(run_dir: Path, config: dict[str, Any]) -> dict[str, Any] | None
 
 class SourceView(gym.Wrapper):
     """Each step's `info["source_obs"]`: the source task's view (`nav`) of the state the action was
-    taken in, the one PPO's rollout buffer stores the target's observation of (for distillation)."""
+    taken in, the one PPO's rollout buffer stores the target's observation of (for distillation),
+    and `info["source_seen"]`: whether the target shows in any frame of the agent's stack of that
+    state (views.target_in_view, as Phase 2 splits its samples). The env renders `nav` and `rgb8`
+    beside its own view for it (`extra_views`); the rgb8 frames go no further than this wrapper."""
 
     def __init__(self, env: DroneEnv) -> None:
+        if not {"nav", "rgb8"} <= set(env.extra_views):
+            raise ConfigError(f"SourceView needs an env with extra_views nav and rgb8, got {env.extra_views}")
         super().__init__(env)
-        self.nav = None
+        self.nav, self.seen = None, []
+
+    def _views(self, info) -> bool:
+        views = info["views"]
+        self.nav = views["nav"]
+        return bool(target_in_view(views.pop("rgb8")[None])[0])
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
-        self.nav = info["views"]["nav"]
+        self.seen = [self._views(info)] * max(1, self.env.cfg.frame_stack)  # the reset frame, stacked
         return obs, info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        info["source_obs"], self.nav = self.nav, info["views"]["nav"]
+        info["source_obs"], info["source_seen"] = self.nav, any(self.seen)
+        self.seen = [*self.seen[1:], self._views(info)]
         return obs, reward, terminated, truncated, info
 
 
@@ -216,7 +227,7 @@ def make_vec_env(task: str, cfg: EnvConfig, n_envs: int, seed: int, subprocess: 
     `source_view` adds SourceView."""
     check_task(task)
     if source_view:
-        fns = [lambda: SourceView(DroneEnv(task=task, config=cfg, extra_views=("nav",))) for _ in range(n_envs)]
+        fns = [lambda: SourceView(DroneEnv(task=task, config=cfg, extra_views=("nav", "rgb8"))) for _ in range(n_envs)]
     else:
         fns = [lambda: DroneEnv(task=task, config=cfg) for _ in range(n_envs)]
     if subprocess is None:

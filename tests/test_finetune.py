@@ -14,10 +14,12 @@ from stable_baselines3.common.callbacks import BaseCallback
 from dronekt.pipeline.config import ppo_config
 from dronekt.pipeline.dataset import Dataset
 from dronekt.pipeline.env import DroneEnv
-from dronekt.pipeline.finetune import finetune
+from dronekt.pipeline.errors import ConfigError
+from dronekt.pipeline.finetune import Distillation, finetune, pretrained_run
 from dronekt.pipeline.policies import logits_and_value
 from dronekt.pipeline.pretrain import TransferDataModule, pretrain
 from dronekt.pipeline.train import SourceView, load_agent
+from dronekt.pipeline.views import target_in_view
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -143,14 +145,61 @@ def test_critic_warmup_trains_only_the_critic_and_is_off_by_default(pretrained, 
 
 
 def test_the_source_view_of_each_step_is_that_of_the_state_the_action_was_taken_in():
-    env = SourceView(DroneEnv(task="search-depth", config="tiny", extra_views=("nav",)))
+    """`source_obs` and `source_seen` belong to the pre-step state: its nav view, and whether the
+    target shows in any frame of the agent's stack of it. Yawing in place sweeps the target in
+    and out of the camera, so both answers occur."""
+    env = SourceView(DroneEnv(task="search-depth", config="tiny", extra_views=("nav", "rgb8")))
+    k = env.unwrapped.cfg.frame_stack
+
+    def shows() -> bool:
+        return bool(target_in_view(env.unwrapped.observe(("rgb8",))["rgb8"][None])[0])
+
     _, info = env.reset(seed=5)
-    before = info["views"]["nav"]
-    for _ in range(3):
-        _, _, _, _, info = env.step(0)
+    before, stack, answers = info["views"]["nav"], [shows()] * k, set()
+    assert "rgb8" not in info["views"]  # the wrapper keeps the frames it reads to itself
+    for _ in range(40):
+        _, _, terminated, truncated, info = env.step(3)  # yaw_left
         assert np.array_equal(info["source_obs"], before) and info["source_obs"].shape == (194,)
-        before = info["views"]["nav"]
+        assert info["source_seen"] == any(stack)
+        answers.add(info["source_seen"])
+        before, stack = info["views"]["nav"], [*stack[1:], shows()]
+        if terminated or truncated:
+            break
+    assert answers == {True, False}
     env.close()
+    with pytest.raises(ConfigError, match="rgb8"):
+        SourceView(DroneEnv(task="search-depth", config="tiny", extra_views=("nav",)))
+
+
+def test_the_distillation_gap_weight_leaves_the_hidden_states_out_of_the_term(pretrained, tiny_dataset):
+    """The term's gradient at gap weight 0 is that of the KL over the states that show the target
+    alone; with every state hidden it adds nothing, and at 1 it is the plain mean over all."""
+    model, _, _ = pretrained_run(pretrained)
+    dm = TransferDataModule(tiny_dataset, "rgb", val_fraction=0.5)
+    dm.setup()
+    obs = dm.batch(torch.arange(8))[0]
+    targets = torch.log_softmax(torch.randn(8, model.action_space.n, generator=torch.Generator().manual_seed(0)), -1)
+    seen = torch.tensor([True, False] * 4)
+
+    def term_gradient(gap_weight: float, shown: torch.Tensor):
+        d = Distillation(source=None, weight=1.0, iterations=1, gap_weight=gap_weight)
+        d.init_callback(model)
+        d.current, d.targets, d.batch, d.sums = 1.0, targets, (obs, torch.arange(8)), []
+        d.weights = torch.where(shown, 1.0, gap_weight)
+        model.policy.zero_grad(set_to_none=True)
+        d.add_gradient()
+        return model.policy.action_net.weight.grad
+
+    def kl_gradient(rows: torch.Tensor):
+        model.policy.zero_grad(set_to_none=True)
+        agent = torch.log_softmax(model.policy.get_distribution(obs[rows]).distribution.logits, -1)
+        (targets[rows].exp() * (targets[rows] - agent)).sum(-1).mean().backward()
+        return model.policy.action_net.weight.grad
+
+    assert torch.allclose(term_gradient(0.0, seen), kl_gradient(seen), atol=1e-6)
+    assert torch.allclose(term_gradient(1.0, seen), kl_gradient(torch.ones(8, dtype=torch.bool)), atol=1e-6)
+    assert not term_gradient(0.0, torch.zeros(8, dtype=torch.bool)).any()
+    assert not torch.allclose(kl_gradient(seen), kl_gradient(~seen))  # the two halves pull differently
 
 
 def test_distillation_pulls_the_agent_to_the_source_and_is_off_by_default(pretrained, tiny_dataset, tmp_path):
@@ -179,6 +228,8 @@ def test_distillation_pulls_the_agent_to_the_source_and_is_off_by_default(pretra
     assert plain.summary["distill"] == 0 and "distill_kl" not in plain.summary and plain.summary["method"] == "proposed"
     with pytest.raises(ValueError, match="distill"):
         finetune(pretrained, 0, tmp_path / "bad", ppo, distill=-1.0)
+    with pytest.raises(ValueError, match="distill_gap_weight 0.*off"):
+        finetune(pretrained, 0, tmp_path / "bad", ppo, distill_gap_weight=0.0)
 
 
 class RolloutLogits(BaseCallback):
