@@ -142,7 +142,7 @@ def _gather_4d(dm, rows):
     import torch
 
     obs = dm.frames[dm.stack[rows]].flatten(1, 2)
-    return obs.contiguous(memory_format=torch.channels_last), dm.logits[rows], dm.value[rows], dm.weight[rows]
+    return obs.contiguous(memory_format=torch.channels_last), dm.logits[rows], dm.value[rows], dm.weight[rows], None
 
 
 def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs=None) -> dict:
@@ -179,7 +179,7 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs
                     t0 = time.perf_counter()
                     batch = gather(dm, rows)
                     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):  # Lightning's precision
-                        policy_loss, value_loss = module._losses(batch)
+                        policy_loss, value_loss, _ = module._losses(batch)
                     opt.zero_grad()
                     (policy_loss + value_loss).backward()
                     opt.step()

@@ -92,7 +92,7 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 # Settings added after runs were recorded, with the value that behaves as the code before them did.
-ADDED_LATER: dict[str, Any] = {"gap_labels": "source", "shift": 0}
+ADDED_LATER: dict[str, Any] = {"gap_labels": "source", "shift": 0, "depth_aux": 0.0}
 
 
 def check_settings(run_dir: Path, expected: dict[str, Any]) -> None:

@@ -296,11 +296,15 @@ class PretrainConfig:
     # Training images moved by up to this many pixels each way, the edge rows repeated (DrQ's random
     # shift, Kostrikov et al. 2020), a new shift per sample and batch; 0 is the paper's fit
     shift: int = 0
+    # Weight of an auxiliary loss beyond the paper: the actor's features predict the source's coarse depth
+    # grid (its privileged view of the obstacles), as Mirowski et al. 2017 predict depth from RGB; 0 is none
+    depth_aux: float = 0.0
     eval_episodes: int = 100  # the pre-trained agent's success rate (Table 5); 0: none
 
     def __post_init__(self) -> None:
         check_number("temperature", self.temperature)
         check_number("pretrain gap_weight", self.gap_weight, zero=True)
+        check_number("pretrain depth_aux", self.depth_aux, zero=True)
         for name in ("max_epochs", "batch_size", "patience", "schedule_epochs", "round_episodes", "round_epochs"):
             check_count(f"pretrain {name}", getattr(self, name))
         if not isinstance(self.rounds, int) or isinstance(self.rounds, bool) or not 0 <= self.rounds <= 9:

@@ -118,13 +118,21 @@ def logits_and_value(policy, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     `obs` is what `policy.obs_to_tensor` returns (channels first for images, not normalised); the
     policy's own `extract_features` preprocesses it (once, for a TargetCnnPolicy).
     """
+    _, logits, value = features_logits_and_value(policy, obs)
+    return logits, value
+
+
+def features_logits_and_value(policy, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """The actor's features, the raw action logits and the value (as logits_and_value)."""
     features = policy.extract_features(obs)
     if policy.share_features_extractor:
         latent_pi, latent_vf = policy.mlp_extractor(features)
+        actor_features = features
     else:
         latent_pi = policy.mlp_extractor.forward_actor(features[0])
         latent_vf = policy.mlp_extractor.forward_critic(features[1])
-    return policy.action_net(latent_pi), policy.value_net(latent_vf).squeeze(-1)
+        actor_features = features[0]
+    return actor_features, policy.action_net(latent_pi), policy.value_net(latent_vf).squeeze(-1)
 
 
 @torch.no_grad()

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from lightning.pytorch.callbacks import Callback, EarlyStopping, LearningRateMonitor, ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger
+from torch import nn
 from torch.nn import functional as F
 
 from dronekt.pipeline.collect import collect
@@ -44,10 +45,10 @@ from dronekt.pipeline.config import (
 from dronekt.pipeline.dataset import Dataset, DatasetError
 from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
 from dronekt.pipeline.errors import ConfigError, RunError
-from dronekt.pipeline.policies import logits_and_value, sharpen
+from dronekt.pipeline.policies import features_logits_and_value, logits_and_value, sharpen
 from dronekt.pipeline.runinfo import cpu_seconds, machine, read_json, same_agent, start_run, sum_or_none, write_json
 from dronekt.pipeline.train import build_model, evaluate, load_agent, save_agent
-from dronekt.pipeline.views import stack_index, target_in_view
+from dronekt.pipeline.views import NAV_GRID, stack_index, target_in_view
 
 
 def check_sensor(sensor: str) -> str:
@@ -104,11 +105,14 @@ class TransferDataModule(L.LightningDataModule):
     there the source turns towards a target the student cannot see (the imitation gap).
     `gap_labels` "marginal" replaces the policy labels of every such sample by the source's action
     distribution averaged over the target's bearing (marginal_logits); "source" keeps its own.
+    `depth_grid` adds to each batch the source's coarse depth grid of each sample's state (the
+    auxiliary target of PretrainConfig.depth_aux).
     """
 
     def __init__(self, datasets: str | Path | Sequence[str | Path], sensor: str, batch_size: int = 256,
                  val_fraction: float = 0.1, seed: int = 0, frame_stack: int | None = None,
-                 gap_weight: float = 1.0, gap_labels: str = "source", shift: int = 0) -> None:
+                 gap_weight: float = 1.0, gap_labels: str = "source", shift: int = 0,
+                 depth_grid: bool = False) -> None:
         super().__init__()
         self.paths = [Path(datasets)] if isinstance(datasets, (str, Path)) else [Path(d) for d in datasets]
         if not self.paths:
@@ -124,6 +128,7 @@ class TransferDataModule(L.LightningDataModule):
         self.gap_weight = check_number("gap_weight", gap_weight, zero=True)
         self.gap_labels = check_gap_labels(gap_labels)
         self.shift = check_shift(shift)  # random_shift of the training batches
+        self.depth_grid = depth_grid
         self.datasets = [Dataset(p) for p in self.paths]
         first = self.datasets[0].env_config
         # The target task's config: the datasets' world with this stack depth (EnvConfig checks it).
@@ -183,7 +188,7 @@ class TransferDataModule(L.LightningDataModule):
             stacks.append(stack + offset)
             logits.append(f.logits)
             values.append(f.value)
-            if self.gap_labels == "marginal":  # the source's views, to label the hidden states with
+            if self.gap_labels == "marginal" or self.depth_grid:  # the source's views
                 nav.append(f.source_obs)
             is_val.append(np.isin(f.episode, val_episodes))
             offset += len(f.episode)
@@ -193,6 +198,8 @@ class TransferDataModule(L.LightningDataModule):
         self.logits, self.value = torch.from_numpy(np.concatenate(logits)), torch.from_numpy(np.concatenate(values))
         self.seen, self.relabel = torch.from_numpy(np.concatenate(seen)), torch.from_numpy(np.concatenate(relabel))
         self.weight = torch.where(self.relabel & ~self.seen, self.gap_weight, 1.0).float()
+        # the source's view opens with its depth grid over [0, 1] (views.nav_view)
+        self.grid = torch.from_numpy(np.concatenate(nav)[:, :math.prod(NAV_GRID)]) if self.depth_grid else None
         if self.gap_labels == "marginal":
             hidden = ~self.seen
             source, _ = load_agent(dataset_source(self.datasets[0]))
@@ -206,9 +213,9 @@ class TransferDataModule(L.LightningDataModule):
         self.loaded = True
 
     def batch(self, rows: torch.Tensor, shift: int = 0, generator: torch.Generator | None = None
-              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """(observations as the env shows them, channels first, each moved by up to `shift` pixels
-        (random_shift); logits; value; policy-loss weight)."""
+        (random_shift); logits; value; policy-loss weight; the source's depth grid, or None)."""
         # index_select on (N, C*H*W) rows copies whole frames: 2x faster than indexing the 4-D tensor
         # with a 2-D index (RGB-D batch of 256: 5.9 against 12.4 ms, 17-19 % of a training step before).
         n, c, h, w = self.frames.shape
@@ -216,7 +223,9 @@ class TransferDataModule(L.LightningDataModule):
         obs = obs.view(len(rows), self.frame_stack * c, h, w)  # (B, k*C, H, W), oldest frame first
         if shift:
             obs = random_shift(obs, shift, generator)
-        return obs.contiguous(memory_format=torch.channels_last), self.logits[rows], self.value[rows], self.weight[rows]
+        grid = self.grid[rows] if self.grid is not None else None
+        return (obs.contiguous(memory_format=torch.channels_last), self.logits[rows], self.value[rows],
+                self.weight[rows], grid)
 
     def train_dataloader(self):
         return Batches(self, self.train_rows, self.batch_size, shuffle=True, seed=self.seed, shift=self.shift)
@@ -269,18 +278,35 @@ def lr_factor(step: int, warmup_steps: int, schedule_steps: int, final: float = 
     return final + (1 - final) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
+class DepthHead(nn.Linear):
+    """The auxiliary head of PretrainConfig.depth_aux: the actor's features -> the source's 16x12
+    depth grid. Built once per run, so that a relabel round's fit goes on with the head it left."""
+
+    def __init__(self, policy) -> None:
+        super().__init__(policy.pi_features_extractor.features_dim, math.prod(NAV_GRID))
+
+
 class PretrainModule(L.LightningModule):
     """Eq. (2) + eq. (3): MSE of the raw logits and of the value against the source's.
 
     `lr_schedule` "constant" is the paper's Adam at alpha; "cosine" warms up to alpha over
     `warmup_epochs` and anneals to 0 at `schedule_epochs` (steps per epoch from the DataModule):
     the fit gets to its best within the schedule, and early stopping (patience 30) ends the run
-    at the latest 30 epochs after it, instead of chasing falls of a few per cent for a hundred."""
+    at the latest 30 epochs after it, instead of chasing falls of a few per cent for a hundred.
+
+    `depth_head` (a DepthHead) with `depth_aux` W > 0 adds W x ||g - h(f(o))||_2^2 to the training
+    loss: the actor's features f predict the source's coarse depth grid g of the state. It shapes
+    the features only: early stopping watches eq. 2 + eq. 3 alone, and the head is not the policy's
+    (model.zip has no trace of it)."""
 
     def __init__(self, policy, learning_rate: float = 5e-4, lr_schedule: str = "constant",
                  warmup_epochs: int = WARMUP_EPOCHS, schedule_epochs: int = SCHEDULE_EPOCHS,
-                 steps_per_epoch: int = 1) -> None:
+                 steps_per_epoch: int = 1, depth_head: nn.Module | None = None, depth_aux: float = 0.0) -> None:
         super().__init__()
+        if depth_aux and depth_head is None:
+            raise ConfigError("pretrain depth_aux needs a depth head")
+        self.depth_head = depth_head if depth_aux else None
+        self.depth_aux = depth_aux
         if lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"unknown lr_schedule {lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
         self.policy = policy
@@ -292,34 +318,45 @@ class PretrainModule(L.LightningModule):
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         return logits_and_value(self.policy, obs)
 
-    def per_sample(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
-        """Each sample's ||y - pi(o)||_2^2 (eq. 2) and (v - V(o))^2 (eq. 3)."""
-        obs, logits, value, _ = batch
-        pred_logits, pred_value = self(obs)
+    def per_sample(self, batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        """Each sample's ||y - pi(o)||_2^2 (eq. 2), (v - V(o))^2 (eq. 3) and, with a depth head,
+        ||g - h(f(o))||_2^2 (else None)."""
+        obs, logits, value, _, grid = batch
+        features, pred_logits, pred_value = features_logits_and_value(self.policy, obs)
+        depth = None
+        if self.depth_head is not None:
+            depth = F.mse_loss(self.depth_head(features).float(), grid, reduction="none").sum(-1)
         return (F.mse_loss(pred_logits, logits, reduction="none").sum(-1),
-                F.mse_loss(pred_value, value, reduction="none"))
+                F.mse_loss(pred_value, value, reduction="none"), depth)
 
-    def _losses(self, batch) -> tuple[torch.Tensor, torch.Tensor]:
-        policy, value = self.per_sample(batch)
+    def _losses(self, batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+        policy, value, depth = self.per_sample(batch)
         weight = batch[3]  # 1 everywhere but where a relabelled state hides the target (gap_weight)
-        return (policy * weight).sum() / weight.sum().clamp_min(1e-8), value.mean()
+        policy_loss = (policy * weight).sum() / weight.sum().clamp_min(1e-8)
+        return policy_loss, value.mean(), None if depth is None else depth.mean()
 
     def training_step(self, batch, batch_idx):
-        policy_loss, value_loss = self._losses(batch)
+        policy_loss, value_loss, depth_loss = self._losses(batch)
         n = len(batch[0])
         self.log("train/policy_loss", policy_loss, on_epoch=True, on_step=False, batch_size=n)
         self.log("train/value_loss", value_loss, on_epoch=True, on_step=False, batch_size=n)
-        return policy_loss + value_loss
+        if depth_loss is None:
+            return policy_loss + value_loss
+        self.log("train/depth_loss", depth_loss, on_epoch=True, on_step=False, batch_size=n)
+        return policy_loss + value_loss + self.depth_aux * depth_loss
 
     def validation_step(self, batch, batch_idx):
-        policy_loss, value_loss = self._losses(batch)
+        policy_loss, value_loss, depth_loss = self._losses(batch)
         n = len(batch[0])
         self.log("val/policy_loss", policy_loss, batch_size=n)
         self.log("val/value_loss", value_loss, batch_size=n)
         self.log("val/loss", policy_loss + value_loss, prog_bar=True, batch_size=n)
+        if depth_loss is not None:
+            self.log("val/depth_loss", depth_loss, batch_size=n)
 
     def configure_optimizers(self):
-        optimizer = torch.optim.Adam(self.policy.parameters(), lr=self.learning_rate)
+        parameters = [*self.policy.parameters(), *(self.depth_head.parameters() if self.depth_head else [])]
+        optimizer = torch.optim.Adam(parameters, lr=self.learning_rate)
         if self.lr_schedule == "constant":
             return optimizer
         schedule = torch.optim.lr_scheduler.LambdaLR(
@@ -357,12 +394,13 @@ def val_losses(module: PretrainModule, dm: TransferDataModule) -> dict[str, floa
     policy loss where the student's frames show the target and where they do not (unweighted):
     the second is what the imitation gap costs."""
     module.eval()
-    policy, value, weight = [], [], []
+    policy, value, weight, depth = [], [], [], []
     for batch in dm.val_dataloader():
-        p, v = module.per_sample(batch)
+        p, v, d = module.per_sample(batch)
         policy.append(p.float())
         value.append(v.float())
         weight.append(batch[3])
+        depth += [] if d is None else [d]
     policy, value, weight = torch.cat(policy), torch.cat(value), torch.cat(weight)
     seen = dm.seen[dm.val_rows]
 
@@ -371,16 +409,19 @@ def val_losses(module: PretrainModule, dm: TransferDataModule) -> dict[str, floa
 
     return {"val_policy_loss": float((policy * weight).sum() / weight.sum().clamp_min(1e-8)),
             "val_value_loss": float(value.mean()), "val_policy_loss_seen": mean(policy[seen]),
-            "val_policy_loss_hidden": mean(policy[~seen]), "val_hidden_fraction": float((~seen).float().mean())}
+            "val_policy_loss_hidden": mean(policy[~seen]), "val_hidden_fraction": float((~seen).float().mean()),
+            **({"val_depth_loss": mean(torch.cat(depth))} if depth else {})}
 
 
-def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progress: bool = False) -> dict[str, Any]:
-    """Train `policy` in place on `dm` under early stopping; it ends with the best checkpoint's weights.
-    Lightning's checkpoint and metrics go to `folder`."""
+def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progress: bool = False,
+        depth_head: DepthHead | None = None) -> dict[str, Any]:
+    """Train `policy` (and `depth_head`, with fs.depth_aux) in place on `dm` under early stopping; it
+    ends with the best checkpoint's weights. Lightning's checkpoint and metrics go to `folder`."""
     t0 = time.perf_counter()
     dm.setup()
     module = PretrainModule(policy, fs.learning_rate, fs.lr_schedule, fs.warmup_epochs, fs.schedule_epochs,
-                            steps_per_epoch=len(dm.train_dataloader()))
+                            steps_per_epoch=len(dm.train_dataloader()), depth_head=depth_head,
+                            depth_aux=fs.depth_aux)
     before = val_losses(module, dm)
     module.train()  # val_losses (and SB3) leave the policy in eval mode
     # Lightning's INFO lines (accelerator summary, a litlogger advert) and a torch deprecation it
@@ -493,7 +534,8 @@ def fly_round(model, temperature: float, source: Path, folder: Path, episodes: i
 
 
 def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: PretrainConfig, progress: bool, source,
-                  seed: int, workers: int) -> tuple[TransferDataModule, dict[str, Any]]:
+                  seed: int, workers: int, depth_head: DepthHead | None = None
+                  ) -> tuple[TransferDataModule, dict[str, Any]]:
     """Round k (DAgger): the agent flies `fs.round_episodes` episodes, the source labels them, and the
     fit goes on from the current weights over all data so far, with a cosine of `fs.round_epochs`;
     the data so far and the round's record."""
@@ -502,8 +544,9 @@ def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: Pretrain
     flown = Dataset(fly_round(model, fs.temperature, source, folder, fs.round_episodes, seed, k, workers))
     dm = TransferDataModule([*dm.paths, flown.root], dm.sensor, batch_size=dm.batch_size, seed=seed,
                             frame_stack=dm.frame_stack, gap_weight=dm.gap_weight, gap_labels=dm.gap_labels,
-                            shift=dm.shift)
-    fitted = fit(model.policy, dm, folder, dataclasses.replace(fs, schedule_epochs=fs.round_epochs), progress)
+                            shift=dm.shift, depth_grid=dm.depth_grid)
+    fitted = fit(model.policy, dm, folder, dataclasses.replace(fs, schedule_epochs=fs.round_epochs), progress,
+                 depth_head)
     return dm, {"round": k, "dataset": str(flown.root), "episodes": len(flown.episodes), "steps": len(flown),
                 "flight_success_rate": flown.manifest["success_rate"],
                 "flight_seconds": flown.manifest["collect_seconds"], **fitted,
@@ -571,7 +614,8 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
         raise ConfigError("pretrain round0 does not go with init: round0 is the fit that init would start from")
     t0, cpu0 = time.perf_counter(), cpu_seconds()
     dm = TransferDataModule(dataset, sensor, batch_size=settings.batch_size, seed=seed, frame_stack=frame_stack,
-                            gap_weight=settings.gap_weight, gap_labels=settings.gap_labels, shift=settings.shift)
+                            gap_weight=settings.gap_weight, gap_labels=settings.gap_labels, shift=settings.shift,
+                            depth_grid=settings.depth_aux > 0)
     cfg = _world(dm, env_cfg)
     earlier = check_round0(round0, dm, seed) if round0 is not None else {}
     source = dataset_source(dm.datasets[0]) if settings.rounds else None
@@ -585,14 +629,16 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     model = build_policy(task, cfg, settings.arch, seed)
     if init is not None:
         load_init(model, init, task, cfg)
+    # A round after a round0 from another run starts its head afresh: that run's head was not kept.
+    depth_head = DepthHead(model.policy) if settings.depth_aux else None
     inputs = list(dm.datasets)
     if round0 is None:
-        history = [{"round": 0, "dataset": data, **fit(model.policy, dm, out, settings, progress)}]
+        history = [{"round": 0, "dataset": data, **fit(model.policy, dm, out, settings, progress, depth_head)}]
     else:
         load_init(model, round0, task, cfg)
         history = [round0_record(round0, earlier)]
     for k in range(1, settings.rounds + 1):
-        dm, record = relabel_round(k, model, dm, out, settings, progress, source, seed, workers)
+        dm, record = relabel_round(k, model, dm, out, settings, progress, source, seed, workers, depth_head)
         history.append(record)
     sharpen(model.policy, settings.temperature)
     model.dronekt["trained_from"] = data

@@ -11,10 +11,12 @@ import torch
 from stable_baselines3 import PPO
 
 from dronekt.pipeline.config import env_config
-from dronekt.pipeline.dataset import MANIFEST, DatasetError, ShardWriter, write_manifest
+from dronekt.pipeline.dataset import MANIFEST, Dataset, DatasetError, ShardWriter, write_manifest
 from dronekt.pipeline.env import DroneEnv
-from dronekt.pipeline.policies import ARCHS, logits_and_value
-from dronekt.pipeline.pretrain import PretrainModule, TransferDataModule, build_policy, native_bf16, pretrain
+from dronekt.pipeline.policies import ARCHS, features_logits_and_value, logits_and_value
+from dronekt.pipeline.pretrain import DepthHead, PretrainModule, TransferDataModule, build_policy, native_bf16, pretrain
+from dronekt.pipeline.train import load_agent
+from dronekt.pipeline.views import NAV_GRID
 from dronekt.schemas.dronekt_pb2 import Step
 
 
@@ -148,6 +150,47 @@ def test_shifted_training_stacks_are_the_envs_moved_whole_and_validation_is_not(
     unshifted = TransferDataModule(tiny_dataset, "rgbd", batch_size=64)
     unshifted.setup()
     assert torch.equal(next(iter(unshifted.train_dataloader()))[0], dm.batch(rows)[0])
+
+
+@pytest.mark.filterwarnings("ignore:You are trying to `self.log\\(\\)`")
+def test_the_depth_aux_loss_fits_the_sources_depth_grid_through_the_actors_features(tiny_dataset, tmp_path):
+    """--depth-aux W: W x ||g - h(f(o))||^2 joins the training loss, g the source's 16x12 depth grid of
+    the state (its view's first entries), f the actor's features; the critic's do not feel it, early
+    stopping watches eq. 2 + eq. 3 alone, the head stays out of model.zip, and 0 (the paper's) adds nothing."""
+    dm = TransferDataModule(tiny_dataset, "rgb", depth_grid=True)
+    dm.setup()
+    frames = Dataset(tiny_dataset).load()
+    assert torch.equal(dm.grid, torch.from_numpy(frames.source_obs[:, :NAV_GRID[0] * NAV_GRID[1]]))
+    policy = build_policy("search-rgb", dm.env_config, "nature_cnn", 0).policy
+    head = DepthHead(policy)
+    module = PretrainModule(policy, depth_head=head, depth_aux=2.0)
+    batch = dm.batch(dm.train_rows[:32])
+    policy_loss, value_loss, depth = module.per_sample(batch)
+    features, _, _ = features_logits_and_value(policy, batch[0])
+    assert torch.allclose(depth, ((head(features) - batch[4]) ** 2).sum(-1))
+    loss = module.training_step(batch, 0)
+    assert loss.item() == pytest.approx((policy_loss.mean() + value_loss.mean() + 2.0 * depth.mean()).item(), rel=1e-5)
+    policy.zero_grad()
+    depth.mean().backward()
+    assert policy.pi_features_extractor.cnn[0].weight.grad.abs().sum() > 0
+    assert all(p.grad is None for p in policy.vf_features_extractor.parameters())
+    assert all(p.grad is None for p in policy.action_net.parameters())
+    # Off: no grid in the batches, no depth term.
+    plain = TransferDataModule(tiny_dataset, "rgb")
+    plain.setup()
+    assert plain.batch(plain.train_rows[:4])[4] is None
+    assert PretrainModule(policy).per_sample(plain.batch(plain.train_rows[:4]))[2] is None
+    # A run: the head learns the grid, the validation loss stays eq. 2 + eq. 3, model.zip is the policy's.
+    out = tmp_path / "aux"
+    s = pretrain(tiny_dataset, "rgb", out, max_epochs=4, warmup_epochs=0, eval_episodes=0, depth_aux=1.0)
+    assert s["val_depth_loss"] < s["untrained_val_depth_loss"]
+    with open(out / "logs" / "metrics.csv") as f:
+        rows = [r for r in csv.DictReader(f) if r["val/loss"]]
+    assert all(float(r["val/loss"]) == pytest.approx(float(r["val/policy_loss"]) + float(r["val/value_loss"]),
+                                                      rel=1e-5) for r in rows)
+    model, _ = load_agent(out / "model.zip")
+    assert not any("depth" in name for name in model.policy.state_dict())
+    assert "val_depth_loss" not in pretrain(tiny_dataset, "rgb", tmp_path / "paper", max_epochs=1, eval_episodes=0)
 
 
 def _edit_manifest(src, tmp_path, **changes):
@@ -344,7 +387,8 @@ def test_bad_phase2_settings_are_refused_before_the_run_folder(tiny_dataset, tmp
                             ({"batch_size": 0}, "batch_size must be a positive integer, got 0"),
                             ({"max_epochs": 0}, "max_epochs must be a positive integer, got 0"),
                             ({"warmup_epochs": 20, "schedule_epochs": 20}, "warmup_epochs must be an integer below"),
-                            ({"shift": -1}, "shift must be an integer from 0 to 16 pixels, got -1")]:
+                            ({"shift": -1}, "shift must be an integer from 0 to 16 pixels, got -1"),
+                            ({"depth_aux": -0.5}, "depth_aux must be a non-negative number, got -0.5")]:
         with pytest.raises(ValueError, match=message):
             pretrain(tiny_dataset, "depth", tmp_path / "bad", **kwargs)
         assert not (tmp_path / "bad").exists()

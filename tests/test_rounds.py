@@ -114,8 +114,8 @@ def test_the_gap_weight_drops_relabelled_states_that_hide_the_target(round_run, 
     rows = torch.arange(len(dm.weight))
     module = PretrainModule(load_agent(out / "round-1" / "actor.zip")[0].policy)
     with torch.no_grad():
-        policy_loss, _ = module._losses(dm.batch(rows))
-        each, _ = module.per_sample(dm.batch(rows))
+        policy_loss, _, _ = module._losses(dm.batch(rows))
+        each, _, _ = module.per_sample(dm.batch(rows))
     assert policy_loss == pytest.approx(float(each[~hidden].mean()), rel=1e-5)
     with pytest.raises(ValueError, match="gap_weight"):
         TransferDataModule(paths, "depth", gap_weight=-1.0)
