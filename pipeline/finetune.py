@@ -58,17 +58,62 @@ class CriticWarmup(BaseCallback):
         self.iterations = iterations
         self.updates = 0
 
-    def actor_parameters(self) -> list:
-        policy = self.model.policy
-        parts = [policy.mlp_extractor.policy_net, policy.action_net]
-        if not policy.share_features_extractor:  # a shared extractor is the critic's too: it keeps learning
-            parts.append(policy.pi_features_extractor)
-        return [p for part in parts for p in part.parameters()]
-
     def _on_rollout_end(self) -> None:  # just before each update
         self.updates = iterations_done(self.model)
-        for p in self.actor_parameters():
+        for p in actor_parameters(self.model.policy):
             p.requires_grad_(self.updates > self.iterations)
+
+    def _on_step(self) -> bool:
+        return True
+
+
+def actor_parameters(policy) -> list:
+    """The actor's parameters: its latent layers, action head and, where the critic has its own, feature
+    extractor (a shared extractor is the critic's too)."""
+    parts = [policy.mlp_extractor.policy_net, policy.action_net]
+    if not policy.share_features_extractor:
+        parts.append(policy.pi_features_extractor)
+    return [p for part in parts for p in part.parameters()]
+
+
+class ActorRamp(BaseCallback):
+    """The actor's first `iterations` PPO updates after the critic warm-up (`after` frozen updates) are
+    damped: the j-th moves its parameters j / (iterations + 1) of the way PPO moved them, then every
+    update takes its whole step (a learning-rate warm-up for the actor, as PIRLNav ramps it). Why: at the
+    full step the first updates of a pre-trained RGB agent dipped its success from 0.90 to 0.80-0.82 on
+    two of four seeds, and a tighter KL bound throughout slowed the climb after (docs/dagger.md).
+    Damping the step, not the learning rate, leaves the critic's steps and SB3's optimiser as they are
+    (Adam's steps do not scale with the gradient); the checkpoint before an update holds the undamped
+    weights the update starts from, so a resumed run damps it again."""
+
+    def __init__(self, iterations: int, after: int = 0) -> None:
+        super().__init__()
+        self.iterations, self.after = iterations, after
+        self.start: list[torch.Tensor] | None = None
+        self.fractions: list[float] = []  # each damped update's, in order
+
+    def fraction(self, update: int) -> float:
+        j = update - self.after
+        return j / (self.iterations + 1) if 1 <= j <= self.iterations else 1.0
+
+    def _on_rollout_end(self) -> None:  # just before update number iterations_done
+        self.alpha = self.fraction(iterations_done(self.model))
+        self.start = ([p.detach().clone() for p in actor_parameters(self.model.policy)]
+                      if self.alpha < 1 else None)
+
+    @torch.no_grad()
+    def damp(self) -> None:  # just after that update
+        if self.start is not None:
+            for p, p0 in zip(actor_parameters(self.model.policy), self.start):
+                p.copy_(torch.lerp(p0, p, self.alpha))
+            self.fractions.append(round(self.alpha, 6))
+            self.start = None
+
+    def _on_rollout_start(self) -> None:
+        self.damp()
+
+    def _on_training_end(self) -> None:  # the last update has no rollout after it
+        self.damp()
 
     def _on_step(self) -> bool:
         return True
@@ -189,13 +234,14 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
              sensor: str | None = None, progress_bar: bool = False, callbacks=None, device: str = "auto",
              overwrite: bool = False, critic_warmup: int = 0, distill: float = 0.0,
              distill_iterations: int = 10, distill_gap_weight: float = 1.0, anneal: int = 0,
-             resume: bool = False) -> RunResult:
+             actor_ramp: int = 0, resume: bool = False) -> RunResult:
     """Phase 3 from a Phase 2 run folder. `critic_warmup` N > 0 freezes the actor for the first N
     iterations (CriticWarmup); `distill` W > 0 adds the KL to the source, weighed W at first and
     0 after `distill_iterations`, on the states that hide the target weighed `distill_gap_weight`
     (Distillation); `anneal` N > 0 takes a sharpened policy's
-    temperature back to 1 over the first N iterations (Anneal). 0 for all three, the default, is
-    the paper's fine-tuning.
+    temperature back to 1 over the first N iterations (Anneal); `actor_ramp` N > 0 damps the actor's
+    first N updates after the warm-up (ActorRamp). 0 for all four, the default, is the paper's
+    fine-tuning.
     `resume` continues a killed run in `out` from its checkpoint (train's `resume`)."""
     check_count("finetune critic_warmup", critic_warmup, zero=True)
     check_number("finetune distill", distill, zero=True)
@@ -205,12 +251,15 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
         raise ConfigError(f"finetune distill_gap_weight {distill_gap_weight} weighs the distillation term, "
                           "which is off (distill 0): give distill > 0 too")
     check_count("finetune anneal", anneal, zero=True)
+    check_count("finetune actor_ramp", actor_ramp, zero=True)
     model, meta, pre = pretrained_run(pretrained, sensor)
     if sensor is not None and SENSORS[sensor] != meta["task"]:
         raise RunError(f"{pretrained}: a checkpoint of task {meta['task']}, not {SENSORS[sensor]}")
     cfg = env_config(meta["env_config"])
     ppo = ppo or ppo_config("default", **FINETUNE_OVERRIDES)
     aids = [CriticWarmup(critic_warmup)] if critic_warmup else []
+    if actor_ramp:  # before Anneal: it damps an update before the head is rescaled for the next rollout
+        aids.append(ActorRamp(actor_ramp, after=critic_warmup))
     if distill:
         aids.append(Distillation(pretrained_source(pre), distill, distill_iterations, pre.get("temperature", 1.0),
                                  distill_gap_weight))
@@ -218,7 +267,8 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
         aids.append(Anneal(pre.get("temperature", 1.0), anneal))
     settings = {"critic_warmup": critic_warmup, "distill": distill, "distill_iterations": distill_iterations,
                 **({"distill_gap_weight": distill_gap_weight} if distill_gap_weight != 1 else {}),
-                **({"anneal": anneal} if anneal else {})}  # recorded where used: older checkpoints still resume
+                **({"anneal": anneal} if anneal else {}),
+                **({"actor_ramp": actor_ramp} if actor_ramp else {})}  # recorded where used: older checkpoints still resume
     result = train(meta["task"], seed, out, cfg, ppo, arch=meta["arch"], init_from=model, progress_bar=progress_bar,
                    extra_config={"phase": "finetune", "pretrained": str(pretrained), **settings},
                    callbacks=[*aids, *(callbacks or [])], device=device, overwrite=overwrite,
@@ -229,9 +279,11 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
             s["distill_kl"] = aid.kl  # the term's mean KL in each update while it weighed
         if isinstance(aid, Anneal):
             s["anneal_temperatures"] = aid.temperatures[: s["iterations"]]  # each rollout's since the last start
+        if isinstance(aid, ActorRamp):
+            s["actor_ramp_fractions"] = aid.fractions  # each damped update's since the last start
     collect_s = pre.get("collect_seconds") or 0.0
     s.update({
-        "phase": "finetune", "method": "dagger" if critic_warmup or distill or anneal or len(pre.get("rounds", [])) > 1
+        "phase": "finetune", "method": "dagger" if critic_warmup or distill or anneal or actor_ramp or len(pre.get("rounds", [])) > 1
         else "proposed", "pretrained": str(pretrained), "sensor": pre["sensor"], **settings,
         "collect_seconds": collect_s, "pretrain_seconds": pre["wall_seconds"], "finetune_seconds": s["wall_seconds"],
         "total_seconds": round(collect_s + pre["wall_seconds"] + s["wall_seconds"], 3),

@@ -15,7 +15,7 @@ from dronekt.pipeline.config import ppo_config
 from dronekt.pipeline.dataset import Dataset
 from dronekt.pipeline.env import DroneEnv
 from dronekt.pipeline.errors import ConfigError
-from dronekt.pipeline.finetune import Distillation, finetune, pretrained_run
+from dronekt.pipeline.finetune import ActorRamp, Distillation, actor_parameters, finetune, pretrained_run
 from dronekt.pipeline.policies import logits_and_value
 from dronekt.pipeline.pretrain import TransferDataModule, pretrain
 from dronekt.pipeline.train import SourceView, load_agent
@@ -142,6 +142,28 @@ def test_critic_warmup_trains_only_the_critic_and_is_off_by_default(pretrained, 
     assert changed(plain.run_dir) == (True, True) and plain.summary["critic_warmup"] == 0
     with pytest.raises(ValueError, match="critic_warmup"):
         finetune(pretrained, 0, tmp_path / "bad", ppo, critic_warmup=-1)
+
+
+def test_the_actor_ramp_damps_the_first_actor_update_after_the_warmup_and_is_off_by_default(pretrained, tmp_path):
+    """Two tiny iterations, the first critic-only: the second update is the actor's first. Damped to
+    1/3 (ramp 2), the actor ends a third of the way from its pre-trained weights to where the same
+    update takes it undamped; the critic's update is untouched."""
+    p0 = [p.detach().clone() for p in actor_parameters(load_agent(pretrained)[0].policy)]
+    ppo = ppo_config("tiny", max_steps=256)  # 2 iterations of 128 steps
+    plain = finetune(pretrained, 0, tmp_path / "plain", ppo, critic_warmup=1)
+    ramp = finetune(pretrained, 0, tmp_path / "ramp", ppo, critic_warmup=1, actor_ramp=2)
+    full, damped = (load_agent(r.run_dir)[0].policy for r in (plain, ramp))
+    moved = [not torch.equal(a, b) for a, b in zip(p0, actor_parameters(full))]
+    assert any(moved)
+    for a, b, c in zip(p0, actor_parameters(full), actor_parameters(damped)):
+        assert torch.allclose(c, a + (b - a) / 3, atol=1e-6)
+    critic = [k for k in full.state_dict() if k.startswith(("vf_", "value_net."))]
+    assert critic and all(torch.equal(full.state_dict()[k], damped.state_dict()[k]) for k in critic)
+    assert ramp.summary["actor_ramp"] == 2 and ramp.summary["actor_ramp_fractions"] == [round(1 / 3, 6)]
+    assert "actor_ramp" not in plain.summary
+    assert [ActorRamp(2, after=1).fraction(u) for u in (1, 2, 3, 4)] == [1.0, 1 / 3, 2 / 3, 1.0]
+    with pytest.raises(ValueError, match="actor_ramp"):
+        finetune(pretrained, 0, tmp_path / "bad", ppo, actor_ramp=-1)
 
 
 def test_the_source_view_of_each_step_is_that_of_the_state_the_action_was_taken_in():
