@@ -83,8 +83,8 @@ class ActorRamp(BaseCallback):
     full step the first updates of a pre-trained RGB agent dipped its success from 0.90 to 0.80-0.82 on
     two of four seeds, and a tighter KL bound throughout slowed the climb after (docs/dagger.md).
     Damping the step, not the learning rate, leaves the critic's steps and SB3's optimiser as they are
-    (Adam's steps do not scale with the gradient); the checkpoint before an update holds the undamped
-    weights the update starts from, so a resumed run damps it again."""
+    (Adam's steps do not scale with the gradient). Checkpoints are written before an update, so a
+    resumed run makes that update again and damps it by the same fraction."""
 
     def __init__(self, iterations: int, after: int = 0) -> None:
         super().__init__()
