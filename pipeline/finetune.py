@@ -79,9 +79,9 @@ def actor_parameters(policy) -> list:
 class ActorRamp(BaseCallback):
     """The actor's first `iterations` PPO updates after the critic warm-up (`after` frozen updates) are
     damped: the j-th moves its parameters j / (iterations + 1) of the way PPO moved them, then every
-    update takes its whole step (a learning-rate warm-up for the actor, as PIRLNav ramps it). Why: at the
-    full step the first updates of a pre-trained RGB agent dipped its success from 0.90 to 0.80-0.82 on
-    two of four seeds, and a tighter KL bound throughout slowed the climb after (docs/dagger.md).
+    update takes its whole step (a learning-rate warm-up for the actor, as PIRLNav ramps it). Tried
+    because the first full-step updates of a pre-trained RGB agent were followed by dips to 0.80-0.82;
+    a quarter step dipped as deep, and the ramp did not shorten Phase 3 (docs/dagger.md).
     Damping the step, not the learning rate, leaves the critic's steps and SB3's optimiser as they are
     (Adam's steps do not scale with the gradient). Checkpoints are written before an update, so a
     resumed run makes that update again and damps it by the same fraction."""
@@ -89,7 +89,7 @@ class ActorRamp(BaseCallback):
     def __init__(self, iterations: int, after: int = 0) -> None:
         super().__init__()
         self.iterations, self.after = iterations, after
-        self.start: list[torch.Tensor] | None = None
+        self.alpha, self.start = 1.0, None  # the coming update's fraction; the actor before it, if damped
         self.fractions: list[float] = []  # each damped update's, in order
 
     def fraction(self, update: int) -> float:
@@ -267,8 +267,8 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
         aids.append(Anneal(pre.get("temperature", 1.0), anneal))
     settings = {"critic_warmup": critic_warmup, "distill": distill, "distill_iterations": distill_iterations,
                 **({"distill_gap_weight": distill_gap_weight} if distill_gap_weight != 1 else {}),
-                **({"anneal": anneal} if anneal else {}),
-                **({"actor_ramp": actor_ramp} if actor_ramp else {})}  # recorded where used: older checkpoints still resume
+                # recorded where used: older checkpoints still resume
+                **({"anneal": anneal} if anneal else {}), **({"actor_ramp": actor_ramp} if actor_ramp else {})}
     result = train(meta["task"], seed, out, cfg, ppo, arch=meta["arch"], init_from=model, progress_bar=progress_bar,
                    extra_config={"phase": "finetune", "pretrained": str(pretrained), **settings},
                    callbacks=[*aids, *(callbacks or [])], device=device, overwrite=overwrite,
@@ -283,8 +283,8 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
             s["actor_ramp_fractions"] = aid.fractions  # each damped update's since the last start
     collect_s = pre.get("collect_seconds") or 0.0
     s.update({
-        "phase": "finetune", "method": "dagger" if critic_warmup or distill or anneal or actor_ramp or len(pre.get("rounds", [])) > 1
-        else "proposed", "pretrained": str(pretrained), "sensor": pre["sensor"], **settings,
+        "phase": "finetune", "method": "dagger" if aids or len(pre.get("rounds", [])) > 1 else "proposed",
+        "pretrained": str(pretrained), "sensor": pre["sensor"], **settings,
         "collect_seconds": collect_s, "pretrain_seconds": pre["wall_seconds"], "finetune_seconds": s["wall_seconds"],
         "total_seconds": round(collect_s + pre["wall_seconds"] + s["wall_seconds"], 3),
         "dataset_steps": pre["dataset_steps"], "finetune_timesteps": s["timesteps"],
