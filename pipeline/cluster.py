@@ -50,7 +50,7 @@ def connect(address: str) -> None:
 
 
 def _collect_shard_task(job, description: dict, cfg: dict, source: bytes, actor: bytes | None,
-                        deterministic: bool) -> tuple[dict, list[dict], bytes]:
+                        deterministic: bool, beta: float) -> tuple[dict, list[dict], bytes]:
     """One shard on a Ray worker, in a folder of its own; its entry, episodes and file bytes."""
     from dronekt.pipeline.collect import _collect_shard, _worker_init
 
@@ -63,7 +63,7 @@ def _collect_shard_task(job, description: dict, cfg: dict, source: bytes, actor:
             actor_zip = Path(tmp, "actor.zip")
             actor_zip.write_bytes(actor)
         entry, episodes = _collect_shard((job, tmp, str(source_zip), actor_zip and str(actor_zip), cfg, description,
-                                          deterministic))
+                                          deterministic, beta))
         return entry, episodes, Path(tmp, job.shard).read_bytes()
 
 
@@ -108,8 +108,8 @@ def collect_shards(address: str, root: Path, args: list[tuple], workers: int) ->
     pending, running = list(args), {}
     while pending or running:
         while pending and len(running) < workers:
-            job, _, source, actor, cfg, description, deterministic = pending.pop(0)
-            running[task.remote(job, description, cfg, blob(source), blob(actor), deterministic)] = job
+            job, _, source, actor, cfg, description, deterministic, beta = pending.pop(0)
+            running[task.remote(job, description, cfg, blob(source), blob(actor), deterministic, beta)] = job
         (done,), _ = ray.wait(list(running), num_returns=1)
         job = running.pop(done)
         try:

@@ -30,7 +30,7 @@ from dronekt.pipeline.config import (
 )
 from dronekt.pipeline.dataset import FORMAT_VERSION, LOCK, MANIFEST, ShardWriter, write_manifest
 from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
-from dronekt.pipeline.errors import DatasetError, RunError
+from dronekt.pipeline.errors import ConfigError, DatasetError, RunError
 from dronekt.pipeline.policies import logits_and_value
 from dronekt.pipeline.runinfo import SEED_BASE, agent_record, cpu_seconds, git_revision, read_json, sha256
 from dronekt.pipeline.train import load_agent, model_path
@@ -53,9 +53,10 @@ def sample_action(logits: np.ndarray, rng: np.random.Generator) -> int:
 
 
 def fly_episode(env: DroneEnv, writer: ShardWriter, index: int, seed: int, actor, labeller=None,
-                actor_name: str = "source", deterministic: bool = False) -> dict[str, Any]:
+                actor_name: str = "source", deterministic: bool = False, beta: float = 0.0) -> dict[str, Any]:
     """One episode into `writer`. `actor` flies; `labeller` (default: the actor) labels each state
-    from its own view of it (its logits and value become the training labels)."""
+    from its own view of it (its logits and value become the training labels). With `beta`, each
+    step is the labeller's instead with that chance (a beta-DAgger mixture): its `actor` says "source"."""
     labeller = labeller or actor
     actor_view = actor.dronekt["view"]
     label_view = labeller.dronekt["view"]
@@ -63,7 +64,7 @@ def fly_episode(env: DroneEnv, writer: ShardWriter, index: int, seed: int, actor
     rng = np.random.default_rng(seed)
     t0 = writer.next_episode_ns()
     target = env.target_position().tolist()
-    total, t, done, start_ns = 0.0, 0, False, None
+    total, t, done, start_ns, source_steps = 0.0, 0, False, None, 0
     while not done:
         views = {env.view: obs, **info["views"]}
         position, quaternion = env.pose()
@@ -75,19 +76,23 @@ def fly_episode(env: DroneEnv, writer: ShardWriter, index: int, seed: int, actor
             act_logits = y
         else:
             act_logits, _ = policy_outputs(actor, views[actor_view])
-        action = int(np.argmax(act_logits)) if deterministic else sample_action(act_logits, rng)
+        # Drawn only where there is a mixture, so that beta 0 flies the very episodes it always did.
+        by_source = labeller is not actor and beta > 0 and rng.random() < beta
+        source_steps += by_source
+        flown = y if by_source else act_logits
+        action = int(np.argmax(flown)) if deterministic else sample_action(flown, rng)
         obs, reward, terminated, truncated, info = env.step(action)
         done = terminated or truncated
         total += reward
         step = Step(episode=index, step=t, source_obs=np.asarray(views.get("nav", []), np.float32).tolist(),
                     logits=y.tolist(), value=v, action=action, reward=reward, terminated=terminated,
-                    truncated=truncated, outcome=info.get("outcome", ""), actor=actor_name,
+                    truncated=truncated, outcome=info.get("outcome", ""), actor="source" if by_source else actor_name,
                     actor_logits=[] if labeller is actor else act_logits.tolist(), target_position=target)
         writer.write_step(ns, step, views["rgb8"], views["depth_mm"], position, quaternion, camera=camera)
         t += 1
     entry = {"index": index, "shard": writer.path.name, "seed": seed, "length": t, "return": round(total, 6),
              "success": bool(info["is_success"]), "outcome": info["outcome"], "start_ns": start_ns,
-             "end_ns": writer.last_ns}
+             "end_ns": writer.last_ns, **({"source_steps": source_steps} if beta > 0 else {})}
     writer.end_episode(entry)
     return entry
 
@@ -110,7 +115,7 @@ def logging_env(task: str, cfg: EnvConfig) -> DroneEnv:
 
 
 def _collect_shard(args: tuple) -> tuple[dict, list[dict]]:
-    job, root, source_zip, actor_zip, cfg_dict, description, deterministic = args
+    job, root, source_zip, actor_zip, cfg_dict, description, deterministic, beta = args
     model, _ = load_agent(source_zip)
     actor = load_agent(actor_zip)[0] if actor_zip else model
     cfg = env_config(cfg_dict)
@@ -119,7 +124,7 @@ def _collect_shard(args: tuple) -> tuple[dict, list[dict]]:
     try:
         name = {"collect": "source", "relabel": "target"}.get(description["kind"], "policy")
         episodes = [fly_episode(env, writer, i, job.seed_base + i, actor, labeller=model, actor_name=name,
-                                deterministic=deterministic) for i in job.episodes]
+                                deterministic=deterministic, beta=beta) for i in job.episodes]
         entry = writer.close()
     except BaseException:
         writer.abort()
@@ -148,7 +153,8 @@ def _identity(d: dict[str, Any], agent_key: str) -> dict[str, Any]:
             "env_config": d.get("env_config"), "seed_base": d.get("seed_base"),
             f"source {agent_key}": (d.get("source") or {}).get(agent_key),
             f"actor {agent_key}": (d.get("actor") or {}).get(agent_key),
-            "deterministic": d.get("deterministic"), "episodes": d.get("target_episodes")}
+            "deterministic": d.get("deterministic"), "episodes": d.get("target_episodes"),
+            "beta": (d.get("collect_config") or {}).get("beta", 0.0)}  # absent before the mixture: 0
 
 
 def _check_resume(root: Path, old: dict[str, Any], description: dict[str, Any]) -> None:
@@ -200,6 +206,9 @@ def collect(source: str | Path, out: str | Path, settings: CollectConfig | None 
     model, meta = load_agent(source_zip)
     cfg = env_cfg or env_config(meta["env_config"])
     actor_zip, actor_meta = None, None
+    if settings.beta and actor is None:
+        raise ConfigError(f"collect beta {settings.beta}: the source's share of a flight needs an actor "
+                          "(--actor) to share it with")
     if actor is not None:
         actor_zip = model_path(actor)
         _, actor_meta = load_agent(actor_zip)
@@ -257,7 +266,7 @@ def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig,
         from tqdm import tqdm
         bar = tqdm(total=episodes, initial=len(eps), unit="episode", desc="collect")
     args = [(job, str(root), str(source_zip), actor_zip and str(actor_zip), cfg.to_dict(), description,
-             deterministic) for job in jobs]
+             deterministic, settings.beta) for job in jobs]
     ctx = mp.get_context("forkserver")
     with ctx.Pool(min(workers, max(1, len(jobs))), initializer=_worker_init) if workers > 1 and len(jobs) > 1 \
             and ray is None else _Serial() as pool:

@@ -34,6 +34,13 @@ def check_number(name: str, value: Any, zero: bool = False) -> Any:
     return value
 
 
+def check_fraction(name: str, value: Any) -> Any:
+    """`value` if it is a number from 0 to 1, else a ValueError naming it."""
+    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value <= 1):
+        raise ConfigError(f"{name} must be a number from 0 to 1, got {value!r}")
+    return value
+
+
 def with_changes(settings: Any, changes: dict[str, Any], what: str) -> Any:
     """`settings` (a frozen settings dataclass) with `changes` to its fields, which it checks itself;
     a name it does not have is refused, naming `what` was asked and the fields there are."""
@@ -289,6 +296,7 @@ class PretrainConfig:
     rounds: int = 0  # relabel rounds (DAgger) after the fit
     round_episodes: int = 100
     round_epochs: int = 10  # each round's cosine schedule
+    round_beta: float = 0.0  # the chance that a round's step is flown by the source (CollectConfig.beta)
     gap_weight: float = 1.0  # policy-loss weight of relabelled states whose frames never show the target
     # The policy labels of states whose frames never show the target: the source's own ("source"), or
     # ("marginal") its action distribution averaged over the target's bearing, which the student cannot see
@@ -304,6 +312,7 @@ class PretrainConfig:
     def __post_init__(self) -> None:
         check_number("temperature", self.temperature)
         check_number("pretrain gap_weight", self.gap_weight, zero=True)
+        check_fraction("pretrain round_beta", self.round_beta)
         check_number("pretrain depth_aux", self.depth_aux, zero=True)
         for name in ("max_epochs", "batch_size", "patience", "schedule_epochs", "round_episodes", "round_epochs"):
             check_count(f"pretrain {name}", getattr(self, name))
@@ -339,12 +348,16 @@ class CollectConfig:
     seed: int = 0  # selects the block of collection world seeds (a seed's 100,000)
     round_index: int = 0  # with an actor: relabel round k (1-9) flies the k-th block of its seeds
     deterministic: bool = False  # the flying agent's argmax instead of a sample of its policy
+    # With an actor: the chance that a step's action is the source's instead (beta-DAgger's mixture,
+    # Ross et al. 2011); every state is labelled by the source either way. 0: the actor flies alone
+    beta: float = 0.0
     episodes_per_shard: int = EPISODES_PER_SHARD
 
     def __post_init__(self) -> None:
         for name in ("episodes", "episodes_per_shard"):
             check_count(f"collect {name}", getattr(self, name))
         check_count("collect seed", self.seed, zero=True)
+        check_fraction("collect beta", self.beta)
         if not isinstance(self.round_index, int) or not 0 <= self.round_index <= 9 or (
                 self.round_index and self.episodes > ROUND_SEEDS):
             raise ConfigError(f"collect round {self.round_index!r} of {self.episodes} episodes: rounds are 0-9, "
@@ -445,6 +458,6 @@ __all__ = ["CollectConfig", "EPISODES_PER_SHARD", "ROUND_SEEDS", "DAGGER", "DAGG
            "dagger_pretrain", "dagger_finetune",
            "ENV_IDS", "LADDER", "SOURCE_SUCCESS_THRESHOLD", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig",
            "PretrainConfig", "MIN_DELTA", "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
-           "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_gap_labels", "check_number", "check_shift",
-           "env_config",
+           "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_fraction", "check_gap_labels", "check_number",
+           "check_shift", "env_config",
            "with_changes", "ppo_config", "preset", "pretrain_config"]

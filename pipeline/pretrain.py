@@ -520,15 +520,16 @@ def dataset_source(dataset: Dataset) -> Path:
 
 
 def fly_round(model, temperature: float, source: Path, folder: Path, episodes: int, seed: int, k: int,
-              workers: int) -> Path:
+              workers: int, beta: float = 0.0) -> Path:
     """Round k's dataset: the current target agent (sampling at `temperature`) flies `episodes`
-    episodes on round k's relabel seeds, the source labels every state from its own view."""
+    episodes on round k's relabel seeds, the source labels every state from its own view (and flies
+    each step with the chance `beta`)."""
     state = {name: w.clone() for name, w in model.policy.state_dict().items()}
     sharpen(model.policy, temperature)
     folder.mkdir(parents=True, exist_ok=True)
     save_agent(model, folder / "actor.zip")
     model.policy.load_state_dict(state)
-    collect(source, folder / "dataset", CollectConfig(episodes, seed, round_index=k), workers=workers,
+    collect(source, folder / "dataset", CollectConfig(episodes, seed, round_index=k, beta=beta), workers=workers,
             actor=folder / "actor.zip")
     return folder / "dataset"
 
@@ -541,14 +542,16 @@ def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: Pretrain
     the data so far and the round's record."""
     t_round = time.perf_counter()
     folder = out / f"round-{k}"
-    flown = Dataset(fly_round(model, fs.temperature, source, folder, fs.round_episodes, seed, k, workers))
+    flown = Dataset(fly_round(model, fs.temperature, source, folder, fs.round_episodes, seed, k, workers,
+                             fs.round_beta))
     dm = TransferDataModule([*dm.paths, flown.root], dm.sensor, batch_size=dm.batch_size, seed=seed,
                             frame_stack=dm.frame_stack, gap_weight=dm.gap_weight, gap_labels=dm.gap_labels,
                             shift=dm.shift, depth_grid=dm.depth_grid)
     fitted = fit(model.policy, dm, folder, dataclasses.replace(fs, schedule_epochs=fs.round_epochs), progress,
                  depth_head)
+    mixed = {"source_steps": sum(e["source_steps"] for e in flown.manifest["episodes"])} if fs.round_beta else {}
     return dm, {"round": k, "dataset": str(flown.root), "episodes": len(flown.episodes), "steps": len(flown),
-                "flight_success_rate": flown.manifest["success_rate"],
+                "flight_success_rate": flown.manifest["success_rate"], **mixed,  # with round_beta, the mixture's
                 "flight_seconds": flown.manifest["collect_seconds"], **fitted,
                 "seconds": round(time.perf_counter() - t_round, 3)}
 

@@ -96,6 +96,55 @@ def test_rounds_can_start_from_a_finished_phase_2_and_count_its_seconds(round_ru
     assert not (tmp_path / "y").exists()
 
 
+def test_a_mixed_round_lets_the_source_fly_some_steps_and_labels_them_all(round_run, tiny_dataset, tiny_source,
+                                                                         tmp_path):
+    """beta-DAgger's mixture: each step is the source's with chance beta, every state the source's label."""
+    from dronekt.pipeline.collect import collect
+    from dronekt.pipeline.errors import ConfigError, DatasetError
+
+    actor_zip = round_run[0] / "round-1" / "actor.zip"
+    out = tmp_path / "mixed"
+    m = collect(tiny_source, out, episodes=3, workers=1, actor=actor_zip, round_index=1, beta=0.5, deterministic=True)
+    flown = Dataset(out)
+    assert m["collect_config"]["beta"] == 0.5
+    assert [e.seed for e in flown.episodes] == [SEED_BASE["relabel"] + 10_000 + i for i in range(3)]
+    source, _ = load_agent(tiny_source)
+    actor, _ = load_agent(actor_zip)
+    dm = TransferDataModule(flown.root, "depth", val_fraction=0.5)
+    dm.setup()
+    steps = [r["step"] for e in flown.episodes for r in flown.steps(e.index)]
+    with torch.no_grad():
+        labels, _ = logits_and_value(source.policy, torch.tensor(np.array([st.source_obs for st in steps])))
+        acting, _ = logits_and_value(actor.policy, dm.batch(torch.arange(len(flown)))[0])
+    torch.testing.assert_close(torch.tensor([list(st.logits) for st in steps]), labels, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(torch.tensor([list(st.actor_logits) for st in steps]), acting, atol=1e-4, rtol=1e-4)
+    # Who flew each step is recorded, and it is whose argmax the action is (deterministic flights).
+    by_source = [st.actor == "source" for st in steps]
+    assert 0 < sum(by_source) < len(steps) and {st.actor for st in steps} == {"source", "target"}
+    assert sum(e["source_steps"] for e in m["episodes"]) == sum(by_source)
+    for st, src in zip(steps, by_source):
+        assert st.action == int(np.argmax(st.logits if src else st.actor_logits))
+    # A resume is the same mixture or none; beta needs an actor to mix with and is a chance.
+    with pytest.raises(DatasetError, match=r"would mix two collections.*beta: 0.5 there, 0.25 now"):
+        collect(tiny_source, out, episodes=3, workers=1, actor=actor_zip, round_index=1, beta=0.25,
+                deterministic=True, resume=True)
+    assert Dataset(out).manifest["collect_config"]["beta"] == 0.5
+    with pytest.raises(ConfigError, match="needs an actor"):
+        collect(tiny_source, tmp_path / "x", episodes=1, beta=0.5)
+    with pytest.raises(ConfigError, match="beta must be a number from 0 to 1, got 1.5"):
+        collect(tiny_source, tmp_path / "x", episodes=1, actor=actor_zip, beta=1.5)
+    with pytest.raises(ConfigError, match="round_beta must be a number from 0 to 1, got -0.1"):
+        pretrain(tiny_dataset, "depth", tmp_path / "x", rounds=1, round_beta=-0.1)
+    assert not (tmp_path / "x").exists()
+    # Phase 2's rounds fly the mixture with round_beta and count the source's steps.
+    s = pretrain(tiny_dataset, "depth", tmp_path / "r", max_epochs=1, eval_episodes=0, rounds=1, round_episodes=3,
+                 round_epochs=1, warmup_epochs=0, workers=1, round_beta=0.5)
+    mixed = Dataset(tmp_path / "r" / "round-1" / "dataset")
+    assert mixed.manifest["collect_config"]["beta"] == 0.5
+    actors = [r["step"].actor for e in mixed.episodes for r in mixed.steps(e.index)]
+    assert s["rounds"][1]["source_steps"] == actors.count("source") > 0
+
+
 def test_adding_a_round_keeps_the_first_datasets_split(round_run, tiny_dataset):
     out, _ = round_run
     alone = TransferDataModule(tiny_dataset, "depth", seed=3)
