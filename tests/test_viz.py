@@ -138,7 +138,7 @@ def test_a_relabel_round_shows_the_actors_and_the_sources_probabilities(tiny_dat
     from dronekt.viz.rerun_viz import softmax
 
     pretrain(tiny_dataset, "depth", tmp_path / "agent", max_epochs=1, eval_episodes=0)
-    collect(tiny_source, episodes=1, out=tmp_path / "round", actor=tmp_path / "agent", round_index=1)
+    collect(tiny_source, episodes=1, out=tmp_path / "round", actor=tmp_path / "agent", round_index=1, beta=0.5)
     ds = Dataset(tmp_path / "round")
     out = tmp_path / "round.rrd"
     record_episodes(ds, [0], out)
@@ -151,5 +151,7 @@ def test_a_relabel_round_shows_the_actors_and_the_sources_probabilities(tiny_dat
     expected = [0.5 * np.abs(softmax(s.actor_logits) - softmax(s.logits)).sum() for s in steps]
     np.testing.assert_allclose(tv, expected, rtol=1e-6, atol=1e-9)
     assert len(tv) == len(steps) and all(0 <= x <= 1 for x in tv)
+    flew = [v[0] for _, v in _series(out, "/plots/source_flew", "Scalars:scalars")]
+    assert flew == [float(s.actor == "source") for s in steps]  # who flew each step of the mixture
     record_episodes(tiny_dataset, [0], tmp_path / "collection.rrd")
     assert "/plots/actor_prob/forward" not in _read(tmp_path / "collection.rrd")[0]  # the source flew: no actor

@@ -82,7 +82,8 @@ def blueprint(room_size: float, agent_hz: float, relabel: bool = False, labels: 
                                    origin="plots/action_prob", plot_legend=rrb.PlotLegend("LeftTop")),
                 *([rrb.TimeSeriesView(name="actor's action probabilities (it flew)", origin="plots/actor_prob",
                                       plot_legend=rrb.PlotLegend("LeftTop")),
-                   rrb.TimeSeriesView(name="source against actor", origin="plots/disagreement",
+                   rrb.TimeSeriesView(name="source against actor", contents=["plots/disagreement",
+                                                                              "plots/source_flew"],
                                       plot_legend=rrb.PlotLegend("LeftTop"))] if relabel else []),
                 rrb.TimeSeriesView(name="value and reward", contents=["plots/value", "plots/reward"],
                                    plot_legend=rrb.PlotLegend("LeftTop")),
@@ -110,6 +111,9 @@ def _log_series_styles(rec: rr.RecordingStream, relabel: bool, labels: str) -> N
     if relabel:
         rec.log("plots/disagreement", rr.SeriesLines(colors=[[200, 0, 0]], names=[
             "total variation between the two: 0 the same, 1 no action in common"]), static=True)
+        rec.log("plots/source_flew", rr.SeriesPoints(colors=[[0, 158, 115]], names=[
+            "1: the source flew this step (a beta mixture), 0: the actor"], markers=["square"], marker_sizes=[2.0]),
+                static=True)
     rec.log("plots/value", rr.SeriesLines(colors=[[0, 0, 0]], names=[f"value v_t ({labels})"]), static=True)
     rec.log("plots/reward", rr.SeriesLines(colors=[[230, 159, 0]], names=["reward r_t"]), static=True)
     rec.log("plots/action", rr.SeriesPoints(colors=[[0, 114, 178]], names=[ACTION_LABEL], markers=["circle"],
@@ -198,11 +202,12 @@ def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str
             probs = softmax(step.logits)
             for name, prob in zip(ACTION_NAMES, probs):
                 rec.log(f"plots/action_prob/{name}", rr.Scalars(prob))
-            if step.actor_logits:  # another agent flew this step (a relabel round)
+            if step.actor_logits:  # another agent flew (a relabel round): all its steps, or a mixture's share
                 actor = softmax(step.actor_logits)
                 for name, prob in zip(ACTION_NAMES, actor):
                     rec.log(f"plots/actor_prob/{name}", rr.Scalars(prob))
                 rec.log("plots/disagreement", rr.Scalars(0.5 * np.abs(actor - probs).sum()))
+                rec.log("plots/source_flew", rr.Scalars(float(step.actor == "source")))
             rec.log("plots/value", rr.Scalars(step.value))
             rec.log("plots/reward", rr.Scalars(step.reward))
             rec.log("plots/action", rr.Scalars(step.action))
