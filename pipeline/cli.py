@@ -169,6 +169,11 @@ def _info(ds) -> list[str]:
              f"{m['bytes'] / 1e6:.1f} MB, success rate {m['success_rate']:.1%}"]
     if lengths:
         lines.append(f"  episode length mean {sum(lengths) / len(lengths):.1f}, min {min(lengths)}, max {max(lengths)}")
+    if m.get("actor"):
+        beta = (m.get("collect_config") or {}).get("beta", 0.0)
+        mixed = sum(e.get("source_steps", 0) for e in m["episodes"])
+        lines.append(f"  flown by {m['actor']['path']} ({m['actor']['task']})" + (
+            f" and, each step with the chance {beta}, the source: {mixed} of the steps" if beta else ""))
     return lines + [
         f"  views {', '.join(ds.views)} ({ds.env_config.image_size}x{ds.env_config.image_size}); "
         f"source_obs {m.get('source_obs_dim')}; actions {m.get('action_names')}",

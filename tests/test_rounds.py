@@ -97,7 +97,7 @@ def test_rounds_can_start_from_a_finished_phase_2_and_count_its_seconds(round_ru
 
 
 def test_a_mixed_round_lets_the_source_fly_some_steps_and_labels_them_all(round_run, tiny_dataset, tiny_source,
-                                                                         tmp_path):
+                                                                         tmp_path, capsys):
     """beta-DAgger's mixture: each step is the source's with chance beta, every state the source's label."""
     from dronekt.pipeline.collect import collect
     from dronekt.pipeline.errors import ConfigError, DatasetError
@@ -124,6 +124,10 @@ def test_a_mixed_round_lets_the_source_fly_some_steps_and_labels_them_all(round_
     assert sum(e["source_steps"] for e in m["episodes"]) == sum(by_source)
     for st, src in zip(steps, by_source):
         assert st.action == int(np.argmax(st.logits if src else st.actor_logits))
+    from dronekt.pipeline.cli import main
+
+    assert main(["dataset", "info", str(out)]) == 0
+    assert f"the chance 0.5, the source: {sum(by_source)} of the steps" in capsys.readouterr().out
     # A resume is the same mixture or none; beta needs an actor to mix with and is a chance.
     with pytest.raises(DatasetError, match=r"would mix two collections.*beta: 0.5 there, 0.25 now"):
         collect(tiny_source, out, episodes=3, workers=1, actor=actor_zip, round_index=1, beta=0.25,
