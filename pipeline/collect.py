@@ -202,13 +202,13 @@ def collect(source: str | Path, out: str | Path, settings: CollectConfig | None 
     """
     settings = with_changes(settings or CollectConfig(), changes, "collect")
     check_count("collect workers", workers)
+    if settings.beta and actor is None:
+        raise ConfigError(f"collect beta {settings.beta}: the source's share of a flight needs an actor "
+                          "(--actor) to share it with")
     source_zip = model_path(source)
     model, meta = load_agent(source_zip)
     cfg = env_cfg or env_config(meta["env_config"])
     actor_zip, actor_meta = None, None
-    if settings.beta and actor is None:
-        raise ConfigError(f"collect beta {settings.beta}: the source's share of a flight needs an actor "
-                          "(--actor) to share it with")
     if actor is not None:
         actor_zip = model_path(actor)
         _, actor_meta = load_agent(actor_zip)
