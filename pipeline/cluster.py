@@ -26,6 +26,7 @@ import secrets
 import socket
 import tempfile
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -49,9 +50,9 @@ def connect(address: str) -> None:
                          "or give --ray alone for a local instance") from None
 
 
-def _collect_shard_task(job, description: dict, cfg: dict, source: bytes, actor: bytes | None,
-                        deterministic: bool, beta: float) -> tuple[dict, list[dict], bytes]:
-    """One shard on a Ray worker, in a folder of its own; its entry, episodes and file bytes."""
+def _collect_shard_task(job, source: bytes, actor: bytes | None) -> tuple[dict, list[dict], bytes]:
+    """One shard on a Ray worker, in a folder of its own, from the agents' bytes; its entry, episodes
+    and file bytes."""
     from dronekt.pipeline.collect import _collect_shard, _worker_init
 
     _worker_init()
@@ -62,8 +63,8 @@ def _collect_shard_task(job, description: dict, cfg: dict, source: bytes, actor:
         if actor is not None:
             actor_zip = Path(tmp, "actor.zip")
             actor_zip.write_bytes(actor)
-        entry, episodes = _collect_shard((job, tmp, str(source_zip), actor_zip and str(actor_zip), cfg, description,
-                                          deterministic, beta))
+        entry, episodes = _collect_shard(replace(job, root=tmp, source_zip=str(source_zip),
+                                                 actor_zip=actor_zip and str(actor_zip)))
         return entry, episodes, Path(tmp, job.shard).read_bytes()
 
 
@@ -91,8 +92,8 @@ def write_shard(root: Path, entry: dict[str, Any], data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def collect_shards(address: str, root: Path, args: list[tuple], workers: int) -> Iterator[tuple[dict, list[dict]]]:
-    """Each shard job of `args` (collect's per-shard arguments) as a Ray task, at most `workers` at a
+def collect_shards(address: str, root: Path, jobs: list, workers: int) -> Iterator[tuple[dict, list[dict]]]:
+    """Each of collect's shard jobs as a Ray task, at most `workers` at a
     time; yields (entry, episodes) as shards finish, each already written under its final name."""
     import ray
 
@@ -105,11 +106,11 @@ def collect_shards(address: str, root: Path, args: list[tuple], workers: int) ->
             blobs[path] = ray.put(Path(path).read_bytes())
         return None if path is None else blobs[path]
 
-    pending, running = list(args), {}
+    pending, running = list(jobs), {}
     while pending or running:
         while pending and len(running) < workers:
-            job, _, source, actor, cfg, description, deterministic, beta = pending.pop(0)
-            running[task.remote(job, description, cfg, blob(source), blob(actor), deterministic, beta)] = job
+            job = pending.pop(0)
+            running[task.remote(job, blob(job.source_zip), blob(job.actor_zip))] = job
         (done,), _ = ray.wait(list(running), num_returns=1)
         job = running.pop(done)
         try:

@@ -99,9 +99,17 @@ def fly_episode(env: DroneEnv, writer: ShardWriter, index: int, seed: int, actor
 
 @dataclass(frozen=True)
 class ShardJob:
-    shard: str
+    """Everything one worker (a process of this machine or a Ray task) needs to write one shard."""
+    shard: str  # its file name in `root`
     episodes: tuple[int, ...]
     seed_base: int
+    root: str
+    source_zip: str
+    actor_zip: str | None  # None: the source flies
+    env_config: dict[str, Any]
+    description: dict[str, Any]
+    deterministic: bool
+    beta: float
 
 
 def _worker_init() -> None:
@@ -114,17 +122,16 @@ def logging_env(task: str, cfg: EnvConfig) -> DroneEnv:
     return DroneEnv(task=task, config=cfg, extra_views=extra)
 
 
-def _collect_shard(args: tuple) -> tuple[dict, list[dict]]:
-    job, root, source_zip, actor_zip, cfg_dict, description, deterministic, beta = args
-    model, _ = load_agent(source_zip)
-    actor = load_agent(actor_zip)[0] if actor_zip else model
-    cfg = env_config(cfg_dict)
+def _collect_shard(job: ShardJob) -> tuple[dict, list[dict]]:
+    model, _ = load_agent(job.source_zip)
+    actor = load_agent(job.actor_zip)[0] if job.actor_zip else model
+    cfg = env_config(job.env_config)
     env = logging_env(actor.dronekt["task"], cfg)
-    writer = ShardWriter(Path(root) / job.shard, description, cfg)
+    writer = ShardWriter(Path(job.root) / job.shard, job.description, cfg)
     try:
-        name = {"collect": "source", "relabel": "target"}.get(description["kind"], "policy")
+        name = {"collect": "source", "relabel": "target"}.get(job.description["kind"], "policy")
         episodes = [fly_episode(env, writer, i, job.seed_base + i, actor, labeller=model, actor_name=name,
-                                deterministic=deterministic, beta=beta) for i in job.episodes]
+                                deterministic=job.deterministic, beta=job.beta) for i in job.episodes]
         entry = writer.close()
     except BaseException:
         writer.abort()
@@ -258,23 +265,23 @@ def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig,
     for k, first in enumerate(range(0, episodes, episodes_per_shard)):
         name = f"shard-{k:05d}.mcap"
         if name not in done_files:
-            jobs.append(ShardJob(name, tuple(range(first, min(first + episodes_per_shard, episodes))), seed_base))
+            jobs.append(ShardJob(name, tuple(range(first, min(first + episodes_per_shard, episodes))), seed_base,
+                                 str(root), str(source_zip), actor_zip and str(actor_zip), cfg.to_dict(),
+                                 description, deterministic, settings.beta))
     t0, cpu0 = time.perf_counter(), cpu_seconds()
     shards, eps = list(done_shards), list(done_episodes)
     bar = None
     if progress:
         from tqdm import tqdm
         bar = tqdm(total=episodes, initial=len(eps), unit="episode", desc="collect")
-    args = [(job, str(root), str(source_zip), actor_zip and str(actor_zip), cfg.to_dict(), description,
-             deterministic, settings.beta) for job in jobs]
     ctx = mp.get_context("forkserver")
     with ctx.Pool(min(workers, max(1, len(jobs))), initializer=_worker_init) if workers > 1 and len(jobs) > 1 \
             and ray is None else _Serial() as pool:
         if ray is None:
-            finished = pool.imap_unordered(_collect_shard, args)
+            finished = pool.imap_unordered(_collect_shard, jobs)
         else:
             from dronekt.pipeline.cluster import collect_shards
-            finished = collect_shards(ray, root, args, workers)
+            finished = collect_shards(ray, root, jobs, workers)
         for entry, new in finished:
             shards.append(entry)
             eps.extend(new)

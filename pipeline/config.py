@@ -27,16 +27,20 @@ ENV_IDS = {
 WORKERS = os.cpu_count() or 1
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)  # `true` in a JSON config is no 1
+
+
 def check_number(name: str, value: Any, zero: bool = False) -> Any:
-    """`value` if it is a finite number above 0 (at least 0 with `zero`), else a ValueError naming it."""
-    if not (isinstance(value, (int, float)) and math.isfinite(value) and (value >= 0 if zero else value > 0)):
+    """`value` if it is a finite number above 0 (at least 0 with `zero`), else a ConfigError naming it."""
+    if not (_is_number(value) and math.isfinite(value) and (value >= 0 if zero else value > 0)):
         raise ConfigError(f"{name} must be a {'non-negative' if zero else 'positive'} number, got {value!r}")
     return value
 
 
 def check_fraction(name: str, value: Any) -> Any:
-    """`value` if it is a number from 0 to 1, else a ValueError naming it."""
-    if not (isinstance(value, (int, float)) and not isinstance(value, bool) and 0 <= value <= 1):
+    """`value` if it is a number from 0 to 1, else a ConfigError naming it."""
+    if not (_is_number(value) and 0 <= value <= 1):
         raise ConfigError(f"{name} must be a number from 0 to 1, got {value!r}")
     return value
 
@@ -70,7 +74,7 @@ def check_gap_labels(value: Any) -> str:
 
 def check_count(name: str, value: Any, zero: bool = False) -> int:
     """`value` if it is an integer of at least 1 (at least 0 with `zero`; not a bool), else a
-    ValueError naming it."""
+    ConfigError naming it."""
     if not isinstance(value, int) or isinstance(value, bool) or value < (0 if zero else 1):
         raise ConfigError(f"{name} must be a {'non-negative' if zero else 'positive'} integer, got {value!r}")
     return value
@@ -127,9 +131,7 @@ class EnvConfig:
         for name in positive:
             check_number(f"EnvConfig.{name}", getattr(self, name))
         for name in ["n_pillars", "n_distractors", "n_partitions"]:
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 0:
-                raise ConfigError(f"EnvConfig.{name} must be a non-negative integer, got {value!r}")
+            check_count(f"EnvConfig.{name}", getattr(self, name), zero=True)
         for name in ["min_start_distance", "yaw_rate", "success_bonus", "collision_penalty",
                      "time_penalty", "progress_scale"]:
             check_number(f"EnvConfig.{name}", getattr(self, name), zero=True)

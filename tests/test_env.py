@@ -217,6 +217,8 @@ def test_collision_success_and_truncation(layout):
     ({"n_distractors": -1}, "n_distractors"),
     ({"max_steps": 0}, "max_steps"),
     ({"target_size": float("nan")}, "target_size"),
+    ({"room_size": True}, "room_size"),  # a JSON `true` is not a size
+    ({"n_partitions": True}, "n_partitions"),
 ])
 def test_bad_config_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):
