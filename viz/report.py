@@ -542,6 +542,7 @@ def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
                             arrowprops=dict(arrowstyle="->", color=colors[p["sensor"]]))
         ax.axhline(95 if key == "steps_saved" else 90, color="black", linewidth=0.6, linestyle=":")
         ax.set_xscale("log")
+        ax.set_xlim(0.9 * low, high)  # both panels alike, with room for a bound's arrow
         ax.set_xticks([t for t in ticks if low <= t <= high], [f"{t:,}" for t in ticks if low <= t <= high])
         ax.minorticks_off()
         ax.set_xlabel("PPO from scratch: env steps to the rule (thousands, log)")
