@@ -71,13 +71,14 @@ $(DATASET)/manifest.json:
 	$(MAKE) collect
 
 pretrain: install $(DATASET)/manifest.json
-	$(DRONEKT) pretrain --dataset $(DATASET) --sensor $(SENSOR) --arch $(ARCH) --seed $(SEED) --out $(PRETRAINED)
+	$(DRONEKT) pretrain --dataset $(DATASET) --sensor $(SENSOR) --arch $(ARCH) --seed $(SEED) --out $(PRETRAINED) \
+		--resume
 
 $(PRETRAINED)/model.zip:
 	$(MAKE) pretrain
 
 finetune: install $(PRETRAINED)/model.zip
-	$(DRONEKT) finetune --pretrained $(PRETRAINED) --seed $(SEED) --out $(FINETUNED) --config $(CONFIG)
+	$(DRONEKT) finetune --pretrained $(PRETRAINED) --seed $(SEED) --out $(FINETUNED) --config $(CONFIG) --resume
 
 # The whole chain on the tiny config, in SMOKE_DIR or else one new temporary folder (part of the test
 # suite). One shell runs the recipe, so every phase sees the same folder.

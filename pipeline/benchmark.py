@@ -75,8 +75,8 @@ def _revision(run_dir: Path) -> str:
 
 
 def _fresh(path: Path, resumable: bool = False) -> Path:
-    """A run folder without a summary is a half-finished run: a PPO run (`resumable`) with a
-    checkpoint goes on from it, anything else starts again from nothing."""
+    """A run folder without a summary is a half-finished run: a PPO or Phase 2 run (`resumable`) with
+    a checkpoint goes on from it, anything else starts again from nothing."""
     if path.exists() and not (path / "summary.json").exists():
         if not (resumable and (path / CHECKPOINT / "state.json").exists()):
             shutil.rmtree(path)
@@ -179,13 +179,13 @@ def pretrain_cell(folders: Path, method: str, dataset: Path, sensor: str, seed: 
     """A method's Phase 2 folder for (sensor, seed): reused if finished under the same settings."""
     from dronekt.pipeline.pretrain import pretrain
 
-    pre = _fresh(folders / "pretrain" / sensor / f"s{seed}")
+    pre = _fresh(folders / "pretrain" / sensor / f"s{seed}", resumable=True)
     settings = pretrain_settings(config, method, sensor)
     if (pre / "summary.json").exists():
         check_settings(pre, {"sensor": sensor, "seed": seed, "init": None,
                              **{k: getattr(settings, k) for k in CHECKED}, **extra})
     else:
-        pretrain(dataset, sensor, pre, settings, seed=seed, workers=workers, **extra)
+        pretrain(dataset, sensor, pre, settings, seed=seed, workers=workers, resume=True, **extra)
     return pre
 
 

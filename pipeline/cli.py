@@ -234,6 +234,8 @@ class Pretrain:
     """processes flying each relabel round"""
     overwrite: bool = False
     """replace the run already in --out"""
+    resume: bool = False
+    """continue the killed run in --out from its last epoch's checkpoint, keeping its finished rounds"""
     progress: bool = True
 
     def run(self) -> None:
@@ -243,7 +245,7 @@ class Pretrain:
         s = pretrain(list(self.dataset), self.sensor, out, self.settings, seed=self.seed,
                      env_cfg=env_config(self.config) if self.config else None, frame_stack=self.frame_stack,
                      init=self.init, round0=self.round0, workers=self.workers,
-                     progress=_bar(self.progress, sys.stderr), overwrite=self.overwrite)
+                     progress=_bar(self.progress, sys.stderr), overwrite=self.overwrite, resume=self.resume)
         for r in s["rounds"][1:]:
             print(f"round {r['round']}: flew {r['episodes']} episodes ({r['steps']} steps, success "
                   f"{r['flight_success_rate']:.0%}), {r['epochs']} epochs, val policy loss {r['val_policy_loss']:.4f}")

@@ -6,12 +6,14 @@ as for PPO: eq. (2) fits its raw logits to the source's, eq. (3) its value to th
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import logging
 import math
+import shutil
 import time
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -42,11 +44,22 @@ from dronekt.pipeline.config import (
     with_changes,
     world_diff,
 )
-from dronekt.pipeline.dataset import Dataset, DatasetError
+from dronekt.pipeline.dataset import MANIFEST, Dataset, DatasetError
 from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
 from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.policies import features_logits_and_value, logits_and_value, sharpen
-from dronekt.pipeline.runinfo import cpu_seconds, machine, read_json, same_agent, start_run, sum_or_none, write_json
+from dronekt.pipeline.runinfo import (
+    CHECKPOINT,
+    cpu_seconds,
+    machine,
+    read_json,
+    resume_state,
+    same_agent,
+    start_run,
+    sum_or_none,
+    utc_now,
+    write_json,
+)
 from dronekt.pipeline.train import build_model, evaluate, load_agent, save_agent
 from dronekt.pipeline.views import NAV_GRID, stack_index, target_in_view
 
@@ -63,13 +76,13 @@ class Batches:
     Frames are kept once; each batch gathers its samples' frame stacks (the env's observations)."""
 
     def __init__(self, data: TransferDataModule, rows: torch.Tensor, batch_size: int, shuffle: bool,
-                 seed: int, shift: int = 0) -> None:
+                 generator: torch.Generator, shift: int = 0) -> None:
         self.data = data
         self.rows = rows
         self.batch_size = batch_size
         self.shuffle = shuffle
         self.shift = shift
-        self.generator = torch.Generator().manual_seed(seed)
+        self.generator = generator
 
     def __len__(self) -> int:
         return math.ceil(len(self.rows) / self.batch_size)
@@ -138,6 +151,9 @@ class TransferDataModule(L.LightningDataModule):
             self._check(ds)
         self.train_episodes, self.val_episodes = self.split()
         self.loaded, self.load_seconds = False, 0.0
+        # The training batches' order and shifts: in the fit's checkpoints (state_dict), so that a resumed
+        # fit draws the batches the killed one would have.
+        self.generator = torch.Generator().manual_seed(seed)
 
     def _check(self, ds: Dataset) -> None:
         """Every problem a dataset can have, before any training starts."""
@@ -228,10 +244,17 @@ class TransferDataModule(L.LightningDataModule):
                 self.weight[rows], grid)
 
     def train_dataloader(self):
-        return Batches(self, self.train_rows, self.batch_size, shuffle=True, seed=self.seed, shift=self.shift)
+        return Batches(self, self.train_rows, self.batch_size, shuffle=True, generator=self.generator,
+                       shift=self.shift)
 
     def val_dataloader(self):
-        return Batches(self, self.val_rows, 1024, shuffle=False, seed=self.seed)
+        return Batches(self, self.val_rows, 1024, shuffle=False, generator=torch.Generator())
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"generator": self.generator.get_state()}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.generator.set_state(state["generator"])
 
 
 def marginal_logits(source, nav: np.ndarray, logits: np.ndarray, bearings: int = 36) -> np.ndarray:
@@ -413,46 +436,132 @@ def val_losses(module: PretrainModule, dm: TransferDataModule) -> dict[str, floa
             **({"val_depth_loss": mean(torch.cat(depth))} if depth else {})}
 
 
+class FitClock(Callback):
+    """The fit's seconds so far, kept in each of its checkpoints: a resumed fit counts the seconds of the
+    epochs it keeps, not of those it lost."""
+
+    def __init__(self) -> None:
+        self.earlier, self.start = 0.0, time.perf_counter()
+
+    def seconds(self) -> float:
+        return self.earlier + time.perf_counter() - self.start
+
+    def state_dict(self) -> dict[str, float]:
+        return {"seconds": self.seconds()}
+
+    def load_state_dict(self, state: dict[str, float]) -> None:
+        self.earlier = state["seconds"]
+
+
+class LastCheckpoint(ModelCheckpoint):
+    """checkpoints/last.ckpt at each epoch's end (`save_last` writes it only in the epochs whose validation
+    loss is the best so far), then `saved(epochs done)`: the run's state.json follows the file it names."""
+
+    def __init__(self, dirpath: Path, saved: Callable[[int], None] | None = None) -> None:
+        super().__init__(dirpath=dirpath, filename="last", save_top_k=1)  # no monitor: every epoch, the newest
+        self.saved = saved
+
+    def on_train_epoch_end(self, trainer, module) -> None:
+        super().on_train_epoch_end(trainer, module)
+        if self.saved:
+            self.saved(trainer.current_epoch + 1)
+
+
+METRICS, EARLIER = "metrics.csv", "metrics-before-resume.csv"
+
+
+def _rows(path: Path) -> list[dict[str, str]]:
+    if not path.is_file():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def _write_rows(path: Path, rows: list[dict[str, str]]) -> None:
+    fields = sorted({k for row in rows for k in row})
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=fields)
+        writer.writeheader()
+        writer.writerows(rows)
+    tmp.replace(path)
+
+
+def keep_metrics(logs: Path, last: dict[str, Any]) -> None:
+    """Before a fit resumes from `last` (its last.ckpt): the metrics rows so far that the checkpoint covers go
+    to EARLIER, as Lightning's CSVLogger starts metrics.csv afresh; rows of the epochs it lost are dropped
+    (a row without an epoch, the learning rate's, goes by its optimiser step)."""
+    def covered(row: dict[str, str]) -> bool:
+        return int(row["epoch"]) <= last["epoch"] if row.get("epoch") else int(row["step"]) < last["global_step"]
+
+    logs.mkdir(parents=True, exist_ok=True)
+    _write_rows(logs / EARLIER, [r for r in _rows(logs / EARLIER) + _rows(logs / METRICS) if covered(r)])
+
+
 def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progress: bool = False,
-        depth_head: DepthHead | None = None) -> dict[str, Any]:
+        depth_head: DepthHead | None = None, resume: bool = False,
+        saved: Callable[[int], None] | None = None) -> dict[str, Any]:
     """Train `policy` (and `depth_head`, with fs.depth_aux) in place on `dm` under early stopping; it
-    ends with the best checkpoint's weights. Lightning's checkpoint and metrics go to `folder`."""
+    ends with the best checkpoint's weights. Lightning's checkpoints and metrics go to `folder`.
+
+    Each epoch saves checkpoints/last.ckpt (weights, Adam, the schedule, early stopping's count, the
+    batches' generator, the seconds so far) and then calls `saved`; the fit's end removes it. `resume`
+    continues a killed fit from its last.ckpt, if it has one."""
     t0 = time.perf_counter()
     dm.setup()
     module = PretrainModule(policy, fs.learning_rate, fs.lr_schedule, fs.warmup_epochs, fs.schedule_epochs,
                             steps_per_epoch=len(dm.train_dataloader()), depth_head=depth_head,
                             depth_aux=fs.depth_aux)
+    checkpoints, logs = folder / "checkpoints", folder / "logs"
+    last = checkpoints / "last.ckpt" if resume and (checkpoints / "last.ckpt").is_file() else None
+    resumed = {}
+    if last is None:  # a fit from its start: nothing of an earlier one stays beside it
+        for stale in (checkpoints, logs):
+            shutil.rmtree(stale, ignore_errors=True)
+    else:
+        kept = torch.load(last, map_location="cpu", weights_only=True)
+        keep_metrics(logs, kept)
+        resumed = {"resumed_after_epoch": kept["epoch"] + 1}  # the epochs the killed fit kept
     before = val_losses(module, dm)
     module.train()  # val_losses (and SB3) leave the policy in eval mode
     # Lightning's INFO lines (accelerator summary, a litlogger advert) and a torch deprecation it
     # triggers say nothing about this run.
     logging.getLogger("lightning.pytorch.utilities.rank_zero").setLevel(logging.WARNING)
     warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")
-    checkpoint = ModelCheckpoint(dirpath=folder / "checkpoints", filename="best", monitor="val/loss", mode="min",
+    warnings.filterwarnings("ignore", message=r".*Experiment logs directory.*exists and is not empty.*")
+    checkpoint = ModelCheckpoint(dirpath=checkpoints, filename="best", monitor="val/loss", mode="min",
                                  save_top_k=1)
     early_stopping = EarlyStopping(monitor="val/loss", patience=fs.patience, min_delta=fs.min_delta, mode="min")
-    schedule_end = ScheduleEnd()
+    schedule_end, clock = ScheduleEnd(), FitClock()
     trainer = L.Trainer(
         max_epochs=fs.max_epochs, accelerator=fs.accelerator, devices=1, precision=precision(fs),
-        logger=CSVLogger(folder, name="", version="logs"),
-        callbacks=[early_stopping, schedule_end, checkpoint, LearningRateMonitor("epoch")],
+        # every row on disk as it is logged (a few per epoch): a killed fit keeps its metrics
+        logger=CSVLogger(folder, name="", version="logs", flush_logs_every_n_steps=1),
+        # last after best: last.ckpt holds the best checkpoint's record of its own epoch
+        callbacks=[early_stopping, schedule_end, clock, checkpoint, LastCheckpoint(checkpoints, saved),
+                   LearningRateMonitor("epoch")],
         enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0,
         log_every_n_steps=1, deterministic=False)
-    t_fit = time.perf_counter()
-    trainer.fit(module, datamodule=dm)
-    fit_seconds = time.perf_counter() - t_fit
+    trainer.fit(module, datamodule=dm, ckpt_path=last)
+    fit_seconds = clock.seconds()
+    if last:  # the rows before the resume, then this process's
+        _write_rows(logs / METRICS, _rows(logs / EARLIER) + _rows(logs / METRICS))
+        (logs / EARLIER).unlink()
     # EarlyStopping stops; it does not restore: the best checkpoint is the one kept.
     best = torch.load(checkpoint.best_model_path, map_location="cpu", weights_only=True)
     module.cpu()  # where fit ran on a GPU: model.zip, the validation losses and evaluation are the CPU's
     module.load_state_dict(best["state_dict"])
     stopped_by = ("schedule end" if hasattr(schedule_end, "stopped_epoch") else
                   "early stopping" if early_stopping.stopped_epoch else "max_epochs")
-    return {"epochs": trainer.current_epoch, "best_epoch": int(best["epoch"]) + 1, "stopped_by": stopped_by,
-            "seconds": round(time.perf_counter() - t0, 3), "device": str(trainer.strategy.root_device),
-            "precision": trainer.precision,
-            "seconds_per_epoch": round(fit_seconds / max(1, trainer.current_epoch), 3),
-            "samples": {"train": len(dm.train_rows), "val": len(dm.val_rows)},
-            **val_losses(module, dm), **{f"untrained_{k}": v for k, v in before.items() if k.endswith("_loss")}}
+    record = {"epochs": trainer.current_epoch, "best_epoch": int(best["epoch"]) + 1, "stopped_by": stopped_by,
+              "seconds": round(time.perf_counter() - t0 + clock.earlier, 3),
+              "device": str(trainer.strategy.root_device), "precision": trainer.precision,
+              "seconds_per_epoch": round(fit_seconds / max(1, trainer.current_epoch), 3),
+              "samples": {"train": len(dm.train_rows), "val": len(dm.val_rows)},
+              "load_seconds": round(dm.load_seconds, 3), **resumed,
+              **val_losses(module, dm), **{f"untrained_{k}": v for k, v in before.items() if k.endswith("_loss")}}
+    (checkpoints / "last.ckpt").unlink(missing_ok=True)  # finished: best.ckpt is the fit
+    return record
 
 
 def native_bf16(device: str) -> bool:
@@ -523,37 +632,94 @@ def fly_round(model, temperature: float, source: Path, folder: Path, episodes: i
               workers: int, beta: float = 0.0) -> Path:
     """Round k's dataset: the current target agent (sampling at `temperature`) flies `episodes`
     episodes on round k's relabel seeds, the source labels every state from its own view (and flies
-    each step with the chance `beta`)."""
+    each step with the chance `beta`). A flight already complete in `folder` (a resumed run) is kept;
+    one cut short is flown again."""
+    dataset = folder / "dataset"
+    if (dataset / MANIFEST).is_file() and read_json(dataset / MANIFEST).get("complete"):
+        return dataset
+    shutil.rmtree(dataset, ignore_errors=True)
     state = {name: w.clone() for name, w in model.policy.state_dict().items()}
     sharpen(model.policy, temperature)
     folder.mkdir(parents=True, exist_ok=True)
     save_agent(model, folder / "actor.zip")
     model.policy.load_state_dict(state)
-    collect(source, folder / "dataset", CollectConfig(episodes, seed, round_index=k, beta=beta), workers=workers,
+    collect(source, dataset, CollectConfig(episodes, seed, round_index=k, beta=beta), workers=workers,
             actor=folder / "actor.zip")
-    return folder / "dataset"
+    return dataset
+
+
+ROUND_RECORD = "round.json"  # a round's record, in its folder once it has finished (round 0's: the run folder)
+
+
+class RunState:
+    """A Phase 2 run's checkpoint/state.json: how far it got (the round, the epochs of that round's fit) and the
+    wall and CPU seconds of the work it keeps, saved after each epoch's last.ckpt and each round's flight.
+    A killed run resumes from there; the seconds of the work it lost are not counted."""
+
+    def __init__(self, out: Path, state: dict[str, Any] | None, t0: float, cpu0: float) -> None:
+        """`t0`, `cpu0`: this process's perf_counter and cpu_seconds when the run (or its resume) began."""
+        state = state or {"round": 0, "round_start": 0.0, "wall_seconds": 0.0, "cpu_seconds": 0.0, "resumed": []}
+        self.path = out / CHECKPOINT / "state.json"
+        self.t0, self.cpu0 = t0 - state["wall_seconds"], cpu0 - state["cpu_seconds"]
+        self.round, self.round_start, self.resumed = state["round"], state["round_start"], state["resumed"]
+
+    def wall(self) -> float:
+        return time.perf_counter() - self.t0
+
+    def cpu(self) -> float:
+        return cpu_seconds() - self.cpu0
+
+    def start_round(self, k: int) -> None:
+        if k != self.round:  # a round the killed run had begun keeps its start
+            self.round, self.round_start = k, self.wall()
+
+    def save(self, epochs: int) -> None:
+        self.path.parent.mkdir(exist_ok=True)
+        write_json(self.path, {"round": self.round, "epochs": epochs, "round_start": round(self.round_start, 3),
+                               "wall_seconds": round(self.wall(), 3), "cpu_seconds": round(self.cpu(), 3),
+                               "resumed": self.resumed, "saved_utc": utc_now()})
+
+
+def finished_round(folder: Path, policy, depth_head: DepthHead | None) -> dict[str, Any] | None:
+    """The record of a round that finished before its run was killed, its best weights put into `policy`
+    (and `depth_head`); None where it has not finished."""
+    if not (folder / ROUND_RECORD).is_file():
+        return None
+    weights = torch.load(folder / "checkpoints" / "best.ckpt", map_location="cpu", weights_only=True)["state_dict"]
+    policy.load_state_dict({k.removeprefix("policy."): v for k, v in weights.items() if k.startswith("policy.")})
+    if depth_head is not None:
+        depth_head.load_state_dict({k.removeprefix("depth_head."): v for k, v in weights.items()
+                                    if k.startswith("depth_head.")})
+    return read_json(folder / ROUND_RECORD)
 
 
 def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: PretrainConfig, progress: bool, source,
-                  seed: int, workers: int, depth_head: DepthHead | None = None
+                  seed: int, workers: int, depth_head: DepthHead | None, run: RunState
                   ) -> tuple[TransferDataModule, dict[str, Any]]:
     """Round k (DAgger): the agent flies `fs.round_episodes` episodes, the source labels them, and the
     fit goes on from the current weights over all data so far, with a cosine of `fs.round_epochs`;
-    the data so far and the round's record."""
-    t_round = time.perf_counter()
+    the data so far and the round's record. A round that a killed run finished is taken as it is, one
+    it began goes on from its flight (if complete) and its fit's last checkpoint."""
     folder = out / f"round-{k}"
+    record = finished_round(folder, model.policy, depth_head)
+    run.start_round(k)
     flown = Dataset(fly_round(model, fs.temperature, source, folder, fs.round_episodes, seed, k, workers,
-                             fs.round_beta))
+                             fs.round_beta) if record is None else Path(record["dataset"]))
     dm = TransferDataModule([*dm.paths, flown.root], dm.sensor, batch_size=dm.batch_size, seed=seed,
                             frame_stack=dm.frame_stack, gap_weight=dm.gap_weight, gap_labels=dm.gap_labels,
                             shift=dm.shift, depth_grid=dm.depth_grid)
+    if record is not None:
+        return dm, record
+    run.save(0)
     fitted = fit(model.policy, dm, folder, dataclasses.replace(fs, schedule_epochs=fs.round_epochs), progress,
-                 depth_head)
+                 depth_head, resume=True, saved=run.save)
     mixed = {"source_steps": sum(e["source_steps"] for e in flown.manifest["episodes"])} if fs.round_beta else {}
-    return dm, {"round": k, "dataset": str(flown.root), "episodes": len(flown.episodes), "steps": len(flown),
-                "flight_success_rate": flown.manifest["success_rate"], **mixed,  # with round_beta, the mixture's
-                "flight_seconds": flown.manifest["collect_seconds"], **fitted,
-                "seconds": round(time.perf_counter() - t_round, 3)}
+    record = {"round": k, "dataset": str(flown.root), "episodes": len(flown.episodes), "steps": len(flown),
+              "flight_success_rate": flown.manifest["success_rate"], **mixed,  # with round_beta, the mixture's
+              "flight_seconds": flown.manifest["collect_seconds"], **fitted,
+              "seconds": round(run.wall() - run.round_start, 3)}
+    write_json(folder / ROUND_RECORD, record)
+    return dm, record
 
 
 def fit_summary(history: list[dict[str, Any]], dm: TransferDataModule, inputs: list) -> dict[str, Any]:
@@ -565,7 +731,7 @@ def fit_summary(history: list[dict[str, Any]], dm: TransferDataModule, inputs: l
     return {"epochs": sum(h["epochs"] for h in history), "best_epoch": last["best_epoch"],
             "stopped_by": last["stopped_by"], "device": last["device"], "precision": last.get("precision"),
             "seconds_per_epoch": last["seconds_per_epoch"],
-            "load_seconds": round(dm.load_seconds, 3), "samples": last["samples"], "frame_stack": dm.frame_stack,
+            "load_seconds": last.get("load_seconds", 0.0), "samples": last["samples"], "frame_stack": dm.frame_stack,
             **{k: v for k, v in last.items() if k.startswith(("val_", "untrained_"))},
             **totals, "dataset_steps": totals["dataset_steps"] + relabel, "relabel_steps": relabel,
             "rounds": history}
@@ -583,7 +749,8 @@ def _world(dm: TransferDataModule, env_cfg: EnvConfig | None) -> EnvConfig:
 def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str | Path,
              settings: PretrainConfig | None = None, seed: int = 0, env_cfg: EnvConfig | None = None,
              frame_stack: int | None = None, init: str | Path | None = None, round0: str | Path | None = None,
-             workers: int = WORKERS, progress: bool = False, overwrite: bool = False, **changes: Any) -> dict[str, Any]:
+             workers: int = WORKERS, progress: bool = False, overwrite: bool = False, resume: bool = False,
+             **changes: Any) -> dict[str, Any]:
     """Phase 2 into a run folder: Lightning checkpoint, model.zip (SB3 PPO), metrics CSV, summary.json.
 
     `settings` (default PretrainConfig()) with `changes` to its fields (e.g. `max_epochs=2`):
@@ -609,6 +776,9 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     `round0` takes round 0 from a finished Phase 2 run of the same dataset, sensor and seed (rounds
     0) instead of fitting it again: its weights, and its epochs and seconds, which the summary counts
     (with rounds 0, the run is that fit at another temperature).
+    `resume` continues a killed run in `out` (the same settings, or it is refused; RunState) or starts
+    one where there is none: finished rounds are kept, a fit goes on from its last epoch's checkpoint,
+    and the summary's `resumed` says where. Resumed, its seconds are those of the work it kept.
     """
     task = SENSORS[check_sensor(sensor)]
     settings = with_changes(settings or PretrainConfig(), changes, "pretrain")
@@ -624,10 +794,18 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     source = dataset_source(dm.datasets[0]) if settings.rounds else None
     names = [str(p) for p in dm.paths]
     data = names[0] if len(names) == 1 else names
-    out = start_run(out, {"phase": "pretrain", "dataset": data, "sensor": sensor, "task": task, "seed": seed,
-                          **settings.to_dict(), "init": init and str(init), "round0": round0 and str(round0),
-                          "frame_stack": dm.frame_stack, "env": cfg.to_dict(),
-                          "train_episodes": dm.train_episodes, "val_episodes": dm.val_episodes}, overwrite=overwrite)
+    config = {"phase": "pretrain", "dataset": data, "sensor": sensor, "task": task, "seed": seed,
+              **settings.to_dict(), "init": init and str(init), "round0": round0 and str(round0),
+              "frame_stack": dm.frame_stack, "env": cfg.to_dict(),
+              "train_episodes": dm.train_episodes, "val_episodes": dm.val_episodes}
+    state = resume_state(Path(out), config) if resume else None
+    if state is None:
+        out = start_run(out, config, overwrite=overwrite or (resume and Path(out, "config.json").is_file()))
+    else:
+        out = Path(out)
+        state["resumed"] = [*state["resumed"], {"round": state["round"], "epochs": state["epochs"],
+                                                "utc": utc_now()}]
+    run = RunState(out, state, t0, cpu0)
     L.seed_everything(seed, verbose=False)
     model = build_policy(task, cfg, settings.arch, seed)
     if init is not None:
@@ -635,13 +813,18 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     # A round after a round0 from another run starts its head afresh: that run's head was not kept.
     depth_head = DepthHead(model.policy) if settings.depth_aux else None
     inputs = list(dm.datasets)
-    if round0 is None:
-        history = [{"round": 0, "dataset": data, **fit(model.policy, dm, out, settings, progress, depth_head)}]
-    else:
+    if round0 is not None:
         load_init(model, round0, task, cfg)
         history = [round0_record(round0, earlier)]
+    else:
+        record = finished_round(out, model.policy, depth_head)
+        if record is None:
+            record = {"round": 0, "dataset": data, **fit(model.policy, dm, out, settings, progress, depth_head,
+                                                         resume=True, saved=run.save)}
+            write_json(out / ROUND_RECORD, record)
+        history = [record]
     for k in range(1, settings.rounds + 1):
-        dm, record = relabel_round(k, model, dm, out, settings, progress, source, seed, workers, depth_head)
+        dm, record = relabel_round(k, model, dm, out, settings, progress, source, seed, workers, depth_head, run)
         history.append(record)
     sharpen(model.policy, settings.temperature)
     model.dronekt["trained_from"] = data
@@ -649,13 +832,17 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     summary = {"phase": "pretrain", "task": task, "sensor": sensor, "arch": settings.arch, "seed": seed,
                "dataset": data, "temperature": settings.temperature,
                # round0's own seconds count: this run is its fit plus the rounds.
-               "wall_seconds": round(time.perf_counter() - t0 + earlier.get("wall_seconds", 0), 3),
-               "cpu_seconds": round(cpu_seconds() - cpu0 + earlier.get("cpu_seconds", 0), 3),
-               **fit_summary(history, dm, inputs), "machine": machine()}
+               "wall_seconds": round(run.wall() + earlier.get("wall_seconds", 0), 3),
+               "cpu_seconds": round(run.cpu() + earlier.get("cpu_seconds", 0), 3),
+               **fit_summary(history, dm, inputs), "resumed": run.resumed, "machine": machine()}
     if settings.eval_episodes:
         t1 = time.perf_counter()
         result = evaluate(model, model.dronekt, settings.eval_episodes, env_cfg=cfg)
         summary.update(success_rate=result["success_rate"], eval_mean_return=result["mean_return"],
                        eval_episodes=settings.eval_episodes, eval_seconds=round(time.perf_counter() - t1, 3))
     write_json(out / "summary.json", summary)
+    # finished: the summary holds the rounds' records, and there is nothing to resume
+    shutil.rmtree(out / CHECKPOINT, ignore_errors=True)
+    for record in [out / ROUND_RECORD, *out.glob(f"round-*/{ROUND_RECORD}")]:
+        record.unlink(missing_ok=True)
     return summary

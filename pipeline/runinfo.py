@@ -189,7 +189,7 @@ def read_progress(path: str | Path) -> list[dict[str, Any]]:
                  for k, v in row.items()} for row in csv.DictReader(f)]
 
 
-CHECKPOINT = "checkpoint"  # the run folder's sub-folder that a killed PPO run resumes from
+CHECKPOINT = "checkpoint"  # the run folder's sub-folder that a killed PPO or Phase 2 run resumes from
 RUN_FILES = ("config.json", "command.txt", "git_revision.txt")  # what marks a folder as a run's
 
 
@@ -211,3 +211,19 @@ def start_run(out: str | Path, config: dict[str, Any], overwrite: bool = False) 
     (out / "command.txt").write_text(" ".join([Path(sys.argv[0]).name, *sys.argv[1:]]) + "\n")
     (out / "git_revision.txt").write_text(git_revision() + "\n")
     return out
+
+
+def resume_state(run_dir: Path, config: dict[str, Any]) -> dict[str, Any] | None:
+    """The state to resume `run_dir` from (its checkpoint/state.json: a PPO run's or a Phase 2 run's), or None
+    where it has none (the run starts over).
+    Refuses a finished run and one made with other settings, so that nothing of it is lost."""
+    recorded = run_dir / "config.json"
+    if not recorded.is_file():
+        return None
+    if (run_dir / "summary.json").is_file():
+        raise RunError(f"{run_dir}: the run has finished (summary.json); nothing to resume")
+    if read_json(recorded) != json.loads(json.dumps(config, default=str)):
+        raise RunError(f"{run_dir}: made with other settings than this command's (its config.json); "
+                         "resume it with its own command (command.txt) or choose another --out")
+    state = run_dir / CHECKPOINT / "state.json"
+    return read_json(state) if state.is_file() else None

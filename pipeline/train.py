@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import math
 import os
 import shutil
@@ -35,6 +34,7 @@ from dronekt.pipeline.runinfo import (
     machine,
     read_json,
     read_progress,
+    resume_state,
     start_run,
     steal_fraction,
     utc_now,
@@ -173,21 +173,6 @@ def save_checkpoint(model: PPO, run_dir: Path, state: dict[str, Any]) -> None:
     for old in folder.glob("model-*.zip"):
         if old.name != name:
             old.unlink()
-
-
-def resume_state(run_dir: Path, config: dict[str, Any]) -> dict[str, Any] | None:
-    """The checkpoint to resume `run_dir` from, or None where it has none (the run starts over).
-    Refuses a finished run and one made with other settings, so that nothing of it is lost."""
-    recorded = run_dir / "config.json"
-    if not recorded.is_file():
-        return None
-    if (run_dir / "summary.json").is_file():
-        raise RunError(f"{run_dir}: the run has finished (summary.json); nothing to resume")
-    if read_json(recorded) != json.loads(json.dumps(config, default=str)):
-        raise RunError(f"{run_dir}: made with other settings than this command's (its config.json); "
-                         "resume it with its own command (command.txt) or choose another --out")
-    state = run_dir / CHECKPOINT / "state.json"
-    return read_json(state) if state.is_file() else None
 
 
 class SourceView(gym.Wrapper):

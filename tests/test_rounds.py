@@ -1,12 +1,21 @@
 """Phase 2's relabel rounds (DAgger across observation spaces), the imitation gap's weight, and the
 end of a fit at the schedule's end: on the tiny world, with real flights, datasets and fits."""
 
+import csv
+import json
 import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from dronekt.pipeline.cli import main
 from dronekt.pipeline.dataset import Dataset
 from dronekt.pipeline.finetune import pretrained_run
 from dronekt.pipeline.policies import logits_and_value
@@ -236,3 +245,66 @@ def test_bad_round_settings_are_refused(tiny_dataset, tmp_path):
     with pytest.raises(ValueError, match="round_episodes"):
         pretrain(tiny_dataset, "depth", tmp_path / "r", rounds=1, round_episodes=0)
     assert not (tmp_path / "r").exists()
+
+
+def _killed_at(args: list[str], state: Path, reached) -> dict:
+    """Run `dronekt ARGS` in a process of its own and end it by SIGKILL once its checkpoint/state.json
+    satisfies `reached`; that state."""
+    proc = subprocess.Popen([sys.executable, "-m", "dronekt.pipeline.cli", *args], stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    deadline, saved = time.time() + 600, None
+    while time.time() < deadline and proc.poll() is None:
+        try:
+            saved = json.loads(state.read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            saved = None
+        if saved and reached(saved):
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, f"dronekt {' '.join(args)} ended before it was to be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    return json.loads(state.read_text())
+
+
+def test_a_killed_phase_2_resumes_its_rounds_and_fits_to_the_weights_of_an_unbroken_run(tiny_dataset, tmp_path):
+    """Killed by PID in round 0's fit, and again in round 1's: no epoch is lost or fitted twice, the
+    finished round is kept, and the agent is, bit for bit, the one the same command makes unbroken."""
+    def args(out, *more, epochs=10):
+        return ["pretrain", "--dataset", str(tiny_dataset), "--sensor", "depth", "--out", str(out),
+                "--max-epochs", str(epochs), "--patience", "100", "--lr-schedule", "constant", "--eval-episodes", "0",
+                "--rounds", "1", "--round-episodes", "3", "--workers", "1", "--no-progress", *more]
+
+    whole, out = tmp_path / "whole", tmp_path / "killed"
+    # Each run in a process of its own, the unbroken one too: the same torch threads, the same arithmetic.
+    subprocess.run([sys.executable, "-m", "dronekt.pipeline.cli", *args(whole)], check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    state = out / "checkpoint" / "state.json"
+    first = _killed_at(args(out), state, lambda s: s["epochs"] >= 2)
+    assert first["round"] == 0 and 2 <= first["epochs"] < 10 and not (out / "summary.json").exists()
+    assert main(args(out, "--resume", epochs=11)) == 2  # other settings
+    assert json.loads(state.read_text()) == first  # refused, and nothing touched
+    second = _killed_at(args(out, "--resume"), state, lambda s: s["round"] == 1 and s["epochs"] >= 2)
+    assert second["round"] == 1 and 2 <= second["epochs"] < 10 and not (out / "summary.json").exists()
+    subprocess.run([sys.executable, "-m", "dronekt.pipeline.cli", *args(out, "--resume")], check=True,
+                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+
+    s, w = (json.loads((d / "summary.json").read_text()) for d in (out, whole))
+    assert [(r["round"], r["epochs"]) for r in s["resumed"]] == [(0, first["epochs"]), (1, second["epochs"])]
+    assert w["resumed"] == [] and s["epochs"] == w["epochs"] == 20
+    for mine, theirs in zip(s["rounds"], w["rounds"]):
+        assert mine["epochs"] == theirs["epochs"] and mine["best_epoch"] == theirs["best_epoch"]
+        assert mine["val_policy_loss"] == theirs["val_policy_loss"]
+    # state.json follows each epoch's last.ckpt, so a kill between the two resumes one epoch further on
+    assert s["rounds"][0]["resumed_after_epoch"] - first["epochs"] in (0, 1)
+    assert s["rounds"][1]["resumed_after_epoch"] - second["epochs"] in (0, 1)
+    assert s["rounds"][1]["steps"] == w["rounds"][1]["steps"]
+    assert s["wall_seconds"] >= second["wall_seconds"] and s["cpu_seconds"] >= second["cpu_seconds"]
+    mine, theirs = (load_agent(d / "model.zip")[0].policy.state_dict() for d in (out, whole))
+    assert all(torch.equal(mine[k], theirs[k]) for k in theirs)
+    for fit in (out, out / "round-1"):  # each epoch's validation row once, in order
+        with open(fit / "logs" / "metrics.csv", newline="") as f:
+            epochs = [int(r["epoch"]) for r in csv.DictReader(f) if r.get("val/loss")]
+        assert epochs == list(range(10))
+        assert not (fit / "checkpoints" / "last.ckpt").exists() and not (fit / "round.json").exists()
+    assert not (out / "checkpoint").exists()  # finished: nothing to resume
