@@ -52,10 +52,9 @@ from dronekt.pipeline.runinfo import (
     CHECKPOINT,
     cpu_seconds,
     machine,
+    open_run,
     read_json,
-    resume_state,
     same_agent,
-    start_run,
     sum_or_none,
     utc_now,
     write_json,
@@ -798,11 +797,8 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
               **settings.to_dict(), "init": init and str(init), "round0": round0 and str(round0),
               "frame_stack": dm.frame_stack, "env": cfg.to_dict(),
               "train_episodes": dm.train_episodes, "val_episodes": dm.val_episodes}
-    state = resume_state(Path(out), config) if resume else None
-    if state is None:
-        out = start_run(out, config, overwrite=overwrite or (resume and Path(out, "config.json").is_file()))
-    else:
-        out = Path(out)
+    out, state = open_run(out, config, overwrite, resume)
+    if state is not None:
         state["resumed"] = [*state["resumed"], {"round": state["round"], "epochs": state["epochs"],
                                                 "utc": utc_now()}]
     run = RunState(out, state, t0, cpu0)

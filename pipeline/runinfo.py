@@ -227,3 +227,14 @@ def resume_state(run_dir: Path, config: dict[str, Any]) -> dict[str, Any] | None
                          "resume it with its own command (command.txt) or choose another --out")
     state = run_dir / CHECKPOINT / "state.json"
     return read_json(state) if state.is_file() else None
+
+
+def open_run(out: str | Path, config: dict[str, Any], overwrite: bool = False, resume: bool = False
+             ) -> tuple[Path, dict[str, Any] | None]:
+    """The run folder and, with `resume`, the state to go on from (resume_state); None where the run starts
+    from nothing in a new folder (start_run), which replaces a run of these settings killed before its
+    first checkpoint."""
+    state = resume_state(Path(out), config) if resume else None
+    if state is not None:
+        return Path(out), state
+    return start_run(out, config, overwrite=overwrite or (resume and Path(out, "config.json").is_file())), None

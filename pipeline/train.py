@@ -32,10 +32,9 @@ from dronekt.pipeline.runinfo import (
     cpu_jiffies,
     cpu_seconds,
     machine,
+    open_run,
     read_json,
     read_progress,
-    resume_state,
-    start_run,
     steal_fraction,
     utc_now,
     write_json,
@@ -277,11 +276,8 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
     device = resolve_device(device, task)
     config = {"task": task, "seed": seed, "arch": arch, "env": env_cfg.to_dict(), "ppo": ppo.to_dict(),
               "device": device, **(extra_config or {})}
-    state = resume_state(Path(out), config) if resume else None
-    if state is None:
-        out = start_run(out, config, overwrite=overwrite or (resume and Path(out, "config.json").is_file()))
-    else:
-        out = Path(out)
+    out, state = open_run(out, config, overwrite, resume)
+    if state is not None:
         dropped = max(0, len(read_progress(out / "progress.csv")) - state["iteration"])
         state["resumed"] = [*state["resumed"], {"iteration": state["iteration"], "timesteps": state["timesteps"],
                                                 "dropped_iterations": dropped, "utc": utc_now()}]
