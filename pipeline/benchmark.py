@@ -250,13 +250,13 @@ def dataset_cell(seed: int, runs: Path, results: Path, config: str, max_steps: i
     """Seed's dataset, flown by the source (the grid's, trained first if it is not, or `source`),
     serving all three sensors."""
     from dronekt.pipeline.collect import collect
+    from dronekt.pipeline.dataset import collected
 
     if source is None and not (source_dir(runs) / "summary.json").exists():  # a dataset job run alone
         train_source(runs, results, config, max_steps)
     source = source_dir(runs, source)
     dataset = runs / "datasets" / f"s{seed}"
-    manifest = read_json(dataset / "manifest.json") if (dataset / "manifest.json").exists() else {}
-    if not manifest.get("complete"):
+    if not collected(dataset):
         collect(source, dataset, CollectConfig(episodes, seed), workers=workers, resume=dataset.exists())
     return dataset
 

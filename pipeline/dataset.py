@@ -145,6 +145,12 @@ class ShardWriter:
         self.tmp.unlink(missing_ok=True)
 
 
+def collected(root: str | Path) -> bool:
+    """Whether `root` holds a dataset whose collection finished (its manifest says "complete")."""
+    path = Path(root) / MANIFEST
+    return path.is_file() and bool(read_json(path).get("complete"))
+
+
 def write_manifest(root: Path, description: dict[str, Any], shards: list[dict], episodes: list[dict],
                    complete: bool) -> dict[str, Any]:
     episodes = sorted(episodes, key=lambda e: e["index"])

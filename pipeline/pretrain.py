@@ -44,7 +44,7 @@ from dronekt.pipeline.config import (
     with_changes,
     world_diff,
 )
-from dronekt.pipeline.dataset import MANIFEST, Dataset, DatasetError
+from dronekt.pipeline.dataset import Dataset, DatasetError, collected
 from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
 from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.policies import features_logits_and_value, logits_and_value, sharpen
@@ -634,7 +634,7 @@ def fly_round(model, temperature: float, source: Path, folder: Path, episodes: i
     each step with the chance `beta`). A flight already complete in `folder` (a resumed run) is kept;
     one cut short is flown again."""
     dataset = folder / "dataset"
-    if (dataset / MANIFEST).is_file() and read_json(dataset / MANIFEST).get("complete"):
+    if collected(dataset):
         return dataset
     shutil.rmtree(dataset, ignore_errors=True)
     state = {name: w.clone() for name, w in model.policy.state_dict().items()}
