@@ -839,6 +839,6 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     write_json(out / "summary.json", summary)
     # finished: the summary holds the rounds' records, and there is nothing to resume
     shutil.rmtree(out / CHECKPOINT, ignore_errors=True)
-    for record in [out / ROUND_RECORD, *out.glob(f"round-*/{ROUND_RECORD}")]:
-        record.unlink(missing_ok=True)
+    for path in [out / ROUND_RECORD, *out.glob(f"round-*/{ROUND_RECORD}")]:
+        path.unlink(missing_ok=True)
     return summary
