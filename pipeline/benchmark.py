@@ -92,7 +92,8 @@ def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 # Settings added after runs were recorded, with the value that behaves as the code before them did.
-ADDED_LATER: dict[str, Any] = {"gap_labels": "source", "shift": 0, "depth_aux": 0.0}
+ADDED_LATER: dict[str, Any] = {"gap_labels": "source", "shift": 0, "depth_aux": 0.0, "round_beta": 0.0,
+                               "round_beta_decay": 1.0}
 
 
 def check_settings(run_dir: Path, expected: dict[str, Any]) -> None:
@@ -119,7 +120,8 @@ def pretrain_settings(config: str, method: str, sensor: str) -> PretrainConfig:
 
 
 # Phase 2's settings that only relabel rounds (and the saved policy's temperature) use.
-ROUND_ONLY = ("temperature", "rounds", "round_episodes", "round_epochs", "gap_weight")
+ROUND_ONLY = ("temperature", "rounds", "round_episodes", "round_epochs", "round_beta", "round_beta_decay",
+              "gap_weight")
 
 
 def shares_round0(config: str, method: str, sensor: str) -> bool:

@@ -299,6 +299,9 @@ class PretrainConfig:
     round_episodes: int = 100
     round_epochs: int = 10  # each round's cosine schedule
     round_beta: float = 0.0  # the chance that a round's step is flown by the source (CollectConfig.beta)
+    # Round k's chance is round_beta x round_beta_decay^(k-1): both at p give Ross et al.'s beta_i = p^(i-1),
+    # round 0 being their first, expert-only iteration; 1 keeps one beta for every round
+    round_beta_decay: float = 1.0
     gap_weight: float = 1.0  # policy-loss weight of relabelled states whose frames never show the target
     # The policy labels of states whose frames never show the target: the source's own ("source"), or
     # ("marginal") its action distribution averaged over the target's bearing, which the student cannot see
@@ -315,6 +318,7 @@ class PretrainConfig:
         check_number("temperature", self.temperature)
         check_number("pretrain gap_weight", self.gap_weight, zero=True)
         check_fraction("pretrain round_beta", self.round_beta)
+        check_fraction("pretrain round_beta_decay", self.round_beta_decay)
         check_number("pretrain depth_aux", self.depth_aux, zero=True)
         for name in ("max_epochs", "batch_size", "patience", "schedule_epochs", "round_episodes", "round_epochs"):
             check_count(f"pretrain {name}", getattr(self, name))

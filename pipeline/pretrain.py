@@ -632,7 +632,7 @@ def fly_round(model, temperature: float, source: Path, folder: Path, episodes: i
     """Round k's dataset: the current target agent (sampling at `temperature`) flies `episodes`
     episodes on round k's relabel seeds, the source labels every state from its own view (and flies
     each step with the chance `beta`). A flight already complete in `folder` (a resumed run) is kept;
-    one cut short is flown again."""
+    one cut short is flown again, as RunState kept none of its seconds."""
     dataset = folder / "dataset"
     if collected(dataset):
         return dataset
@@ -685,10 +685,9 @@ def finished_round(folder: Path, policy, depth_head: DepthHead | None) -> dict[s
     if not (folder / ROUND_RECORD).is_file():
         return None
     weights = torch.load(folder / "checkpoints" / "best.ckpt", map_location="cpu", weights_only=True)["state_dict"]
-    policy.load_state_dict({k.removeprefix("policy."): v for k, v in weights.items() if k.startswith("policy.")})
-    if depth_head is not None:
-        depth_head.load_state_dict({k.removeprefix("depth_head."): v for k, v in weights.items()
-                                    if k.startswith("depth_head.")})
+    # PretrainModule's state_dict is its policy's and its depth head's, under these names
+    parts = {"policy": policy, **({"depth_head": depth_head} if depth_head is not None else {})}
+    nn.ModuleDict(parts).load_state_dict(weights)
     return read_json(folder / ROUND_RECORD)
 
 
@@ -702,8 +701,9 @@ def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: Pretrain
     folder = out / f"round-{k}"
     record = finished_round(folder, model.policy, depth_head)
     run.start_round(k)
+    beta = fs.round_beta * fs.round_beta_decay ** (k - 1)
     flown = Dataset(fly_round(model, fs.temperature, source, folder, fs.round_episodes, seed, k, workers,
-                             fs.round_beta) if record is None else Path(record["dataset"]))
+                             beta) if record is None else Path(record["dataset"]))
     dm = TransferDataModule([*dm.paths, flown.root], dm.sensor, batch_size=dm.batch_size, seed=seed,
                             frame_stack=dm.frame_stack, gap_weight=dm.gap_weight, gap_labels=dm.gap_labels,
                             shift=dm.shift, depth_grid=dm.depth_grid)
@@ -712,7 +712,7 @@ def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: Pretrain
     run.save(0)
     fitted = fit(model.policy, dm, folder, dataclasses.replace(fs, schedule_epochs=fs.round_epochs), progress,
                  depth_head, resume=True, saved=run.save)
-    mixed = {"source_steps": sum(e["source_steps"] for e in flown.manifest["episodes"])} if fs.round_beta else {}
+    mixed = {"beta": beta, "source_steps": sum(e["source_steps"] for e in flown.manifest["episodes"])} if beta else {}
     record = {"round": k, "dataset": str(flown.root), "episodes": len(flown.episodes), "steps": len(flown),
               "flight_success_rate": flown.manifest["success_rate"], **mixed,  # with round_beta, the mixture's
               "flight_seconds": flown.manifest["collect_seconds"], **fitted,

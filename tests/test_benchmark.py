@@ -8,6 +8,7 @@ import pytest
 
 from dronekt.pipeline.benchmark import (
     SOURCE_JOB,
+    check_settings,
     check_source,
     dependencies,
     grid_status,
@@ -287,6 +288,16 @@ def test_status_reads_phase_2s_epoch_from_lightnings_metrics(tmp_path):
     (logs.parent / "round-1" / "logs").mkdir()
     (logs.parent / "round-1" / "logs" / "metrics.csv").write_text("\n".join(rows[:3]) + "\n")
     assert status() == "begun    dagger search-rgb seed 0: Phase 2, round 1, epoch 1"
+
+
+def test_a_finished_folder_from_before_a_setting_existed_is_reused_at_its_old_behaviour(tmp_path):
+    # config.json of a Phase 2 run written before round_beta and round_beta_decay were recorded
+    (tmp_path / "config.json").write_text(json.dumps({"phase": "pretrain", "sensor": "depth", "rounds": 1}))
+    check_settings(tmp_path, {"sensor": "depth", "rounds": 1, "round_beta": 0.0, "round_beta_decay": 1.0})
+    with pytest.raises(GridError, match=r"round_beta_decay 1.0 \(grid: 0.5\)"):
+        check_settings(tmp_path, {"sensor": "depth", "rounds": 1, "round_beta_decay": 0.5})
+    with pytest.raises(GridError, match="rounds 1 \\(grid: 2\\).*move the folder away"):
+        check_settings(tmp_path, {"sensor": "depth", "rounds": 2})
 
 
 def test_dagger_shifts_rgbs_images_and_fits_its_round_0_itself_there():

@@ -149,13 +149,18 @@ def test_a_mixed_round_lets_the_source_fly_some_steps_and_labels_them_all(round_
     with pytest.raises(ConfigError, match="round_beta must be a number from 0 to 1, got -0.1"):
         pretrain(tiny_dataset, "depth", tmp_path / "x", rounds=1, round_beta=-0.1)
     assert not (tmp_path / "x").exists()
-    # Phase 2's rounds fly the mixture with round_beta and count the source's steps.
-    s = pretrain(tiny_dataset, "depth", tmp_path / "r", max_epochs=1, eval_episodes=0, rounds=1, round_episodes=3,
-                 round_epochs=1, warmup_epochs=0, workers=1, round_beta=0.5)
-    mixed = Dataset(tmp_path / "r" / "round-1" / "dataset")
-    assert mixed.manifest["collect_config"]["beta"] == 0.5
-    actors = [r["step"].actor for e in mixed.episodes for r in mixed.steps(e.index)]
-    assert s["rounds"][1]["source_steps"] == actors.count("source") > 0
+    # Phase 2's rounds fly the mixture with round_beta, falling by round_beta_decay from round to round (Ross
+    # et al.'s beta_i = p^(i-1)), and count the source's steps.
+    s = pretrain(tiny_dataset, "depth", tmp_path / "r", max_epochs=1, eval_episodes=0, rounds=2, round_episodes=3,
+                 round_epochs=1, warmup_epochs=0, workers=1, round_beta=0.5, round_beta_decay=0.5)
+    for k, beta in ((1, 0.5), (2, 0.25)):
+        mixed = Dataset(tmp_path / "r" / f"round-{k}" / "dataset")
+        assert mixed.manifest["collect_config"]["beta"] == s["rounds"][k]["beta"] == beta
+        actors = [r["step"].actor for e in mixed.episodes for r in mixed.steps(e.index)]
+        assert s["rounds"][k]["source_steps"] == actors.count("source")
+    assert s["rounds"][1]["source_steps"] > 0
+    with pytest.raises(ConfigError, match="round_beta_decay must be a number from 0 to 1, got 2"):
+        pretrain(tiny_dataset, "depth", tmp_path / "x", rounds=2, round_beta=0.5, round_beta_decay=2)
 
 
 def test_adding_a_round_keeps_the_first_datasets_split(round_run, tiny_dataset):
