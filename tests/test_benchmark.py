@@ -136,6 +136,15 @@ def test_the_ladder_plots_each_worlds_saving_and_a_baseline_out_of_budget_as_a_b
     assert rows[1].startswith("| hard | rgb | 1, 1 | \u2265 2,000,000 | dagger | 40,000 | \u2265 98.0 % | "
                               "\u2265 98.0 % (CPU) |")
     assert (tmp_path / "fig5_ladder.png").stat().st_size > 10_000
+    # A sensor whose transfer ran to its budget without meeting the rule, and one with no baseline yet: rows
+    # that say so, with no saving.
+    _write(hard, [_result("baseline", "search-depth", 0, converged=False, steps=2_000_000, env=world),
+                  _result("dagger", "search-depth", 0, converged=False, steps=500_000, env=world),
+                  _result("dagger", "search-rgbd", 0, steps=60_000, env=world)])
+    rows = [line for line in build_report(results, tmp_path / "REPORT.md").read_text().splitlines()
+            if line.startswith("| hard |")]
+    assert "| hard | depth | 1, 1 | not met in 2,000,000 | dagger | not met in 500,000 | - | - | - |" in rows
+    assert "| hard | rgbd | 0, 1 | no result yet | dagger | 60,000 | - | - | - |" in rows
     _write(hard, [_result("baseline", "search-depth", 0, env=env_config("medium").to_dict())])
     with pytest.raises(ValueError, match="different worlds"):
         build_report(results, tmp_path / "REPORT.md")

@@ -494,6 +494,24 @@ def ladder_point(level: str, sensor: str, runs) -> dict[str, Any] | None:
             "floor": floor, "floor_saved": None if floor is None else 1 - floor / steps}
 
 
+def ladder_gap(level: str, sensor: str, runs) -> str | None:
+    """The table row of a world's sensor that has runs but no saving to give (ladder_point is None): which
+    side has no result yet, or ran to its budget without meeting the rule; None where nothing ran."""
+    task = SENSORS[sensor]
+    method = "dagger" if runs("dagger", task) else "proposed"
+    base, moved = runs("baseline", task), runs(method, task)
+    if not (base or moved) or ladder_point(level, sensor, runs):
+        return None
+
+    def side(rs: list[dict]) -> str:
+        done = [r for r in rs if r["converged"]]
+        if done:
+            return f"{statistics.fmean(r['timesteps'] for r in done):,.0f}"
+        return f"not met in {statistics.fmean(r['timesteps'] for r in rs):,.0f}" if rs else "no result yet"
+
+    return f"| {level} | {sensor} | {len(base)}, {len(moved)} | {side(base)} | {method} | {side(moved)} | - | - | - |"
+
+
 def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
     """Saving against difficulty: one point per world of the ladder and sensor, the x axis the
     baseline's env steps, with the stopping rule's floor as a curve (the most a transfer can save)."""
@@ -505,12 +523,15 @@ def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
              "above). Per world and sensor: what the transfer (dagger where it ran, else the paper's) saves "
              "against PPO from scratch, means of the converged seeds. \u2265: the baseline did not meet the rule "
              "within its budget, so the saving is a lower bound. The floor: the most any transfer can save "
-             "(its dataset plus 5 fine-tuning iterations).", "",
+             "(its dataset plus 5 fine-tuning iterations). A row of dashes has no saving to give: one side "
+             "has no result yet, or the transfer ran to its budget without meeting the rule.", "",
              "| world | sensor | seeds (baseline, transfer) | baseline env steps | method | transfer env steps | "
              "steps saved | seconds saved (CPU, else wall) | the floor's saving |",
              "|---|---|---|---|---|---|---|---|---|"]
+    gaps = [row for level, rs in levels.items() for sensor in SENSORS
+            if (row := ladder_gap(level, sensor, grid_runs(rs)))]
     if not points:
-        return lines + ["| missing | | | | | | | | |", ""]
+        return lines + (gaps or ["| missing | | | | | | | | |"]) + [""]
     for p in points:
         ge = "\u2265 " if p["bound"] else ""
         lines.append(f"| {p['level']} | {p['sensor']} | {p['seeds'][0]}, {p['seeds'][1]} | "
@@ -518,6 +539,7 @@ def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
                      f"{ge}{100 * p['steps_saved']:.1f} % | {ge}{100 * p['seconds_saved']:.1f} % "
                      f"({p['seconds_kind']}) | "
                      + ("missing |" if p["floor"] is None else f"{100 * p['floor_saved']:.1f} % |"))
+    lines += gaps
     fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.8), dpi=110)
     colors = {"depth": "tab:blue", "rgbd": "tab:purple", "rgb": "tab:red"}
     shapes = dict(zip(levels, "osD^v"))
