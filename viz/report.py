@@ -467,13 +467,18 @@ def table6(transfer_rows) -> list[str]:
     return lines
 
 
+def transfer_method(task: str, runs) -> str:
+    """The ladder's transfer method for a task: dagger where it ran, else the paper's."""
+    return "dagger" if runs("dagger", task) else "proposed"
+
+
 def ladder_point(level: str, sensor: str, runs) -> dict[str, Any] | None:
     """What the best transfer method (dagger where it ran, else the paper's) saves against PPO from
     scratch for one sensor of one world, or None without both. A baseline that never met the rule
     within its budget gives a lower bound (`bound`): its steps and seconds are the least it would take."""
     task = SENSORS[sensor]
     base = runs("baseline", task)
-    method = "dagger" if runs("dagger", task) else "proposed"
+    method = transfer_method(task, runs)
     moved = [r for r in runs(method, task) if r["converged"]]
     if not base or not moved:
         return None
@@ -495,12 +500,12 @@ def ladder_point(level: str, sensor: str, runs) -> dict[str, Any] | None:
 
 
 def ladder_gap(level: str, sensor: str, runs) -> str | None:
-    """The table row of a world's sensor that has runs but no saving to give (ladder_point is None): which
-    side has no result yet, or ran to its budget without meeting the rule; None where nothing ran."""
+    """The table row of a world's sensor that ladder_point gives no saving for: which side has no result
+    yet, or ran to its budget without meeting the rule; None where nothing ran."""
     task = SENSORS[sensor]
-    method = "dagger" if runs("dagger", task) else "proposed"
+    method = transfer_method(task, runs)
     base, moved = runs("baseline", task), runs(method, task)
-    if not (base or moved) or ladder_point(level, sensor, runs):
+    if not (base or moved):
         return None
 
     def side(rs: list[dict]) -> str:
@@ -516,8 +521,14 @@ def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
     """Saving against difficulty: one point per world of the ladder and sensor, the x axis the
     baseline's env steps, with the stopping rule's floor as a curve (the most a transfer can save)."""
     title = "Fig. 5: saving against difficulty (the ladder of worlds)"
-    points = [p for level, rs in levels.items() for sensor in SENSORS
-              if (p := ladder_point(level, sensor, grid_runs(rs)))]
+    points, gaps = [], []
+    for level, rs in levels.items():
+        runs = grid_runs(rs)
+        for sensor in SENSORS:
+            if p := ladder_point(level, sensor, runs):
+                points.append(p)
+            elif row := ladder_gap(level, sensor, runs):
+                gaps.append(row)
     lines = [f"## {title}", "", "Reproduce: `dronekt benchmark run --config LEVEL --results reports/ladder/LEVEL "
              "--runs runs/ladder/LEVEL --methods baseline dagger` (the default world's cells are the tables "
              "above). Per world and sensor: what the transfer (dagger where it ran, else the paper's) saves "
@@ -528,8 +539,6 @@ def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
              "| world | sensor | seeds (baseline, transfer) | baseline env steps | method | transfer env steps | "
              "steps saved | seconds saved (CPU, else wall) | the floor's saving |",
              "|---|---|---|---|---|---|---|---|---|"]
-    gaps = [row for level, rs in levels.items() for sensor in SENSORS
-            if (row := ladder_gap(level, sensor, grid_runs(rs)))]
     if not points:
         return lines + (gaps or ["| missing | | | | | | | | |"]) + [""]
     for p in points:
