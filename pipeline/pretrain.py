@@ -13,7 +13,7 @@ import math
 import shutil
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -454,16 +454,26 @@ class FitClock(Callback):
 
 class LastCheckpoint(ModelCheckpoint):
     """checkpoints/last.ckpt at each epoch's end (`save_last` writes it only in the epochs whose validation
-    loss is the best so far), then `saved(epochs done)`: the run's state.json follows the file it names."""
+    loss is the best so far), then `run.save(epochs done)`: the run's state.json follows the file it names.
+    The checkpoint holds the run's seconds too (RunState.state_dict): a kill between the two writes
+    resumes from an epoch that state.json has not counted, and RunState counts it from there."""
 
-    def __init__(self, dirpath: Path, saved: Callable[[int], None] | None = None) -> None:
+    def __init__(self, dirpath: Path, run: RunState | None = None) -> None:
         super().__init__(dirpath=dirpath, filename="last", save_top_k=1)  # no monitor: every epoch, the newest
-        self.saved = saved
+        self.run = run
 
     def on_train_epoch_end(self, trainer, module) -> None:
         super().on_train_epoch_end(trainer, module)
-        if self.saved:
-            self.saved(trainer.current_epoch + 1)
+        if self.run:
+            self.run.save(trainer.current_epoch + 1)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), **({"run": self.run.state_dict()} if self.run else {})}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        if self.run and "run" in state:
+            self.run.load_state_dict(state["run"])
 
 
 METRICS, EARLIER = "metrics.csv", "metrics-before-resume.csv"
@@ -498,13 +508,13 @@ def keep_metrics(logs: Path, last: dict[str, Any]) -> None:
 
 
 def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progress: bool = False,
-        depth_head: DepthHead | None = None, resume: bool = False,
-        saved: Callable[[int], None] | None = None) -> dict[str, Any]:
+        depth_head: DepthHead | None = None, resume: bool = False, run: RunState | None = None
+        ) -> dict[str, Any]:
     """Train `policy` (and `depth_head`, with fs.depth_aux) in place on `dm` under early stopping; it
     ends with the best checkpoint's weights. Lightning's checkpoints and metrics go to `folder`.
 
     Each epoch saves checkpoints/last.ckpt (weights, Adam, the schedule, early stopping's count, the
-    batches' generator, the seconds so far) and then calls `saved`; the fit's end removes it. `resume`
+    batches' generator, the seconds so far, `run`'s) and then `run.save`; the fit's end removes it. `resume`
     continues a killed fit from its last.ckpt, if it has one."""
     t0 = time.perf_counter()
     dm.setup()
@@ -537,7 +547,7 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progre
         # every row on disk as it is logged (a few per epoch): a killed fit keeps its metrics
         logger=CSVLogger(folder, name="", version="logs", flush_logs_every_n_steps=1),
         # last after best: last.ckpt holds the best checkpoint's record of its own epoch
-        callbacks=[early_stopping, schedule_end, clock, checkpoint, LastCheckpoint(checkpoints, saved),
+        callbacks=[early_stopping, schedule_end, clock, checkpoint, LastCheckpoint(checkpoints, run),
                    LearningRateMonitor("epoch")],
         enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0,
         log_every_n_steps=1, deterministic=False)
@@ -660,6 +670,7 @@ class RunState:
         state = state or {"round": 0, "round_start": 0.0, "wall_seconds": 0.0, "cpu_seconds": 0.0, "resumed": []}
         self.path = out / CHECKPOINT / "state.json"
         self.t0, self.cpu0 = t0 - state["wall_seconds"], cpu0 - state["cpu_seconds"]
+        self.counted = {"wall_seconds": state["wall_seconds"], "cpu_seconds": state["cpu_seconds"]}
         self.round, self.round_start, self.resumed = state["round"], state["round_start"], state["resumed"]
 
     def wall(self) -> float:
@@ -671,6 +682,16 @@ class RunState:
     def start_round(self, k: int) -> None:
         if k != self.round:  # a round the killed run had begun keeps its start
             self.round, self.round_start = k, self.wall()
+
+    def state_dict(self) -> dict[str, float]:
+        return {"wall_seconds": self.wall(), "cpu_seconds": self.cpu()}
+
+    def load_state_dict(self, kept: dict[str, float]) -> None:
+        """A fit resumes from a checkpoint that held the run's seconds `kept`: where state.json counted
+        less (the run was killed after the checkpoint and before state.json), the difference counts too."""
+        self.t0 -= max(0.0, kept["wall_seconds"] - self.counted["wall_seconds"])
+        self.cpu0 -= max(0.0, kept["cpu_seconds"] - self.counted["cpu_seconds"])
+        self.counted = dict(kept)
 
     def save(self, epochs: int) -> None:
         self.path.parent.mkdir(exist_ok=True)
@@ -711,7 +732,7 @@ def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: Pretrain
         return dm, record
     run.save(0)
     fitted = fit(model.policy, dm, folder, dataclasses.replace(fs, schedule_epochs=fs.round_epochs), progress,
-                 depth_head, resume=True, saved=run.save)
+                 depth_head, resume=True, run=run)
     mixed = {"beta": beta, "source_steps": sum(e["source_steps"] for e in flown.manifest["episodes"])} if beta else {}
     record = {"round": k, "dataset": str(flown.root), "episodes": len(flown.episodes), "steps": len(flown),
               "flight_success_rate": flown.manifest["success_rate"], **mixed,  # with round_beta, the mixture's
@@ -816,7 +837,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
         record = finished_round(out, model.policy, depth_head)
         if record is None:
             record = {"round": 0, "dataset": data, **fit(model.policy, dm, out, settings, progress, depth_head,
-                                                         resume=True, saved=run.save)}
+                                                         resume=True, run=run)}
             write_json(out / ROUND_RECORD, record)
         history = [record]
     for k in range(1, settings.rounds + 1):

@@ -19,7 +19,14 @@ from dronekt.pipeline.cli import main
 from dronekt.pipeline.dataset import Dataset
 from dronekt.pipeline.finetune import pretrained_run
 from dronekt.pipeline.policies import logits_and_value
-from dronekt.pipeline.pretrain import PretrainModule, TransferDataModule, marginal_logits, pretrain, val_losses
+from dronekt.pipeline.pretrain import (
+    PretrainModule,
+    RunState,
+    TransferDataModule,
+    marginal_logits,
+    pretrain,
+    val_losses,
+)
 from dronekt.pipeline.runinfo import SEED_BASE
 from dronekt.pipeline.train import load_agent
 from dronekt.pipeline.views import target_in_view
@@ -287,6 +294,11 @@ def test_a_killed_phase_2_resumes_its_rounds_and_fits_to_the_weights_of_an_unbro
     state = out / "checkpoint" / "state.json"
     first = _killed_at(args(out), state, lambda s: s["epochs"] >= 2)
     assert first["round"] == 0 and 2 <= first["epochs"] < 10 and not (out / "summary.json").exists()
+    # last.ckpt holds the run's seconds of its own epoch: state.json's, or less where they name one epoch
+    kept = torch.load(out / "checkpoints" / "last.ckpt", map_location="cpu", weights_only=True)
+    (clock,) = [c["run"] for c in kept["callbacks"].values() if "run" in c]
+    if kept["epoch"] + 1 == first["epochs"]:
+        assert 0 < clock["wall_seconds"] <= first["wall_seconds"] and clock["cpu_seconds"] <= first["cpu_seconds"]
     assert main(args(out, "--resume", epochs=11)) == 2  # other settings
     assert json.loads(state.read_text()) == first  # refused, and nothing touched
     second = _killed_at(args(out, "--resume"), state, lambda s: s["round"] == 1 and s["epochs"] >= 2)
@@ -313,3 +325,14 @@ def test_a_killed_phase_2_resumes_its_rounds_and_fits_to_the_weights_of_an_unbro
         assert epochs == list(range(10))
         assert not (fit / "checkpoints" / "last.ckpt").exists() and not (fit / "round.json").exists()
     assert not (out / "checkpoint").exists()  # finished: nothing to resume
+
+
+def test_a_fit_resumed_from_an_epoch_state_json_had_not_counted_counts_its_seconds(tmp_path):
+    """Killed after an epoch's last.ckpt and before state.json: the checkpoint's seconds of the run count,
+    and a checkpoint behind state.json takes nothing away."""
+    saved = {"round": 0, "round_start": 0.0, "wall_seconds": 10.0, "cpu_seconds": 4.0, "resumed": []}
+    run = RunState(tmp_path, saved, time.perf_counter(), 0.0)
+    run.load_state_dict({"wall_seconds": 25.0, "cpu_seconds": 9.0})
+    assert 25.0 <= run.wall() < 26.0 and run.cpu() >= 9.0
+    run.load_state_dict({"wall_seconds": 20.0, "cpu_seconds": 8.0})
+    assert run.wall() >= 25.0 and run.cpu() >= 9.0
