@@ -456,19 +456,29 @@ class LastCheckpoint(ModelCheckpoint):
     """checkpoints/last.ckpt at each epoch's end (`save_last` writes it only in the epochs whose validation
     loss is the best so far), then `run.save(epochs done)`: the run's state.json follows the file it names.
     The checkpoint holds the run's seconds too (RunState.state_dict): a kill between the two writes
-    resumes from an epoch that state.json has not counted, and RunState counts it from there."""
+    resumes from an epoch that state.json has not counted, and RunState counts it from there. It holds the
+    epoch's train losses as well (`train_row`): Lightning logs them after this callback, so a kill in
+    between would lose that row of metrics.csv, and keep_metrics puts it back."""
 
     def __init__(self, dirpath: Path, run: RunState | None = None) -> None:
         super().__init__(dirpath=dirpath, filename="last", save_top_k=1)  # no monitor: every epoch, the newest
-        self.run = run
+        self.run, self.trainer = run, None
 
     def on_train_epoch_end(self, trainer, module) -> None:
+        self.trainer = trainer
         super().on_train_epoch_end(trainer, module)
         if self.run:
             self.run.save(trainer.current_epoch + 1)
 
+    def train_row(self) -> dict[str, Any]:
+        """The metrics.csv row Lightning will log for the epoch ending now (its epoch-end train means)."""
+        t = self.trainer
+        return {"epoch": t.current_epoch, "step": t.global_step - 1,
+                **{k: float(v) for k, v in t.callback_metrics.items() if k.startswith("train/")}}
+
     def state_dict(self) -> dict[str, Any]:
-        return {**super().state_dict(), **({"run": self.run.state_dict()} if self.run else {})}
+        return {**super().state_dict(), **({"run": self.run.state_dict()} if self.run else {}),
+                **({"train_row": self.train_row()} if self.trainer else {})}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
@@ -499,12 +509,21 @@ def _write_rows(path: Path, rows: list[dict[str, str]]) -> None:
 def keep_metrics(logs: Path, last: dict[str, Any]) -> None:
     """Before a fit resumes from `last` (its last.ckpt): the metrics rows so far that the checkpoint covers go
     to EARLIER, as Lightning's CSVLogger starts metrics.csv afresh; rows of the epochs it lost are dropped
-    (a row without an epoch, the learning rate's, goes by its optimiser step)."""
+    (a row without an epoch, the learning rate's, goes by its optimiser step). The checkpoint's epoch's
+    train row, if the kill came before Lightning logged it, comes from the checkpoint (LastCheckpoint)."""
     def covered(row: dict[str, str]) -> bool:
         return int(row["epoch"]) <= last["epoch"] if row.get("epoch") else int(row["step"]) < last["global_step"]
 
+    def trains(row: dict[str, str], epoch: int) -> bool:
+        return row.get("epoch") == str(epoch) and any(v for k, v in row.items() if k.startswith("train/"))
+
     logs.mkdir(parents=True, exist_ok=True)
-    _write_rows(logs / EARLIER, [r for r in _rows(logs / EARLIER) + _rows(logs / METRICS) if covered(r)])
+    rows = [r for r in _rows(logs / EARLIER) + _rows(logs / METRICS) if covered(r)]
+    for state in last.get("callbacks", {}).values():
+        row = state.get("train_row") if isinstance(state, dict) else None
+        if row and row["epoch"] == last["epoch"] and not any(trains(r, row["epoch"]) for r in rows):
+            rows.append({k: str(v) for k, v in row.items()})
+    _write_rows(logs / EARLIER, rows)
 
 
 def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progress: bool = False,

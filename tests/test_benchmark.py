@@ -145,6 +145,13 @@ def test_the_ladder_plots_each_worlds_saving_and_a_baseline_out_of_budget_as_a_b
             if line.startswith("| hard |")]
     assert "| hard | depth | 1, 1 | not met in 2,000,000 | dagger | not met in 500,000 | - | - | - |" in rows
     assert "| hard | rgbd | 0, 1 | no result yet | dagger | 60,000 | - | - | - |" in rows
+    # A sensor with only its baseline so far names its world's method, dagger, not the paper's.
+    medium = env_config("medium").to_dict()
+    _write(tmp_path / "ladder" / "medium", [_result("baseline", "search-rgb", 0, steps=300_000, env=medium),
+                                            _result("dagger", "search-depth", 0, steps=50_000, env=medium)])
+    rows = [line for line in build_report(results, tmp_path / "REPORT.md").read_text().splitlines()
+            if line.startswith("| medium |")]
+    assert "| medium | rgb | 1, 0 | 300,000 | dagger | no result yet | - | - | - |" in rows
     _write(hard, [_result("baseline", "search-depth", 0, env=env_config("medium").to_dict())])
     with pytest.raises(ValueError, match="different worlds"):
         build_report(results, tmp_path / "REPORT.md")

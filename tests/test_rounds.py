@@ -20,9 +20,12 @@ from dronekt.pipeline.dataset import Dataset
 from dronekt.pipeline.finetune import pretrained_run
 from dronekt.pipeline.policies import logits_and_value
 from dronekt.pipeline.pretrain import (
+    EARLIER,
+    METRICS,
     PretrainModule,
     RunState,
     TransferDataModule,
+    keep_metrics,
     marginal_logits,
     pretrain,
     val_losses,
@@ -299,6 +302,11 @@ def test_a_killed_phase_2_resumes_its_rounds_and_fits_to_the_weights_of_an_unbro
     (clock,) = [c["run"] for c in kept["callbacks"].values() if "run" in c]
     if kept["epoch"] + 1 == first["epochs"]:
         assert 0 < clock["wall_seconds"] <= first["wall_seconds"] and clock["cpu_seconds"] <= first["cpu_seconds"]
+    # ... and the epoch's train losses, the row the unbroken run logged for that epoch
+    (row,) = [c["train_row"] for c in kept["callbacks"].values() if "train_row" in c]
+    with open(whole / "logs" / "metrics.csv", newline="") as f:
+        logged = next(r for r in csv.DictReader(f) if r["epoch"] == str(kept["epoch"]) and r["train/policy_loss"])
+    assert {k: str(v) for k, v in row.items()} == {k: v for k, v in logged.items() if v and k in row}
     assert main(args(out, "--resume", epochs=11)) == 2  # other settings
     assert json.loads(state.read_text()) == first  # refused, and nothing touched
     second = _killed_at(args(out, "--resume"), state, lambda s: s["round"] == 1 and s["epochs"] >= 2)
@@ -319,12 +327,32 @@ def test_a_killed_phase_2_resumes_its_rounds_and_fits_to_the_weights_of_an_unbro
     assert s["wall_seconds"] >= second["wall_seconds"] and s["cpu_seconds"] >= second["cpu_seconds"]
     mine, theirs = (load_agent(d / "model.zip")[0].policy.state_dict() for d in (out, whole))
     assert all(torch.equal(mine[k], theirs[k]) for k in theirs)
-    for fit in (out, out / "round-1"):  # each epoch's validation row once, in order
+    for fit in (out, out / "round-1"):  # each epoch's validation and train rows once, in order
         with open(fit / "logs" / "metrics.csv", newline="") as f:
-            epochs = [int(r["epoch"]) for r in csv.DictReader(f) if r.get("val/loss")]
-        assert epochs == list(range(10))
+            rows = list(csv.DictReader(f))
+        for key in ("val/loss", "train/policy_loss"):
+            assert [int(r["epoch"]) for r in rows if r.get(key)] == list(range(10))
         assert not (fit / "checkpoints" / "last.ckpt").exists() and not (fit / "round.json").exists()
     assert not (out / "checkpoint").exists()  # finished: nothing to resume
+
+
+def test_a_fit_killed_before_its_train_row_was_logged_gets_it_back_from_last_ckpt(tmp_path):
+    """Lightning logs an epoch's train losses after last.ckpt is written: keep_metrics takes a row the kill
+    lost from the checkpoint, and adds none where it was logged."""
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    (logs / METRICS).write_text("epoch,step,train/policy_loss,val/loss\n0,4,,2.5\n0,4,3.0,\n1,9,,2.0\n2,14,,1.9\n")
+    row = {"epoch": 1, "step": 9, "train/policy_loss": 2.25}
+    last = {"epoch": 1, "global_step": 10, "callbacks": {"LastCheckpoint{}": {"train_row": row}, "Other": {}}}
+    keep_metrics(logs, last)
+    with open(logs / EARLIER, newline="") as f:
+        rows = [(r["epoch"], r["train/policy_loss"], r["val/loss"]) for r in csv.DictReader(f)]
+    assert rows == [("0", "", "2.5"), ("0", "3.0", ""), ("1", "", "2.0"), ("1", "2.25", "")]  # epoch 2 was lost
+    (logs / EARLIER).unlink()  # a kill after Lightning logged the row: it is kept once, as logged
+    (logs / METRICS).write_text("epoch,step,train/policy_loss,val/loss\n1,9,,2.0\n1,9,2.5,\n")
+    keep_metrics(logs, last)
+    with open(logs / EARLIER, newline="") as f:
+        assert [r["train/policy_loss"] for r in csv.DictReader(f)] == ["", "2.5"]
 
 
 def test_a_fit_resumed_from_an_epoch_state_json_had_not_counted_counts_its_seconds(tmp_path):

@@ -468,8 +468,12 @@ def table6(transfer_rows) -> list[str]:
 
 
 def transfer_method(task: str, runs) -> str:
-    """The ladder's transfer method for a task: dagger where it ran, else the paper's."""
-    return "dagger" if runs("dagger", task) else "proposed"
+    """The ladder's transfer method for a task: dagger where it ran, else the paper's where that ran;
+    a task with neither yet takes its world's (dagger once any sensor of that world ran it)."""
+    for method in ("dagger", "proposed"):
+        if runs(method, task):
+            return method
+    return "dagger" if any(runs("dagger", t) for t in SENSORS.values()) else "proposed"
 
 
 def ladder_point(level: str, sensor: str, runs) -> dict[str, Any] | None:
