@@ -457,28 +457,26 @@ class LastCheckpoint(ModelCheckpoint):
     loss is the best so far), then `run.save(epochs done)`: the run's state.json follows the file it names.
     The checkpoint holds the run's seconds too (RunState.state_dict): a kill between the two writes
     resumes from an epoch that state.json has not counted, and RunState counts it from there. It holds the
-    epoch's train losses as well (`train_row`): Lightning logs them after this callback, so a kill in
-    between would lose that row of metrics.csv, and keep_metrics puts it back."""
+    epoch's train losses as well (`train_row`, at its top level): Lightning logs them after this callback,
+    so a kill in between would lose that row of metrics.csv, and keep_metrics puts it back."""
 
     def __init__(self, dirpath: Path, run: RunState | None = None) -> None:
         super().__init__(dirpath=dirpath, filename="last", save_top_k=1)  # no monitor: every epoch, the newest
-        self.run, self.trainer = run, None
+        self.run = run
 
     def on_train_epoch_end(self, trainer, module) -> None:
-        self.trainer = trainer
         super().on_train_epoch_end(trainer, module)
         if self.run:
             self.run.save(trainer.current_epoch + 1)
 
-    def train_row(self) -> dict[str, Any]:
+    def on_save_checkpoint(self, trainer, module, checkpoint: dict[str, Any]) -> None:
         """The metrics.csv row Lightning will log for the epoch ending now (its epoch-end train means)."""
-        t = self.trainer
-        return {"epoch": t.current_epoch, "step": t.global_step - 1,
-                **{k: float(v) for k, v in t.callback_metrics.items() if k.startswith("train/")}}
+        checkpoint["train_row"] = {"epoch": trainer.current_epoch, "step": trainer.global_step - 1,
+                                   **{k: float(v) for k, v in trainer.callback_metrics.items()
+                                      if k.startswith("train/")}}
 
     def state_dict(self) -> dict[str, Any]:
-        return {**super().state_dict(), **({"run": self.run.state_dict()} if self.run else {}),
-                **({"train_row": self.train_row()} if self.trainer else {})}
+        return {**super().state_dict(), **({"run": self.run.state_dict()} if self.run else {})}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
@@ -519,10 +517,9 @@ def keep_metrics(logs: Path, last: dict[str, Any]) -> None:
 
     logs.mkdir(parents=True, exist_ok=True)
     rows = [r for r in _rows(logs / EARLIER) + _rows(logs / METRICS) if covered(r)]
-    for state in last.get("callbacks", {}).values():
-        row = state.get("train_row") if isinstance(state, dict) else None
-        if row and row["epoch"] == last["epoch"] and not any(trains(r, row["epoch"]) for r in rows):
-            rows.append({k: str(v) for k, v in row.items()})
+    row = last.get("train_row")
+    if row and row["epoch"] == last["epoch"] and not any(trains(r, row["epoch"]) for r in rows):
+        rows.append({k: str(v) for k, v in row.items()})
     _write_rows(logs / EARLIER, rows)
 
 

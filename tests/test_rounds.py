@@ -303,7 +303,7 @@ def test_a_killed_phase_2_resumes_its_rounds_and_fits_to_the_weights_of_an_unbro
     if kept["epoch"] + 1 == first["epochs"]:
         assert 0 < clock["wall_seconds"] <= first["wall_seconds"] and clock["cpu_seconds"] <= first["cpu_seconds"]
     # ... and the epoch's train losses, the row the unbroken run logged for that epoch
-    (row,) = [c["train_row"] for c in kept["callbacks"].values() if "train_row" in c]
+    row = kept["train_row"]
     with open(whole / "logs" / "metrics.csv", newline="") as f:
         logged = next(r for r in csv.DictReader(f) if r["epoch"] == str(kept["epoch"]) and r["train/policy_loss"])
     assert {k: str(v) for k, v in row.items()} == {k: v for k, v in logged.items() if v and k in row}
@@ -343,7 +343,7 @@ def test_a_fit_killed_before_its_train_row_was_logged_gets_it_back_from_last_ckp
     logs.mkdir()
     (logs / METRICS).write_text("epoch,step,train/policy_loss,val/loss\n0,4,,2.5\n0,4,3.0,\n1,9,,2.0\n2,14,,1.9\n")
     row = {"epoch": 1, "step": 9, "train/policy_loss": 2.25}
-    last = {"epoch": 1, "global_step": 10, "callbacks": {"LastCheckpoint{}": {"train_row": row}, "Other": {}}}
+    last = {"epoch": 1, "global_step": 10, "train_row": row}
     keep_metrics(logs, last)
     with open(logs / EARLIER, newline="") as f:
         rows = [(r["epoch"], r["train/policy_loss"], r["val/loss"]) for r in csv.DictReader(f)]
