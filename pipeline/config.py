@@ -116,9 +116,9 @@ class EnvConfig:
     # (zero-shot success 64 %, 300 episodes); with 3 the agent sees which way it turns (84 %).
     frame_stack: int = 3
     # Reward (the same for every task, computed from the simulator state).
-    success_bonus: float = 10.0
-    collision_penalty: float = 10.0
-    time_penalty: float = 0.01
+    success_bonus: float = 10.0  # added on reaching the target
+    collision_penalty: float = 10.0  # subtracted on a collision or a flip
+    time_penalty: float = 0.01  # subtracted every agent step
     progress_scale: float = 1.0  # per metre of distance to the target gained
     success_distance: float = 0.2  # drone centre to the target box surface
 
@@ -357,7 +357,7 @@ class CollectConfig:
     # With an actor: the chance that a step's action is the source's instead (beta-DAgger's mixture,
     # Ross et al. 2011); every state is labelled by the source either way. 0: the actor flies alone
     beta: float = 0.0
-    episodes_per_shard: int = EPISODES_PER_SHARD
+    episodes_per_shard: int = EPISODES_PER_SHARD  # episodes per MCAP file of the dataset
 
     def __post_init__(self) -> None:
         for name in ("episodes", "episodes_per_shard"):
