@@ -27,6 +27,7 @@ from dronekt.pipeline.config import (
     EnvConfig,
     PPOConfig,
     PretrainConfig,
+    check_count,
     env_config,
     ppo_config,
     pretrain_config,
@@ -182,15 +183,41 @@ def _info(ds) -> list[str]:
         f"  env config {m['env_config']}"]
 
 
+def _gap(ds, frame_stack: int | None) -> list[str]:
+    import numpy as np
+
+    from dronekt.pipeline.views import imitation_gap, target_in_view
+
+    k = ds.env_config.frame_stack if frame_stack is None else check_count("frame_stack", frame_stack)
+    f = ds.load()
+    g = imitation_gap(target_in_view(f.rgb), f.episode, k)
+    outcomes = np.array([e.outcome for e in sorted(ds.episodes, key=lambda e: e.index)])  # load()'s order
+    failures = [(o, int((outcomes == o).sum()), int((~g["episode_shown"][outcomes == o]).sum()))
+                for o in sorted(set(outcomes) - {"success"})]
+    hidden = g["hidden"] or float("nan")
+    return [f"imitation gap of {ds.root} ({g['steps']} steps, {g['episodes']} episodes, {k} frames per observation)",
+            f"  the target shows in the step's frame {g['shown']:.1%}, in the agent's {k} frames "
+            f"{g['shown_in_stack']:.1%}, at this step or an earlier one of the episode {g['seen_so_far']:.1%}",
+            f"  hidden from the agent (the source still turns towards it): {g['hidden']:.1%} of the steps; of those, "
+            f"{g['hidden_seen_before'] / hidden:.1%} after it showed (a memory could know where it is), "
+            f"{g['hidden_before_first_sight'] / hidden:.1%} before it first showed",
+            f"  episodes in which it never shows: {g['episodes_never_shown']:.1%}"] + [
+            f"  {outcome or 'unrecorded'} episodes: {n}, of which {lost} never show the target"
+            for outcome, n, lost in failures]
+
+
 @dataclass(frozen=True)
 class DatasetCmd:
-    """Inspect, check or export a dataset."""
+    """Inspect, check or export a dataset, or measure its imitation gap (gap: how many of its steps
+    hide the target from the target agent, and how many of those a memory could recover)."""
 
-    action: Pos[Literal["info", "validate", "export"]]
+    action: Pos[Literal["info", "validate", "export", "gap"]]
     path: Pos[str]
     """dataset folder"""
     out: Pos[str | None] = None
     """export: the .npz to write"""
+    frame_stack: int | None = None
+    """gap: the frames the target agent sees at each step (default: the dataset's env config's)"""
 
     def run(self) -> None:
         from dronekt.pipeline.dataset import Dataset, export_npz
@@ -198,6 +225,8 @@ class DatasetCmd:
         ds = Dataset(self.path)
         if self.action == "info":
             print("\n".join(_info(ds)))
+        elif self.action == "gap":
+            print("\n".join(_gap(ds, self.frame_stack)))
         elif self.action == "validate":
             for line in ds.validate():
                 print(f"  {line}")

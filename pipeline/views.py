@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import Any
 
 import numpy as np
 from gymnasium import spaces
@@ -56,6 +57,29 @@ def target_in_view(rgb: np.ndarray, min_pixels: int = 3) -> np.ndarray:
     r, g, b = (rgb[..., i].astype(np.int16) for i in range(3))
     red = (r > 2 * g + 30) & (r > 2 * b + 30)
     return red.reshape(len(rgb), -1).sum(1) >= min_pixels
+
+
+def imitation_gap(shown: np.ndarray, episode: np.ndarray, k: int) -> dict[str, Any]:
+    """How much of a dataset the target agent cannot infer: the share of its N steps whose k-frame
+    stack never shows the target (`hidden`, where the source still turns towards it), and how much of
+    that a memory of the whole episode could recover (`hidden_seen_before`: the target showed at an
+    earlier step) or never could (`hidden_before_first_sight`); `episode_shown`: whether it shows at
+    all, per episode in order. `shown` (N,) is target_in_view of each step's frame, `episode` (N,) the
+    steps' episodes in (episode, step) order."""
+    n = len(shown)
+    if n == 0:
+        raise ConfigError("imitation_gap of no steps")
+    in_stack = shown[stack_index(episode, k)].any(1)
+    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
+    counts = np.add.reduceat(shown.astype(np.int64), starts)  # times shown, per episode
+    before = np.repeat(np.cumsum(counts) - counts, np.diff(np.r_[starts, n]))  # in earlier episodes
+    so_far = np.cumsum(shown) - before > 0  # shown at this step or before, in its episode
+    hidden = ~in_stack
+    return {"steps": n, "episodes": len(starts), "frames": k, "shown": float(shown.mean()),
+            "shown_in_stack": float(in_stack.mean()), "seen_so_far": float(so_far.mean()),
+            "hidden": float(hidden.mean()), "hidden_seen_before": float((hidden & so_far).mean()),
+            "hidden_before_first_sight": float((hidden & ~so_far).mean()),
+            "episodes_never_shown": float((counts == 0).mean()), "episode_shown": counts > 0}
 
 
 @functools.lru_cache(maxsize=4)

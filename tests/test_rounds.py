@@ -5,6 +5,7 @@ import csv
 import json
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -32,7 +33,7 @@ from dronekt.pipeline.pretrain import (
 )
 from dronekt.pipeline.runinfo import SEED_BASE
 from dronekt.pipeline.train import load_agent
-from dronekt.pipeline.views import target_in_view
+from dronekt.pipeline.views import imitation_gap, target_in_view
 
 
 @pytest.fixture(scope="module")
@@ -242,6 +243,34 @@ def test_target_in_view_agrees_with_the_bearing(tiny_dataset):
                 ahead.append(seen)
     assert behind and not any(behind)
     assert ahead and np.mean(ahead) > 0.8
+
+
+def test_the_imitation_gap_splits_hidden_steps_by_whether_the_target_showed_before():
+    shown = np.array([0, 0, 1, 0, 0, 0, 0, 0, 0, 1, 0], bool)
+    episode = np.array([0, 0, 0, 0, 0, 0, 1, 1, 1, 2, 2])
+    g = imitation_gap(shown, episode, 2)
+    # Episode 0 hides it at steps 0-1 (not yet shown) and 4-5 (shown at 2, out of the 2 frames
+    # since); episode 1 never shows it; episode 2 shows it at its first step.
+    assert g["shown_in_stack"] == pytest.approx(4 / 11) and g["seen_so_far"] == pytest.approx(6 / 11)
+    assert g["hidden_seen_before"] == pytest.approx(2 / 11)
+    assert g["hidden_before_first_sight"] == pytest.approx(5 / 11)
+    assert g["episodes_never_shown"] == pytest.approx(1 / 3)
+    assert imitation_gap(shown, episode, 1)["hidden"] == pytest.approx(9 / 11)
+
+
+def test_dataset_gap_reports_the_hidden_steps_phase_2_splits_by(tiny_dataset, capsys):
+    dm = TransferDataModule(tiny_dataset, "depth", frame_stack=2)
+    dm.setup()
+    assert main(["dataset", "gap", str(tiny_dataset), "--frame-stack", "2"]) == 0
+    out = capsys.readouterr().out
+    hidden = 1 - dm.seen.float().mean().item()
+    assert "2 frames per observation" in out and f"{hidden:.1%} of the steps" in out
+    failed = [e for e in Dataset(tiny_dataset).episodes if not e.success]
+    lines = re.findall(r"(\w+) episodes: (\d+), of which (\d+) never", out)
+    assert sum(int(n) for _, n, _ in lines) == len(failed)
+    assert all(int(lost) <= int(n) for _, n, lost in lines)
+    assert main(["dataset", "gap", str(tiny_dataset), "--frame-stack", "0"]) == 2
+    assert "frame_stack must be a positive integer, got 0" in capsys.readouterr().err
 
 
 def test_a_cosine_fit_ends_at_the_schedules_end(tiny_dataset, tmp_path):
