@@ -309,6 +309,9 @@ class Finetune:
     """take a policy pre-trained at temperature T < 1 back to 1 over the first N iterations (0: it stays sharp)"""
     actor_ramp: int = 0
     """damp the actor's first N updates after the warm-up to 1/(N+1), 2/(N+1), ... of their step (0: none)"""
+    source_critic: bool = False
+    """PPO's advantages from a critic on the source's view (distance and bearing to the target), started from
+    the source's value network (False: the paper's camera critic)"""
     device: str = "auto"
     overwrite: bool = False
     resume: bool = False
@@ -323,7 +326,7 @@ class Finetune:
                      device=self.device, overwrite=self.overwrite, critic_warmup=self.critic_warmup,
                      distill=self.distill, distill_iterations=self.distill_iterations,
                      distill_gap_weight=self.distill_gap_weight, anneal=self.anneal,
-                     actor_ramp=self.actor_ramp, resume=self.resume).summary
+                     actor_ramp=self.actor_ramp, source_critic=self.source_critic, resume=self.resume).summary
         print(f"{s['task']}: {'converged' if s['converged'] else 'NOT converged'}; "
               f"phase 1 {s['collect_seconds']:.0f} s ({s['dataset_steps']} steps), phase 2 {s['pretrain_seconds']:.0f} "
               f"s ({s['pretrain_epochs']} epochs), phase 3 {s['finetune_seconds']:.0f} s ({s['finetune_timesteps']} "

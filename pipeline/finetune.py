@@ -6,12 +6,14 @@ the summary adds the earlier phases' times so that Table 2's total is in one pla
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
+from torch import nn
 from torch.nn import functional as F
 
 from dronekt.pipeline.config import FINETUNE_OVERRIDES, PPOConfig, check_count, check_number, env_config, ppo_config
@@ -19,8 +21,12 @@ from dronekt.pipeline.dataset import Dataset
 from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.policies import logits_and_value
 from dronekt.pipeline.pretrain import SENSORS, dataset_source
-from dronekt.pipeline.runinfo import read_json, sum_or_none, write_json
+from dronekt.pipeline.runinfo import CHECKPOINT, read_json, sum_or_none, write_json
 from dronekt.pipeline.train import RunResult, load_agent, train
+
+# finetune's keyword arguments that a run's config.json records (where set), for `dronekt rerun`
+AID_SETTINGS = ("critic_warmup", "distill", "distill_iterations", "distill_gap_weight", "anneal", "actor_ramp",
+                "source_critic")
 
 
 def pretrained_run(path: str | Path, sensor: str | None = None) -> tuple[Any, dict[str, Any], dict[str, Any]]:
@@ -223,6 +229,102 @@ class Distillation(BaseCallback):
         self.hook.remove()
 
 
+class SourceCritic(BaseCallback):
+    """An asymmetric critic (Pinto et al. 2017): PPO's advantages come from a value network on the
+    source's view of each state (`nav`: coarse depth, distance and bearing to the target), not on
+    the agent's camera; a critic is needed only in training, so it may see what the actor cannot.
+    The reward follows the distance to a target that many states hide from the camera (in `hard`
+    43 % of the collection's, `dronekt dataset gap`), so a camera critic has to guess it there.
+    The critic starts as the source's own value network (the task's reward is the source's) and, after
+    each rollout, fits that rollout's returns (PPO's epochs, minibatches, rate and gradient clipping;
+    MSE) after they are computed from it, before PPO's update uses its advantages.
+
+    SB3's PPO runs as it is: after each rollout the buffer's values, its time-out bootstraps, returns
+    and advantages are made again from this critic. The camera's value head still trains on those
+    returns, but decides nothing. The critic and its optimiser go into the checkpoint folder
+    (`source-critic-N.pt`, N updates done), so a resumed run goes on with them, and the finished
+    critic into the run folder (`source-critic.pt`)."""
+
+    def __init__(self, source, run_dir: str | Path) -> None:
+        super().__init__()
+        policy = source.policy  # SB3's MlpPolicy: value = value_net(mlp_extractor.value_net(nav))
+        self.critic = nn.Sequential(copy.deepcopy(policy.mlp_extractor.value_net), copy.deepcopy(policy.value_net))
+        self.run_dir = Path(run_dir)
+        self.value_losses: list[float] = []  # each fit's mean MSE over its last epoch
+
+    def _path(self, updates: int) -> Path:
+        return self.run_dir / CHECKPOINT / f"source-critic-{updates}.pt"
+
+    def _on_training_start(self) -> None:
+        buffer = self.model.rollout_buffer
+        self.nav = np.zeros((buffer.buffer_size, buffer.n_envs, self.critic[0][0].in_features), np.float32)
+        self.optimizer = torch.optim.Adam(self.critic.parameters(), lr=self.model.lr_schedule(1.0), eps=1e-5)
+        done = iterations_done(self.model)
+        if done:  # a resumed run: the critic of its checkpoint's update
+            path = self._path(done)
+            if not path.is_file():
+                raise RunError(f"{path}: no such file: the checkpoint of update {done} has no source critic")
+            state = torch.load(path, weights_only=True)
+            self.critic.load_state_dict(state["critic"])
+            self.optimizer.load_state_dict(state["optimizer"])
+        self.saved = done
+
+    def _save(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(path.name + ".tmp")
+        torch.save({"critic": self.critic.state_dict(), "optimizer": self.optimizer.state_dict()}, tmp)
+        tmp.replace(path)
+
+    def _on_rollout_start(self) -> None:  # after update `done`, before the checkpoint of it
+        done = iterations_done(self.model)
+        if done > self.saved:
+            self._save(self._path(done))
+            for old in (self.run_dir / CHECKPOINT).glob("source-critic-*.pt"):
+                if old.name not in (self._path(done).name, self._path(self.saved).name):
+                    old.unlink()  # keeps the last checkpoint's too, until the next one is written
+            self.saved = done
+        self.timeouts: list[tuple[int, int, float, np.ndarray]] = []
+
+    def _on_step(self) -> bool:  # the buffer's next row is the state this step's action was taken in
+        infos, pos = self.locals["infos"], self.model.rollout_buffer.pos
+        self.nav[pos] = np.stack([info["source_obs"] for info in infos])
+        self.next_nav = np.stack([info["source_next_obs"] for info in infos])
+        for env, (done, info) in enumerate(zip(self.locals["dones"], infos)):
+            if done and info.get("terminal_observation") is not None and info.get("TimeLimit.truncated", False):
+                # SB3 adds gamma x the camera critic's value of the last state to this reward: undone below
+                obs = self.model.policy.obs_to_tensor(info["terminal_observation"])[0]
+                with torch.no_grad():
+                    camera = float(self.model.policy.predict_values(obs)[0, 0])
+                self.timeouts.append((pos, env, camera, info["source_next_obs"]))
+        return True
+
+    def _on_rollout_end(self) -> None:  # after SB3's returns and advantages, before its update
+        buffer, gamma = self.model.rollout_buffer, self.model.gamma
+        rows = torch.from_numpy(self.nav.reshape(-1, self.nav.shape[-1]))
+        with torch.no_grad():
+            buffer.values = self.critic(rows).reshape(buffer.buffer_size, buffer.n_envs).numpy()
+            last = self.critic(torch.from_numpy(self.next_nav)).squeeze(-1)
+            for pos, env, camera, nav in self.timeouts:
+                buffer.rewards[pos, env] += gamma * (float(self.critic(torch.from_numpy(nav))[0]) - camera)
+        buffer.compute_returns_and_advantage(last_values=last, dones=self.locals["dones"])
+        returns = torch.from_numpy(buffer.returns.reshape(-1))
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.model.lr_schedule(self.model._current_progress_remaining)
+        for _ in range(self.model.n_epochs):
+            losses = []
+            for batch in torch.randperm(len(rows)).split(self.model.batch_size):
+                loss = F.mse_loss(self.critic(rows[batch]).squeeze(-1), returns[batch])
+                self.optimizer.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.critic.parameters(), self.model.max_grad_norm)
+                self.optimizer.step()
+                losses.append(loss.item())
+        self.value_losses.append(round(float(np.mean(losses)), 5))
+
+    def _on_training_end(self) -> None:
+        self._save(self.run_dir / "source-critic.pt")
+
+
 def pretrained_source(pre: dict[str, Any]):
     """The source agent that collected a Phase 2 run's (first) dataset."""
     dataset = pre["dataset"] if isinstance(pre["dataset"], str) else pre["dataset"][0]
@@ -234,13 +336,14 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
              sensor: str | None = None, progress_bar: bool = False, callbacks=None, device: str = "auto",
              overwrite: bool = False, critic_warmup: int = 0, distill: float = 0.0,
              distill_iterations: int = 10, distill_gap_weight: float = 1.0, anneal: int = 0,
-             actor_ramp: int = 0, resume: bool = False) -> RunResult:
+             actor_ramp: int = 0, source_critic: bool = False, resume: bool = False) -> RunResult:
     """Phase 3 from a Phase 2 run folder. `critic_warmup` N > 0 freezes the actor for the first N
     iterations (CriticWarmup); `distill` W > 0 adds the KL to the source, weighed W at first and
     0 after `distill_iterations`, on the states that hide the target weighed `distill_gap_weight`
     (Distillation); `anneal` N > 0 takes a sharpened policy's
     temperature back to 1 over the first N iterations (Anneal); `actor_ramp` N > 0 damps the actor's
-    first N updates after the warm-up (ActorRamp). 0 for all four, the default, is the paper's
+    first N updates after the warm-up (ActorRamp); `source_critic` takes PPO's advantages from a critic
+    on the source's view (SourceCritic). 0 and False for all five, the default, is the paper's
     fine-tuning.
     `resume` continues a killed run in `out` from its checkpoint (train's `resume`)."""
     check_count("finetune critic_warmup", critic_warmup, zero=True)
@@ -265,14 +368,17 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
                                  distill_gap_weight))
     if anneal:
         aids.append(Anneal(pre.get("temperature", 1.0), anneal))
+    if source_critic:
+        aids.append(SourceCritic(pretrained_source(pre), out))
     settings = {"critic_warmup": critic_warmup, "distill": distill, "distill_iterations": distill_iterations,
                 **({"distill_gap_weight": distill_gap_weight} if distill_gap_weight != 1 else {}),
                 # recorded where used: older checkpoints still resume
-                **({"anneal": anneal} if anneal else {}), **({"actor_ramp": actor_ramp} if actor_ramp else {})}
+                **({"anneal": anneal} if anneal else {}), **({"actor_ramp": actor_ramp} if actor_ramp else {}),
+                **({"source_critic": True} if source_critic else {})}
     result = train(meta["task"], seed, out, cfg, ppo, arch=meta["arch"], init_from=model, progress_bar=progress_bar,
                    extra_config={"phase": "finetune", "pretrained": str(pretrained), **settings},
                    callbacks=[*aids, *(callbacks or [])], device=device, overwrite=overwrite,
-                   source_view=bool(distill), resume=resume, trained_from=str(pretrained))
+                   source_view=bool(distill or source_critic), resume=resume, trained_from=str(pretrained))
     s = result.summary
     for aid in aids:
         if isinstance(aid, Distillation):
@@ -281,6 +387,8 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
             s["anneal_temperatures"] = aid.temperatures[: s["iterations"]]  # each rollout's since the last start
         if isinstance(aid, ActorRamp):
             s["actor_ramp_fractions"] = aid.fractions  # each damped update's since the last start
+        if isinstance(aid, SourceCritic):
+            s["source_critic_value_loss"] = aid.value_losses  # each fit's since the last start
     collect_s = pre.get("collect_seconds") or 0.0
     s.update({
         "phase": "finetune", "method": "dagger" if aids or len(pre.get("rounds", [])) > 1 else "proposed",

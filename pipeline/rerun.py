@@ -75,9 +75,9 @@ def rerun(run: str | Path, out: str | Path, overwrite: bool = False, progress: b
                     dict(seed=config["seed"], env_cfg=EnvConfig.from_dict(config["env"]), progress=progress,
                          **{k: config[k] for k in ("init", "round0", "frame_stack") if k in config}))
         elif phase == "finetune":
-            from dronekt.pipeline.finetune import finetune
+            from dronekt.pipeline.finetune import AID_SETTINGS, finetune
 
-            aids = {k: config[k] for k in ("critic_warmup", "distill", "distill_iterations", "anneal") if k in config}
+            aids = {k: config[k] for k in AID_SETTINGS if k in config}
             call = (finetune, (config["pretrained"], config["seed"], out, PPOConfig(**config["ppo"])),
                     dict(device=config.get("device", "auto"), progress_bar=progress, **aids))
         else:

@@ -178,8 +178,10 @@ class SourceView(gym.Wrapper):
     """Each step's `info["source_obs"]`: the source task's view (`nav`) of the state the action was
     taken in, the one PPO's rollout buffer stores the target's observation of (for distillation),
     and `info["source_seen"]`: whether the target shows in any frame of the agent's stack of that
-    state (views.target_in_view, as Phase 2 splits its samples). The env renders `nav` and `rgb8`
-    beside its own view for it (`extra_views`); the rgb8 frames go no further than this wrapper."""
+    state (views.target_in_view, as Phase 2 splits its samples), and `info["source_next_obs"]`: the
+    `nav` view of the state the step led to (an episode's last state, where it ended: the source
+    critic's bootstrap at a time-out). The env renders `nav` and `rgb8` beside its own view for it
+    (`extra_views`); the rgb8 frames go no further than this wrapper."""
 
     def __init__(self, env: DroneEnv) -> None:
         if not {"nav", "rgb8"} <= set(env.extra_views):
@@ -201,6 +203,7 @@ class SourceView(gym.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(action)
         info["source_obs"], info["source_seen"] = self.nav, any(self.seen)
         self.seen = [*self.seen[1:], self._views(info)]
+        info["source_next_obs"] = self.nav
         return obs, reward, terminated, truncated, info
 
 

@@ -1,7 +1,9 @@
 """Phase 3 and the whole chain: real PPO from real pre-trained weights; `make smoke`."""
 
+import inspect
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -14,7 +16,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from dronekt.pipeline.config import ppo_config
 from dronekt.pipeline.dataset import Dataset
 from dronekt.pipeline.env import DroneEnv
-from dronekt.pipeline.errors import ConfigError
+from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.finetune import ActorRamp, Distillation, actor_parameters, finetune, pretrained_run
 from dronekt.pipeline.policies import logits_and_value
 from dronekt.pipeline.pretrain import TransferDataModule, pretrain
@@ -298,3 +300,64 @@ def test_anneal_takes_a_sharpened_policy_back_to_temperature_1_and_is_off_by_def
     assert "anneal" not in quiet.summary and "anneal_temperatures" not in quiet.summary
     with pytest.raises(ValueError, match="anneal"):
         finetune(sharp, 0, tmp_path / "bad", ppo_config("tiny"), anneal=-1)
+
+
+class RolloutValues(BaseCallback):
+    """The buffer's values after each rollout (once the aids have made them) and the source's view of
+    each of its rows. Raises at the first step of rollout `crash`, if given, as a killed run would end."""
+
+    def __init__(self, crash: int | None = None):
+        super().__init__()
+        self.crash, self.rollouts, self.values, self.nav = crash, 0, [], None
+
+    def _on_rollout_start(self) -> None:
+        self.rollouts += 1
+        buffer = self.model.rollout_buffer
+        self.nav = np.zeros((buffer.buffer_size, buffer.n_envs, 194), np.float32)
+
+    def _on_step(self) -> bool:
+        if self.rollouts == self.crash:
+            raise RuntimeError("crash")
+        if "source_obs" in self.locals["infos"][0]:
+            self.nav[self.model.rollout_buffer.pos] = [info["source_obs"] for info in self.locals["infos"]]
+        return True
+
+    def _on_rollout_end(self) -> None:
+        buffer = self.model.rollout_buffer
+        self.values.append((buffer.values.copy(), self.nav.copy(), buffer.observations.copy()))
+
+
+def test_the_source_critic_values_the_states_from_the_sources_view_and_is_off_by_default(pretrained, tiny_dataset,
+                                                                                      tmp_path):
+    """The first rollout's values are the source's own on its view of each state; the critic then
+    learns (its saved weights differ from the source's); a resumed run needs its checkpoint's critic.
+    Without the option the camera critic values the states, as in the paper."""
+    source, _ = load_agent(json.loads((tiny_dataset / "manifest.json").read_text())["source"]["path"])
+    ppo = ppo_config("tiny", max_steps=256)  # 2 iterations of 128 steps
+    probe = RolloutValues()
+    run = finetune(pretrained, 0, tmp_path / "critic", ppo, source_critic=True, callbacks=[probe])
+    values, nav, obs = probe.values[0]
+    with torch.no_grad():
+        expected = logits_and_value(source.policy, torch.from_numpy(nav.reshape(-1, 194)))[1]
+        frames = torch.from_numpy(obs.reshape(-1, *obs.shape[2:]))
+        camera = logits_and_value(load_agent(pretrained)[0].policy, frames)[1]
+    assert np.allclose(values.reshape(-1), expected.numpy(), atol=1e-5)
+    assert not np.allclose(values.reshape(-1), camera.numpy(), atol=1e-3)  # the paper's critic values them otherwise
+    s = run.summary
+    assert s["source_critic"] is True and s["method"] == "dagger" and len(s["source_critic_value_loss"]) == 2
+    critic = torch.load(run.run_dir / "source-critic.pt", weights_only=True)["critic"]
+    assert not torch.equal(critic["1.weight"], source.policy.value_net.weight)  # it learnt
+
+    assert inspect.signature(finetune).parameters["source_critic"].default is False  # the paper's critic
+
+    out, lost = tmp_path / "crashed", tmp_path / "lost"
+    with pytest.raises(RuntimeError, match="crash"):
+        finetune(pretrained, 0, out, ppo, source_critic=True, callbacks=[RolloutValues(crash=2)])
+    assert (out / "checkpoint" / "source-critic-1.pt").is_file()
+    shutil.copytree(out, lost)
+    resumed = finetune(pretrained, 0, out, ppo, source_critic=True, resume=True)
+    assert resumed.summary["iterations"] == 2 and resumed.summary["resumed"][0]["iteration"] == 1
+    assert len(resumed.summary["source_critic_value_loss"]) == 1  # the one fit since the resume
+    (lost / "checkpoint" / "source-critic-1.pt").unlink()
+    with pytest.raises(RunError, match="source-critic-1.pt: no such file"):
+        finetune(pretrained, 0, lost, ppo, source_critic=True, resume=True)
