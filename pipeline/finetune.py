@@ -243,7 +243,11 @@ class SourceCritic(BaseCallback):
     and advantages are made again from this critic. The camera's value head still trains on those
     returns, but decides nothing. The critic and its optimiser go into the checkpoint folder
     (`source-critic-N.pt`, N updates done), so a resumed run goes on with them, and the finished
-    critic into the run folder (`source-critic.pt`)."""
+    critic into the run folder (`source-critic.pt`).
+
+    Measured in `hard` (depth seed 1, 30 iterations): it explains the returns better than the camera
+    critic and the agent flies worse, collisions nearly doubled (docs/ladder.md, "A critic that sees
+    the target"); `dagger` does not use it."""
 
     def __init__(self, source, run_dir: str | Path) -> None:
         super().__init__()

@@ -38,9 +38,10 @@ def test_a_rerun_of_pretrain_and_finetune_repeats_their_settings_and_results(tin
     assert config["learning_rate"] == 1e-3 and config["temperature"] == 0.5 and config["eval_episodes"] == 2
     assert (again["epochs"], again["samples"]) == (first["epochs"], first["samples"])
     assert again["val_policy_loss"] == pytest.approx(first["val_policy_loss"], rel=1e-3)
-    fine = finetune(pre, 0, tmp_path / "fine", _tiny_ppo(), critic_warmup=1).summary
+    fine = finetune(pre, 0, tmp_path / "fine", _tiny_ppo(), critic_warmup=1, actor_ramp=1).summary
     fine_again = rerun(tmp_path / "fine", tmp_path / "fine-again")
-    assert json.loads((tmp_path / "fine-again" / "config.json").read_text())["critic_warmup"] == 1
+    config = json.loads((tmp_path / "fine-again" / "config.json").read_text())
+    assert (config["critic_warmup"], config["actor_ramp"]) == (1, 1)  # every aid, as finetune.AID_SETTINGS
     assert fine_again["finetune_timesteps"] == fine["finetune_timesteps"]
     assert _curve(tmp_path / "fine-again") == _curve(tmp_path / "fine")
 
