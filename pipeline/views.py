@@ -43,11 +43,15 @@ def stack_index(episode: np.ndarray, k: int) -> np.ndarray:
     """(N, k) rows of the k frames, oldest first, that the env shows at each of N steps in
     (episode, step) order; an episode's first frame stands in for the frames before it, as
     the env repeats it at a reset."""
-    n = len(episode)
-    rows = np.arange(n)
-    start = np.r_[True, episode[1:] != episode[:-1]] if n else np.zeros(0, bool)
-    first = np.maximum.accumulate(np.where(start, rows, 0))
+    rows, first = np.arange(len(episode)), episode_first(episode)
     return np.stack([np.maximum(rows - lag, first) for lag in range(k - 1, -1, -1)], axis=1)
+
+
+def episode_first(episode: np.ndarray) -> np.ndarray:
+    """(N,) the row of each step's episode's first step, for N steps in (episode, step) order."""
+    n = len(episode)
+    start = np.r_[True, episode[1:] != episode[:-1]] if n else np.zeros(0, bool)
+    return np.maximum.accumulate(np.where(start, np.arange(n), 0))
 
 
 def target_in_view(rgb: np.ndarray, min_pixels: int = 3) -> np.ndarray:
@@ -70,10 +74,11 @@ def imitation_gap(shown: np.ndarray, episode: np.ndarray, k: int) -> dict[str, A
     if n == 0:
         raise ConfigError("imitation_gap of no steps")
     in_stack = shown[stack_index(episode, k)].any(1)
-    starts = np.flatnonzero(np.r_[True, episode[1:] != episode[:-1]])
+    first = episode_first(episode)
+    starts = np.flatnonzero(first == np.arange(n))
     counts = np.add.reduceat(shown.astype(np.int64), starts)  # times shown, per episode
-    before = np.repeat(np.cumsum(counts) - counts, np.diff(np.r_[starts, n]))  # in earlier episodes
-    so_far = np.cumsum(shown) - before > 0  # shown at this step or before, in its episode
+    total = np.cumsum(shown)
+    so_far = total - np.where(first > 0, total[first - 1], 0) > 0  # shown at this step or before, in its episode
     hidden = ~in_stack
     return {"steps": n, "episodes": len(starts), "frames": k, "shown": float(shown.mean()),
             "shown_in_stack": float(in_stack.mean()), "seen_so_far": float(so_far.mean()),

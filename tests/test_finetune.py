@@ -21,7 +21,7 @@ from dronekt.pipeline.finetune import ActorRamp, Distillation, actor_parameters,
 from dronekt.pipeline.policies import logits_and_value
 from dronekt.pipeline.pretrain import TransferDataModule, pretrain
 from dronekt.pipeline.train import SourceView, load_agent
-from dronekt.pipeline.views import target_in_view
+from dronekt.pipeline.views import NAV_DIM, target_in_view
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -313,7 +313,7 @@ class RolloutValues(BaseCallback):
     def _on_rollout_start(self) -> None:
         self.rollouts += 1
         buffer = self.model.rollout_buffer
-        self.nav = np.zeros((buffer.buffer_size, buffer.n_envs, 194), np.float32)
+        self.nav = np.zeros((buffer.buffer_size, buffer.n_envs, NAV_DIM), np.float32)
 
     def _on_step(self) -> bool:
         if self.rollouts == self.crash:
@@ -338,7 +338,7 @@ def test_the_source_critic_values_the_states_from_the_sources_view_and_is_off_by
     run = finetune(pretrained, 0, tmp_path / "critic", ppo, source_critic=True, callbacks=[probe])
     values, nav, obs = probe.values[0]
     with torch.no_grad():
-        expected = logits_and_value(source.policy, torch.from_numpy(nav.reshape(-1, 194)))[1]
+        expected = logits_and_value(source.policy, torch.from_numpy(nav.reshape(-1, NAV_DIM)))[1]
         frames = torch.from_numpy(obs.reshape(-1, *obs.shape[2:]))
         camera = logits_and_value(load_agent(pretrained)[0].policy, frames)[1]
     assert np.allclose(values.reshape(-1), expected.numpy(), atol=1e-5)
