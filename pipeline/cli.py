@@ -47,7 +47,7 @@ def _bar(progress: bool, stream=sys.stdout) -> bool:
 
 @dataclass(frozen=True)
 class Train:
-    """PPO from scratch until the stopping rule (source agent or baseline)."""
+    """PPO from scratch (or from --init's weights) until the stopping rule (source agent or baseline)."""
 
     task: Task
     seed: int = 0
@@ -67,16 +67,26 @@ class Train:
     """continue the killed run in --out from its last checkpoint (the same command again, with --resume)"""
     checkpoint_every: int = 1
     """save checkpoint/ every N iterations, to --resume from (0: never)"""
+    init: str | None = None
+    """start from this run's policy and value weights (its task and network must be these), e.g. to train
+    a source on past where it stopped; the optimiser starts afresh"""
     progress: bool = True
 
     def run(self) -> None:
-        from dronekt.pipeline.train import train
+        from dronekt.pipeline.train import load_agent, train
 
         kind = "source" if self.task == "navigation" else "baseline"
         out = self.out or f"runs/{kind}/{self.task}-{self.config}-s{self.seed}"
-        s = train(self.task, self.seed, out, self.env, self.ppo, arch=self.arch, progress_bar=_bar(self.progress),
-                  device=self.device, overwrite=self.overwrite, resume=self.resume,
-                  checkpoint_every=self.checkpoint_every).summary
+        init_from, extra = None, None
+        if self.init is not None:
+            init_from, meta = load_agent(self.init, task=self.task)
+            if self.arch not in (None, meta["arch"]):
+                raise ConfigError(f"--init {self.init}: its network is {meta['arch']!r}, not --arch {self.arch!r}")
+            extra = {"init": self.init}
+        s = train(self.task, self.seed, out, self.env, self.ppo, arch=self.arch or (init_from and meta["arch"]),
+                  init_from=init_from, trained_from=self.init, extra_config=extra,
+                  progress_bar=_bar(self.progress), device=self.device, overwrite=self.overwrite,
+                  resume=self.resume, checkpoint_every=self.checkpoint_every).summary
         print(f"{self.task} seed {self.seed}: {'converged' if s['converged'] else 'NOT converged'} after "
               f"{s['timesteps']} steps, {s['iterations']} iterations, {s['wall_seconds']:.0f} s -> {out}")
 

@@ -240,7 +240,7 @@ class PPOConfig:
     success_threshold: float = 0.9
     patience: int = 5  # consecutive iterations at or above the threshold
     max_steps: int = 1_000_000
-    share_features: bool = False  # separate actor and critic networks, as the paper's psi and phi
+    share_features: bool = False  # one CNN for the actor and the critic (False: two, as the paper's psi and phi)
 
     def __post_init__(self) -> None:
         for name in ("n_envs", "n_steps", "batch_size", "n_epochs", "patience", "max_steps"):
