@@ -221,6 +221,29 @@ def test_train_cli_changes_the_world_with_env_flags(tmp_path, capsys):
     assert not (tmp_path / "bad").exists()
 
 
+def test_train_init_starts_from_the_runs_weights(tiny_run, tmp_path, capsys):
+    """A rate of 1e-12 moves no weight measurably (Adam's step is about the rate), so after --init
+    the run's weights are the init run's; from scratch, the same seed's are its own fresh ones."""
+    flags = ["train", "--task", "navigation", "--config", "tiny", "--max-steps", "256", "--learning-rate", "1e-12",
+             "--no-progress", "--out"]
+    assert main([*flags, str(tmp_path / "on"), "--init", str(tiny_run.run_dir)]) == 0
+    assert main([*flags, str(tmp_path / "fresh")]) == 0
+    init = load_agent(tiny_run.run_dir)[0].policy.state_dict()
+    on, meta = load_agent(tmp_path / "on")
+    fresh = load_agent(tmp_path / "fresh")[0].policy.state_dict()
+    for name, weights in on.policy.state_dict().items():
+        assert np.allclose(weights, init[name], atol=1e-6), name
+    assert not all(np.allclose(fresh[name], init[name], atol=1e-6) for name in init)
+    assert meta["trained_from"] == str(tiny_run.run_dir)
+    assert json.loads((tmp_path / "on" / "config.json").read_text())["init"] == str(tiny_run.run_dir)
+    # another task's checkpoint, or another network, is refused before a folder is made
+    assert main([*flags, str(tmp_path / "bad"), "--init", str(tiny_run.run_dir), "--task", "search-depth"]) == 2
+    assert "navigation" in capsys.readouterr().err
+    assert main([*flags, str(tmp_path / "bad"), "--init", str(tiny_run.run_dir), "--arch", "nature_cnn"]) == 2
+    assert "'mlp'" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+
+
 @pytest.mark.slow
 def test_navigation_from_scratch_meets_the_rule(tmp_path):
     result = train("navigation", 0, tmp_path / "nav", env_config("default"), ppo_config("default"))
