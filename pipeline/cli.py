@@ -77,13 +77,13 @@ class Train:
 
         kind = "source" if self.task == "navigation" else "baseline"
         out = self.out or f"runs/{kind}/{self.task}-{self.config}-s{self.seed}"
-        init_from, extra = None, None
+        init_from, arch, extra = None, self.arch, None
         if self.init is not None:
             init_from, meta = load_agent(self.init, task=self.task)
-            if self.arch not in (None, meta["arch"]):
-                raise ConfigError(f"--init {self.init}: its network is {meta['arch']!r}, not --arch {self.arch!r}")
-            extra = {"init": self.init}
-        s = train(self.task, self.seed, out, self.env, self.ppo, arch=self.arch or (init_from and meta["arch"]),
+            if arch not in (None, meta["arch"]):
+                raise ConfigError(f"--init {self.init}: its network is {meta['arch']!r}, not --arch {arch!r}")
+            arch, extra = meta["arch"], {"init": self.init}
+        s = train(self.task, self.seed, out, self.env, self.ppo, arch=arch,
                   init_from=init_from, trained_from=self.init, extra_config=extra,
                   progress_bar=_bar(self.progress), device=self.device, overwrite=self.overwrite,
                   resume=self.resume, checkpoint_every=self.checkpoint_every).summary
