@@ -33,6 +33,7 @@ from dronekt.pipeline.config import (
     pretrain_config,
 )
 from dronekt.pipeline.errors import ConfigError, DronektError
+from dronekt.pipeline.runinfo import SEED_BASE
 
 Task = Literal[tuple(TASKS)]  # type: ignore[valid-type]
 Sensor = Literal[tuple(SENSORS)]  # type: ignore[valid-type]
@@ -102,6 +103,8 @@ class Evaluate:
     """argmax actions instead of sampling"""
     temperature: float = 1.0
     """sample from softmax(logits / T): below 1 sharper (--deterministic is the limit 0)"""
+    seed_base: int = SEED_BASE["eval"]
+    """episode k flies world seed_base + k (the evaluation range; the training range starts at 0)"""
     task: Task | None = None
     """refuse a checkpoint of another task"""
     json: bool = False
@@ -118,6 +121,9 @@ class Evaluate:
 
         if self.temperature != 1.0 and self.log:  # evaluate() refuses it with --deterministic
             raise ConfigError("evaluate --temperature does not go with --log, which flies the policy as collect does")
+        if self.seed_base != SEED_BASE["eval"] and self.log:
+            raise ConfigError("evaluate --seed-base does not go with --log, which flies the evaluation range as "
+                              "collect does")
         model, meta = load_agent(self.checkpoint, self.task, device=self.device)
         if self.log:  # the same flights, logged as a dataset
             from dronekt.pipeline.collect import collect
@@ -130,7 +136,8 @@ class Evaluate:
                       "deterministic": self.deterministic, "log": self.log,
                       "outcomes": dict(sorted(Counter(e["outcome"] for e in eps).items()))}
         else:
-            result = evaluate(model, meta, self.episodes, self.deterministic, temperature=self.temperature)
+            result = evaluate(model, meta, self.episodes, self.deterministic, seed_base=self.seed_base,
+                              temperature=self.temperature)
         if self.json:
             print(json.dumps(result))
         else:

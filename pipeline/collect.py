@@ -31,25 +31,11 @@ from dronekt.pipeline.config import (
 from dronekt.pipeline.dataset import FORMAT_VERSION, LOCK, MANIFEST, ShardWriter, write_manifest
 from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
 from dronekt.pipeline.errors import ConfigError, DatasetError, RunError
-from dronekt.pipeline.policies import logits_and_value
+from dronekt.pipeline.policies import policy_outputs, sample_action
 from dronekt.pipeline.runinfo import SEED_BASE, agent_record, cpu_seconds, git_revision, read_json, sha256
 from dronekt.pipeline.train import load_agent, model_path
 from dronekt.pipeline.views import IMAGE_VIEWS, NAV_DIM
 from dronekt.schemas.dronekt_pb2 import Step
-
-
-def policy_outputs(model, obs: np.ndarray) -> tuple[np.ndarray, float]:
-    """Raw logits and value of one observation."""
-    with torch.no_grad():
-        tensor, _ = model.policy.obs_to_tensor(obs)
-        logits, value = logits_and_value(model.policy, tensor)
-    return logits[0].numpy().astype(np.float32), float(value[0])
-
-
-def sample_action(logits: np.ndarray, rng: np.random.Generator) -> int:
-    z = logits.astype(np.float64) - logits.max()
-    probs = np.exp(z) / np.exp(z).sum()
-    return int(rng.choice(len(probs), p=probs))
 
 
 def fly_episode(env: DroneEnv, writer: ShardWriter, index: int, seed: int, actor, labeller=None,

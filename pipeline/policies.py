@@ -9,6 +9,7 @@ from __future__ import annotations
 from typing import Any, get_args
 
 import gymnasium as gym
+import numpy as np
 import torch
 from stable_baselines3.common.policies import ActorCriticCnnPolicy
 from stable_baselines3.common.preprocessing import is_image_space, preprocess_obs
@@ -120,6 +121,21 @@ def logits_and_value(policy, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Ten
     """
     _, logits, value = features_logits_and_value(policy, obs)
     return logits, value
+
+
+def policy_outputs(model, obs: np.ndarray) -> tuple[np.ndarray, float]:
+    """Raw logits and value of one observation."""
+    with torch.no_grad():
+        tensor, _ = model.policy.obs_to_tensor(obs)
+        logits, value = logits_and_value(model.policy, tensor)
+    return logits[0].cpu().numpy().astype(np.float32), float(value[0])
+
+
+def sample_action(logits: np.ndarray, rng: np.random.Generator) -> int:
+    """A draw from softmax(logits) with `rng`: the same generator draws the same actions."""
+    z = logits.astype(np.float64) - logits.max()
+    probs = np.exp(z) / np.exp(z).sum()
+    return int(rng.choice(len(probs), p=probs))
 
 
 def features_logits_and_value(policy, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -23,7 +23,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMoni
 from dronekt.pipeline.config import EnvConfig, PPOConfig, check_count, check_number, env_config
 from dronekt.pipeline.env import TASKS, DroneEnv, check_task
 from dronekt.pipeline.errors import ConfigError, RunError
-from dronekt.pipeline.policies import policy_spec
+from dronekt.pipeline.policies import policy_outputs, policy_spec, sample_action
 from dronekt.pipeline.runinfo import (
     CHECKPOINT,
     SEED_BASE,
@@ -391,22 +391,22 @@ def check_sampling(deterministic: bool, temperature: float) -> None:
                          "with deterministic (argmax) actions")
 
 
-def act(model: PPO, obs: np.ndarray, deterministic: bool = False, temperature: float = 1.0) -> int:
-    """The policy's action: argmax, or sampled from softmax(logits / temperature)."""
+def act(model: PPO, obs: np.ndarray, rng: np.random.Generator, deterministic: bool = False,
+        temperature: float = 1.0) -> int:
+    """The policy's action: argmax, or drawn with `rng` from softmax(logits / temperature)."""
     check_sampling(deterministic, temperature)
-    if deterministic or temperature == 1.0:
-        return int(model.predict(obs, deterministic=deterministic)[0])
-    with torch.no_grad():
-        obs_t, _ = model.policy.obs_to_tensor(obs)
-        logits = model.policy.get_distribution(obs_t).distribution.logits
-        return int(torch.distributions.Categorical(logits=logits / temperature).sample().item())
+    logits, _ = policy_outputs(model, obs)
+    return int(np.argmax(logits)) if deterministic else sample_action(logits / temperature, rng)
 
 
 def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: bool = False,
              env_cfg: EnvConfig | None = None, seed_base: int = SEED_BASE["eval"],
              temperature: float = 1.0) -> dict[str, Any]:
     """Fly `episodes` episodes on fresh worlds (the evaluation seed range). A `temperature` below 1
-    samples a sharper policy: the one `pretrain --temperature T` saves (`policies.sharpen`)."""
+    samples a sharper policy: the one `pretrain --temperature T` saves (`policies.sharpen`).
+
+    Episode k's world and its action draws both come from seed `seed_base + k`, as in collect: a
+    rerun flies the same episodes, and so does `evaluate --log`."""
     check_sampling(deterministic, temperature)
     if not isinstance(episodes, int) or episodes < 1:
         raise ConfigError(f"evaluate: episodes must be at least 1, got {episodes!r}")
@@ -416,9 +416,10 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
     try:
         for k in range(episodes):
             obs, _ = env.reset(seed=seed_base + k)
+            rng = np.random.default_rng(seed_base + k)
             total, done, info, steps = 0.0, False, {}, 0
             while not done:
-                obs, reward, terminated, truncated, info = env.step(act(model, obs, deterministic, temperature))
+                obs, reward, terminated, truncated, info = env.step(act(model, obs, rng, deterministic, temperature))
                 total += reward
                 steps += 1
                 done = terminated or truncated

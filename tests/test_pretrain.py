@@ -266,8 +266,9 @@ def test_damaged_shard_is_refused_before_training(tiny_dataset, tmp_path):
 
 def test_relabel_round_flies_the_target_agent_and_keeps_source_labels(rgbd_run, tiny_source, tmp_path):
     """A DAgger round: the pre-trained target agent flies, the source labels each state it reaches."""
-    from dronekt.pipeline.collect import collect, policy_outputs
+    from dronekt.pipeline.collect import collect
     from dronekt.pipeline.dataset import Dataset
+    from dronekt.pipeline.policies import policy_outputs
     from dronekt.pipeline.train import load_agent
 
     out = tmp_path / "relabel"

@@ -174,8 +174,9 @@ def test_a_temperature_near_zero_flies_the_argmax_policy(tiny_run, tmp_path):
     finally:
         env.close()
     # The tiny run's policy is near uniform: sampling at T = 1 would miss the argmax often.
-    assert [act(agent, o, temperature=1e-6) for o in observations] == [act(agent, o, deterministic=True)
-                                                                      for o in observations]
+    rng = np.random.default_rng(0)
+    assert [act(agent, o, rng, temperature=1e-6) for o in observations] == [act(agent, o, rng, deterministic=True)
+                                                                           for o in observations]
     assert evaluate(agent, meta, episodes=1, temperature=0.5)["temperature"] == 0.5
     with pytest.raises(ValueError, match="temperature must be a positive number, got 0"):
         evaluate(agent, meta, episodes=1, temperature=0)
@@ -190,6 +191,21 @@ def test_evaluate_cli_json(tiny_run, capsys):
     assert main(["evaluate", str(tiny_run.run_dir), "--episodes", "2", "--json"]) == 0
     line = capsys.readouterr().out.strip().splitlines()[-1]
     assert set(json.loads(line)) >= {"success_rate", "mean_return", "episodes"}
+
+
+def test_a_sampled_evaluation_repeats_and_matches_its_log(tiny_run, tmp_path, capsys):
+    def flights(*extra):
+        assert main(["evaluate", str(tiny_run.run_dir), "--episodes", "3", "--json", *extra]) == 0
+        r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+        return r["outcomes"], r["mean_length"], round(r["mean_return"], 4)
+
+    # The tiny run's policy is near uniform, so unseeded draws would fly other episodes each time.
+    first = flights()
+    assert flights() == first
+    assert flights("--log", str(tmp_path / "log")) == first  # collect's draws: the same episodes
+    assert flights("--seed-base", "0") != first  # the training worlds
+    assert main(["evaluate", str(tiny_run.run_dir), "--seed-base", "0", "--log", str(tmp_path / "log2")]) == 2
+    assert "--seed-base does not go with --log" in capsys.readouterr().err
 
 
 def test_bad_checkpoints_and_tasks(tiny_run, tmp_path, capsys):
