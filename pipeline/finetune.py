@@ -241,7 +241,7 @@ class SourceCritic(BaseCallback):
 
     SB3's PPO runs as it is: after each rollout the buffer's values, its time-out bootstraps, returns
     and advantages are made again from this critic. The camera's value head still trains on those
-    returns, but decides nothing. The critic and its optimiser go into the checkpoint folder
+    returns, but decides nothing. The critic, its optimiser and its generator go into the checkpoint folder
     (`source-critic-N.pt`, N updates done), so a resumed run goes on with them, and the finished
     critic into the run folder (`source-critic.pt`).
 
@@ -263,6 +263,9 @@ class SourceCritic(BaseCallback):
         buffer = self.model.rollout_buffer
         self.nav = np.zeros((buffer.buffer_size, buffer.n_envs, self.critic[0][0].in_features), np.float32)
         self.optimizer = torch.optim.Adam(self.critic.parameters(), lr=self.model.lr_schedule(1.0), eps=1e-5)
+        # Its own generator for the minibatch order: torch's global one draws the policy's actions, which
+        # then fly the same episodes with this critic as without it while the actor is frozen.
+        self.generator = torch.Generator().manual_seed(self.model.seed or 0)
         done = iterations_done(self.model)
         if done:  # a resumed run: the critic of its checkpoint's update
             path = self._path(done)
@@ -271,12 +274,14 @@ class SourceCritic(BaseCallback):
             state = torch.load(path, weights_only=True)
             self.critic.load_state_dict(state["critic"])
             self.optimizer.load_state_dict(state["optimizer"])
+            self.generator.set_state(state["generator"])
         self.saved = done
 
     def _save(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(path.name + ".tmp")
-        torch.save({"critic": self.critic.state_dict(), "optimizer": self.optimizer.state_dict()}, tmp)
+        torch.save({"critic": self.critic.state_dict(), "optimizer": self.optimizer.state_dict(),
+                    "generator": self.generator.get_state()}, tmp)
         tmp.replace(path)
 
     def _on_rollout_start(self) -> None:  # after update `done`, before the checkpoint of it
@@ -316,7 +321,7 @@ class SourceCritic(BaseCallback):
             group["lr"] = self.model.lr_schedule(self.model._current_progress_remaining)
         for _ in range(self.model.n_epochs):
             losses = []
-            for batch in torch.randperm(len(rows)).split(self.model.batch_size):
+            for batch in torch.randperm(len(rows), generator=self.generator).split(self.model.batch_size):
                 loss = F.mse_loss(self.critic(rows[batch]).squeeze(-1), returns[batch])
                 self.optimizer.zero_grad()
                 loss.backward()

@@ -331,11 +331,14 @@ def test_the_source_critic_values_the_states_from_the_sources_view_and_is_off_by
                                                                                       tmp_path):
     """The first rollout's values are the source's own on its view of each state; the critic then
     learns (its saved weights differ from the source's); a resumed run needs its checkpoint's critic.
-    Without the option the camera critic values the states, as in the paper."""
+    While the actor is frozen, the agent flies the same episodes with it as without it. Without the
+    option the camera critic values the states, as in the paper."""
     source, _ = load_agent(json.loads((tiny_dataset / "manifest.json").read_text())["source"]["path"])
     ppo = ppo_config("tiny", max_steps=256)  # 2 iterations of 128 steps
-    probe = RolloutValues()
-    run = finetune(pretrained, 0, tmp_path / "critic", ppo, source_critic=True, callbacks=[probe])
+    probe, plain = RolloutValues(), RolloutValues()
+    run = finetune(pretrained, 0, tmp_path / "critic", ppo, source_critic=True, critic_warmup=1, callbacks=[probe])
+    finetune(pretrained, 0, tmp_path / "plain", ppo, critic_warmup=1, callbacks=[plain])
+    assert np.array_equal(probe.values[1][2], plain.values[1][2])  # the second rollout: after a critic's fit
     values, nav, obs = probe.values[0]
     with torch.no_grad():
         expected = logits_and_value(source.policy, torch.from_numpy(nav.reshape(-1, NAV_DIM)))[1]
