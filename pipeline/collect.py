@@ -31,7 +31,7 @@ from dronekt.pipeline.config import (
 from dronekt.pipeline.dataset import FORMAT_VERSION, LOCK, MANIFEST, ShardWriter, write_manifest
 from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
 from dronekt.pipeline.errors import ConfigError, DatasetError, RunError
-from dronekt.pipeline.policies import policy_outputs, sample_action
+from dronekt.pipeline.policies import policy_logits, policy_outputs, sample_action
 from dronekt.pipeline.runinfo import SEED_BASE, agent_record, cpu_seconds, git_revision, read_json, sha256
 from dronekt.pipeline.train import load_agent, model_path
 from dronekt.pipeline.views import IMAGE_VIEWS, NAV_DIM
@@ -61,7 +61,7 @@ def fly_episode(env: DroneEnv, writer: ShardWriter, index: int, seed: int, actor
         if labeller is actor:
             act_logits = y
         else:
-            act_logits, _ = policy_outputs(actor, views[actor_view])
+            act_logits = policy_logits(actor, views[actor_view])
         # Drawn only where there is a mixture, so that beta 0 flies the very episodes it always did.
         by_source = labeller is not actor and beta > 0 and rng.random() < beta
         source_steps += by_source

@@ -11,7 +11,7 @@ from typing import Any, get_args
 import gymnasium as gym
 import numpy as np
 import torch
-from stable_baselines3.common.policies import ActorCriticCnnPolicy
+from stable_baselines3.common.policies import ActorCriticCnnPolicy, BasePolicy
 from stable_baselines3.common.preprocessing import is_image_space, preprocess_obs
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
 from torch import nn
@@ -131,6 +131,13 @@ def policy_outputs(model, obs: np.ndarray) -> tuple[np.ndarray, float]:
     return logits[0].cpu().numpy().astype(np.float32), float(value[0])
 
 
+def policy_logits(model, obs: np.ndarray) -> np.ndarray:
+    """Raw logits of one observation: policy_outputs' logits, bit for bit, without the critic's network."""
+    with torch.no_grad():
+        tensor, _ = model.policy.obs_to_tensor(obs)
+        return action_logits(model.policy, tensor)[0].cpu().numpy().astype(np.float32)
+
+
 def sample_action(logits: np.ndarray, rng: np.random.Generator) -> int:
     """A draw from softmax(logits) with `rng`: the same generator draws the same actions."""
     z = logits.astype(np.float64) - logits.max()
@@ -149,6 +156,18 @@ def features_logits_and_value(policy, obs: torch.Tensor) -> tuple[torch.Tensor, 
         latent_vf = policy.mlp_extractor.forward_critic(features[1])
         actor_features = features[0]
     return actor_features, policy.action_net(latent_pi), policy.value_net(latent_vf).squeeze(-1)
+
+
+def action_logits(policy, obs: torch.Tensor) -> torch.Tensor:
+    """The raw action logits alone, as features_logits_and_value computes them: where actor and critic
+    have a network each (the default), the critic's is not run."""
+    if policy.share_features_extractor:
+        features = policy.extract_features(obs)
+    elif isinstance(policy, TargetCnnPolicy):
+        features = policy.pi_features_extractor(preprocess(policy, obs))
+    else:  # SB3's own policies: the actor's half of their extract_features
+        features = BasePolicy.extract_features(policy, obs, policy.pi_features_extractor)
+    return policy.action_net(policy.mlp_extractor.forward_actor(features))
 
 
 @torch.no_grad()

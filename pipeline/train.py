@@ -23,7 +23,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMoni
 from dronekt.pipeline.config import EnvConfig, PPOConfig, check_count, check_number, env_config
 from dronekt.pipeline.env import TASKS, DroneEnv, check_task
 from dronekt.pipeline.errors import ConfigError, RunError
-from dronekt.pipeline.policies import policy_outputs, policy_spec, sample_action
+from dronekt.pipeline.policies import policy_logits, policy_spec, sample_action
 from dronekt.pipeline.runinfo import (
     CHECKPOINT,
     SEED_BASE,
@@ -395,7 +395,7 @@ def act(model: PPO, obs: np.ndarray, rng: np.random.Generator, deterministic: bo
         temperature: float = 1.0) -> int:
     """The policy's action: argmax, or drawn with `rng` from softmax(logits / temperature)."""
     check_sampling(deterministic, temperature)
-    logits, _ = policy_outputs(model, obs)
+    logits = policy_logits(model, obs)
     return int(np.argmax(logits)) if deterministic else sample_action(logits / temperature, rng)
 
 

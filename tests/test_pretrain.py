@@ -268,7 +268,7 @@ def test_relabel_round_flies_the_target_agent_and_keeps_source_labels(rgbd_run, 
     """A DAgger round: the pre-trained target agent flies, the source labels each state it reaches."""
     from dronekt.pipeline.collect import collect
     from dronekt.pipeline.dataset import Dataset
-    from dronekt.pipeline.policies import policy_outputs
+    from dronekt.pipeline.policies import policy_logits, policy_outputs
     from dronekt.pipeline.train import load_agent
 
     out = tmp_path / "relabel"
@@ -284,6 +284,9 @@ def test_relabel_round_flies_the_target_agent_and_keeps_source_labels(rgbd_run, 
         step = record["step"]
         assert step.actor == "target"
         np.testing.assert_allclose(step.actor_logits, policy_outputs(actor, obs)[0], atol=1e-5)
+        # the actor's logits alone (two CNNs: the critic's is not run) are its full pass's, bit for bit
+        assert not actor.policy.share_features_extractor
+        np.testing.assert_array_equal(policy_logits(actor, obs), policy_outputs(actor, obs)[0])
         np.testing.assert_allclose(step.logits, policy_outputs(source, np.array(step.source_obs, np.float32))[0],
                                    atol=1e-5)
         obs, *_ = env.step(step.action)
