@@ -115,9 +115,8 @@ class Evaluate:
 
     def run(self) -> None:
         import json
-        from collections import Counter
 
-        from dronekt.pipeline.train import evaluate, load_agent
+        from dronekt.pipeline.train import evaluate, flight_summary, load_agent
 
         if self.temperature != 1.0 and self.log:  # evaluate() refuses it with --deterministic
             raise ConfigError("evaluate --temperature does not go with --log, which flies the policy as collect does")
@@ -130,11 +129,7 @@ class Evaluate:
 
             m = collect(self.checkpoint, self.log, episodes=self.episodes, deterministic=self.deterministic,
                         workers=1, kind="eval")
-            eps = m["episodes"]
-            result = {"success_rate": m["success_rate"], "mean_return": sum(e["return"] for e in eps) / len(eps),
-                      "mean_length": m["counts"]["steps"] / len(eps), "episodes": len(eps),
-                      "deterministic": self.deterministic, "log": self.log,
-                      "outcomes": dict(sorted(Counter(e["outcome"] for e in eps).items()))}
+            result = {**flight_summary(m["episodes"], self.deterministic), "log": self.log}
         else:
             result = evaluate(model, meta, self.episodes, self.deterministic, seed_base=self.seed_base,
                               temperature=self.temperature)

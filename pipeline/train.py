@@ -412,7 +412,7 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
         raise ConfigError(f"evaluate: episodes must be at least 1, got {episodes!r}")
     cfg = env_cfg or env_config(meta["env_config"])
     env = DroneEnv(task=meta["task"], config=cfg)
-    successes, returns, lengths, outcomes = [], [], [], []
+    flights = []
     try:
         for k in range(episodes):
             obs, _ = env.reset(seed=seed_base + k)
@@ -423,13 +423,19 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
                 total += reward
                 steps += 1
                 done = terminated or truncated
-            successes.append(bool(info.get("is_success")))
-            outcomes.append(info.get("outcome", "truncated"))
-            returns.append(total)
-            lengths.append(steps)
+            flights.append({"success": bool(info.get("is_success")), "outcome": info.get("outcome", "truncated"),
+                            "return": total, "length": steps})
     finally:
         env.close()
-    return {"success_rate": float(np.mean(successes)), "mean_return": float(np.mean(returns)),
-            "mean_length": float(np.mean(lengths)), "episodes": episodes, "deterministic": deterministic,
-            "temperature": temperature,
-            "outcomes": dict(sorted(Counter(outcomes).items()))}
+    return flight_summary(flights, deterministic, temperature)
+
+
+def flight_summary(flights: list[dict[str, Any]], deterministic: bool, temperature: float = 1.0) -> dict[str, Any]:
+    """What `evaluate` reports over its episodes, each a dict with success, outcome, return and length: the
+    same for episodes flown here and for those a dataset's manifest lists (`evaluate --log`)."""
+    n = len(flights)
+    return {"success_rate": sum(f["success"] for f in flights) / n,
+            "mean_return": float(np.mean([f["return"] for f in flights])),
+            "mean_length": float(np.mean([f["length"] for f in flights])), "episodes": n,
+            "deterministic": deterministic, "temperature": temperature,
+            "outcomes": dict(sorted(Counter(f["outcome"] for f in flights).items()))}

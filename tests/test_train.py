@@ -197,7 +197,7 @@ def test_a_sampled_evaluation_repeats_and_matches_its_log(tiny_run, tmp_path, ca
     def flights(*extra):
         assert main(["evaluate", str(tiny_run.run_dir), "--episodes", "3", "--json", *extra]) == 0
         r = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-        return r["outcomes"], r["mean_length"], round(r["mean_return"], 4)
+        return r["success_rate"], r["outcomes"], r["mean_length"], round(r["mean_return"], 4)
 
     # The tiny run's policy is near uniform, so unseeded draws would fly other episodes each time.
     first = flights()
