@@ -136,6 +136,12 @@ def test_the_ladder_plots_each_worlds_saving_and_a_baseline_out_of_budget_as_a_b
     assert rows[1].startswith("| hard | rgb | 1, 1 | \u2265 2,000,000 | dagger | 40,000 | \u2265 98.0 % | "
                               "\u2265 98.0 % (CPU) |")
     assert (tmp_path / "fig5_ladder.png").stat().st_size > 10_000
+    # A second baseline seed that met the rule: the mean over both seeds is still a bound, 1 - 40,000 / 1.5M.
+    _write(hard, [_result("baseline", "search-rgb", 1, steps=1_000_000, seconds=10_000, cpu_seconds=20_000,
+                          env=world)])
+    rows = [line for line in build_report(results, tmp_path / "REPORT.md").read_text().splitlines()
+            if line.startswith("| hard | rgb")]
+    assert rows[0].startswith("| hard | rgb | 2, 1 | \u2265 1,500,000 | dagger | 40,000 | \u2265 97.3 % | ")
     # A sensor whose transfer ran to its budget without meeting the rule, and one with no baseline yet: rows
     # that say so, with no saving.
     _write(hard, [_result("baseline", "search-depth", 0, converged=False, steps=2_000_000, env=world),

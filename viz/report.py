@@ -479,16 +479,15 @@ def transfer_method(task: str, runs) -> str:
 def ladder_point(level: str, sensor: str, runs) -> dict[str, Any] | None:
     """What the best transfer method (dagger where it ran, else the paper's) saves against PPO from
     scratch for one sensor of one world, or None without both. A baseline that never met the rule
-    within its budget gives a lower bound (`bound`): its steps and seconds are the least it would take."""
+    within its budget gives a lower bound (`bound`): its steps and seconds are the least it would take,
+    so a mean over seeds of which any ran to its budget is a bound too."""
     task = SENSORS[sensor]
     base = runs("baseline", task)
     method = transfer_method(task, runs)
     moved = [r for r in runs(method, task) if r["converged"]]
     if not base or not moved:
         return None
-    done = [r for r in base if r["converged"]]
-    bound = not done
-    base = done or base
+    bound = not all(r["converged"] for r in base)
     steps = statistics.fmean(r["timesteps"] for r in base)
     # CPU seconds where both methods recorded them (a shared host changes them less), else wall seconds.
     kind = "cpu_seconds" if all(r.get("cpu_seconds") for r in base + moved) else "wall_seconds"
