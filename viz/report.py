@@ -535,8 +535,9 @@ def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
     lines = [f"## {title}", "", "Reproduce: `dronekt benchmark run --config LEVEL --results reports/ladder/LEVEL "
              "--runs runs/ladder/LEVEL --methods baseline dagger` (the default world's cells are the tables "
              "above). Per world and sensor: what the transfer (dagger where it ran, else the paper's) saves "
-             "against PPO from scratch, means of the converged seeds. \u2265: the baseline did not meet the rule "
-             "within its budget, so the saving is a lower bound. The floor: the most any transfer can save "
+             "against PPO from scratch: the mean of the transfer's converged seeds against the mean of every "
+             "baseline seed. \u2265: a baseline seed did not meet the rule within its budget and counts at it, "
+             "so the saving is a lower bound. The floor: the most any transfer can save "
              "(its dataset plus 5 fine-tuning iterations). A row of dashes has no saving to give: one side "
              "has no result yet, or the transfer ran to its budget without meeting the rule.", "",
              "| world | sensor | seeds (baseline, transfer) | baseline env steps | method | transfer env steps | "
