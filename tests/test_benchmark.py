@@ -151,6 +151,17 @@ def test_the_ladder_plots_each_worlds_saving_and_a_baseline_out_of_budget_as_a_b
             if line.startswith("| hard |")]
     assert "| hard | depth | 1, 1 | not met in 2,000,000 | dagger | not met in 500,000 | - | - | - |" in rows
     assert "| hard | rgbd | 0, 1 | no result yet | dagger | 60,000 | - | - | - |" in rows
+    # Seeds of which one met the rule and one ran to its budget: every seed counts, at its budget where it
+    # ran out, so a mixed baseline's mean is a bound and a mixed transfer gives no saving (the mean of its
+    # converged seeds alone would flatter it).
+    _write(hard, [_result("baseline", "search-depth", 1, steps=1_000_000, env=world),
+                  _result("dagger", "search-rgb", 1, converged=False, steps=2_000_000, env=world)])
+    rows = [line for line in build_report(results, tmp_path / "REPORT.md").read_text().splitlines()
+            if line.startswith("| hard |")]
+    assert ("| hard | depth | 2, 1 | \u2265 1,500,000 (not met in 1 of 2 seeds) | dagger | not met in 500,000 "
+            "| - | - | - |") in rows
+    assert ("| hard | rgb | 2, 2 | \u2265 1,500,000 (not met in 1 of 2 seeds) | dagger | "
+            "\u2265 1,020,000 (not met in 1 of 2 seeds) | - | - | - |") in rows
     # A sensor with only its baseline so far names its world's method, dagger, not the paper's.
     medium = env_config("medium").to_dict()
     _write(tmp_path / "ladder" / "medium", [_result("baseline", "search-rgb", 0, steps=300_000, env=medium),

@@ -478,14 +478,16 @@ def transfer_method(task: str, runs) -> str:
 
 def ladder_point(level: str, sensor: str, runs) -> dict[str, Any] | None:
     """What the best transfer method (dagger where it ran, else the paper's) saves against PPO from
-    scratch for one sensor of one world, or None without both. A baseline that never met the rule
-    within its budget gives a lower bound (`bound`): its steps and seconds are the least it would take,
-    so a mean over seeds of which any ran to its budget is a bound too."""
+    scratch for one sensor of one world, or None without both or where a transfer seed ran to its
+    budget without meeting the rule (its mean would then flatter it: ladder_gap gives that row). A
+    baseline that never met the rule within its budget gives a lower bound (`bound`): its steps and
+    seconds are the least it would take, so a mean over seeds of which any ran to its budget is a bound
+    too."""
     task = SENSORS[sensor]
     base = runs("baseline", task)
     method = transfer_method(task, runs)
-    moved = [r for r in runs(method, task) if r["converged"]]
-    if not base or not moved:
+    moved = runs(method, task)
+    if not base or not moved or not all(r["converged"] for r in moved):
         return None
     bound = not all(r["converged"] for r in base)
     steps = statistics.fmean(r["timesteps"] for r in base)
@@ -504,7 +506,7 @@ def ladder_point(level: str, sensor: str, runs) -> dict[str, Any] | None:
 
 def ladder_gap(level: str, sensor: str, runs) -> str | None:
     """The table row of a world's sensor that ladder_point gives no saving for: which side has no result
-    yet, or ran to its budget without meeting the rule; None where nothing ran."""
+    yet, or in how many seeds it ran to its budget without meeting the rule; None where nothing ran."""
     task = SENSORS[sensor]
     method = transfer_method(task, runs)
     base, moved = runs("baseline", task), runs(method, task)
@@ -512,10 +514,15 @@ def ladder_gap(level: str, sensor: str, runs) -> str | None:
         return None
 
     def side(rs: list[dict]) -> str:
-        done = [r for r in rs if r["converged"]]
-        if done:
-            return f"{statistics.fmean(r['timesteps'] for r in done):,.0f}"
-        return f"not met in {statistics.fmean(r['timesteps'] for r in rs):,.0f}" if rs else "no result yet"
+        # Every seed counts, as in ladder_point: one that ran to its budget counts at it.
+        if not rs:
+            return "no result yet"
+        mean, met = statistics.fmean(r["timesteps"] for r in rs), sum(r["converged"] for r in rs)
+        if met == len(rs):
+            return f"{mean:,.0f}"
+        if not met:
+            return f"not met in {mean:,.0f}"
+        return f"\u2265 {mean:,.0f} (not met in {len(rs) - met} of {len(rs)} seeds)"
 
     return f"| {level} | {sensor} | {len(base)}, {len(moved)} | {side(base)} | {method} | {side(moved)} | - | - | - |"
 
@@ -535,11 +542,11 @@ def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
     lines = [f"## {title}", "", "Reproduce: `dronekt benchmark run --config LEVEL --results reports/ladder/LEVEL "
              "--runs runs/ladder/LEVEL --methods baseline dagger` (the default world's cells are the tables "
              "above). Per world and sensor: what the transfer (dagger where it ran, else the paper's) saves "
-             "against PPO from scratch: the mean of the transfer's converged seeds against the mean of every "
-             "baseline seed. \u2265: a baseline seed did not meet the rule within its budget and counts at it, "
+             "against PPO from scratch: the mean of every transfer seed against the mean of every baseline seed. "
+             "\u2265: a baseline seed did not meet the rule within its budget and counts at it, "
              "so the saving is a lower bound. The floor: the most any transfer can save "
              "(its dataset plus 5 fine-tuning iterations). A row of dashes has no saving to give: one side "
-             "has no result yet, or the transfer ran to its budget without meeting the rule.", "",
+             "has no result yet, or a transfer seed ran to its budget without meeting the rule.", "",
              "| world | sensor | seeds (baseline, transfer) | baseline env steps | method | transfer env steps | "
              "steps saved | seconds saved (CPU, else wall) | the floor's saving |",
              "|---|---|---|---|---|---|---|---|---|"]
