@@ -51,7 +51,9 @@ class Train:
     """PPO from scratch (or from --init's weights) until the stopping rule (source agent or baseline)."""
 
     task: Task
+    """navigation (the source task) or search-SENSOR (a target task, the baseline)"""
     seed: int = 0
+    """the run's seed (PPO's, and the block of training worlds it flies)"""
     out: str | None = None
     """run folder (default runs/source|baseline/TASK-CONFIG-sSEED)"""
     config: PresetName = "default"
@@ -72,6 +74,7 @@ class Train:
     """start from this run's policy and value weights (its task and network must be these), e.g. to train
     a source on past where it stopped; the optimiser starts afresh"""
     progress: bool = True
+    """a progress bar (on a terminal only)"""
 
     def run(self) -> None:
         from dronekt.pipeline.train import load_agent, train
@@ -99,6 +102,7 @@ class Evaluate:
     checkpoint: Pos[str]
     """a run folder or a model.zip"""
     episodes: int = 100
+    """episodes to fly, each in its own world"""
     deterministic: bool = False
     """argmax actions instead of sampling"""
     temperature: float = 1.0
@@ -112,6 +116,7 @@ class Evaluate:
     log: str | None = None
     """also write the flights as a dataset folder (the same format as collect)"""
     device: str = "auto"
+    """auto (a CUDA GPU for the CNNs where there is one, else the CPU), cpu or cuda[:N]"""
 
     def run(self) -> None:
         import json
@@ -162,6 +167,7 @@ class Collect:
     actor: str | None = None
     """a target-task run that flies instead, the source only labelling (a DAgger round)"""
     progress: bool = True
+    """a progress bar (on a terminal only)"""
 
     def run(self) -> None:
         from dronekt.pipeline.collect import collect
@@ -258,8 +264,10 @@ class Pretrain:
     dataset: tuple[str, ...]
     """dataset folder(s) of one world: a collection and its relabel (DAgger) rounds train together"""
     sensor: Sensor
+    """the target agent's camera: its observation of each logged state (depth, rgbd or rgb)"""
     settings: Flat[PretrainConfig] = PretrainConfig()
     seed: int = 0
+    """the seed of the weights' initialisation, the train/validation split and the relabel rounds"""
     out: str | None = None
     """run folder (default runs/pretrain/SENSOR-ARCH-sSEED)"""
     config: PresetName | None = None
@@ -278,6 +286,7 @@ class Pretrain:
     resume: bool = False
     """continue the killed run in --out from its last epoch's checkpoint, keeping its finished rounds"""
     progress: bool = True
+    """a progress bar (on a terminal only)"""
 
     def run(self) -> None:
         from dronekt.pipeline.pretrain import pretrain
@@ -302,6 +311,7 @@ class Finetune:
     pretrained: str
     """a `dronekt pretrain` run folder"""
     seed: int = 0
+    """the run's seed (PPO's, and the block of training worlds it flies)"""
     out: str | None = None
     """run folder (default runs/finetune/<pretrained run name>)"""
     sensor: Sensor | None = None
@@ -325,10 +335,13 @@ class Finetune:
     """PPO's advantages from a critic on the source's view (distance and bearing to the target), started from
     the source's value network (False: the paper's camera critic)"""
     device: str = "auto"
+    """auto (a CUDA GPU for the CNNs where there is one, else the CPU), cpu or cuda[:N]"""
     overwrite: bool = False
+    """replace the run already in --out (its folder is cleared first); without it, it is refused"""
     resume: bool = False
     """continue the killed run in --out from its last checkpoint"""
     progress: bool = True
+    """a progress bar (on a terminal only)"""
 
     def run(self) -> None:
         from dronekt.pipeline.finetune import finetune
@@ -359,6 +372,7 @@ class Viz:
     episodes: int = 3
     """rollout: episodes to fly (one recording, in sequence)"""
     deterministic: bool = False
+    """rollout: argmax actions instead of sampling"""
     title: str = ""
     """curves: figure title"""
     recording_id: str | None = None
@@ -402,7 +416,9 @@ class Rerun:
     out: str
     """the new run folder"""
     overwrite: bool = False
+    """replace what is already in --out"""
     progress: bool = True
+    """a progress bar (on a terminal only)"""
 
     def run(self) -> None:
         from dronekt.pipeline.rerun import rerun
@@ -424,7 +440,9 @@ class Benchmark:
     action: Pos[Literal["run", "status", "report"]]
     """run: the grid's missing runs; status: how far each run got; report: reports/REPORT.md"""
     seeds: int = 3
+    """seeds 0 to N-1 of each cell"""
     tasks: tuple[Task, ...] = BASELINE_TASKS
+    """the grid's tasks (navigation: its baseline only; a search task: its baseline and transfer cells)"""
     methods: tuple[Literal[METHODS], ...] = PAPER_METHODS  # type: ignore[valid-type]
     """this part of the grid (baselines do not depend on the transfer method; dagger goes beyond the paper)"""
     config: PresetName = "default"
@@ -480,7 +498,9 @@ class Bench:
     task: Task = "search-rgb"
     """ppo: the task whose update is timed"""
     config: PresetName = "default"
+    """env, ppo: the world preset"""
     steps: int = 2000
+    """env: steps per measurement"""
     json: bool = False
     """print one JSON object"""
 

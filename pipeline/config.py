@@ -85,12 +85,12 @@ class EnvConfig:
     """Difficulty and physics of one world. Every length is in metres, every angle in degrees."""
 
     room_size: float = 6.0  # side of the square room
-    wall_height: float = 2.5
-    n_pillars: int = 3
-    pillar_radius: float = 0.25
+    wall_height: float = 2.5  # of the room's walls and the partitions
+    n_pillars: int = 3  # round obstacles placed at random
+    pillar_radius: float = 0.25  # of each pillar
     n_distractors: int = 2  # boxes of the target's footprint in other colours, as tall as the walls
     n_partitions: int = 0  # interior wall segments that occlude the target (2 made navigation need > 500k steps)
-    partition_length: float = 2.5
+    partition_length: float = 2.5  # of each interior wall segment
     target_size: float = 0.6  # footprint side of the target (and distractor) boxes
     # The target is a low crate below the flight altitude; everything else stands floor to ceiling.
     # Depth cannot see colour: with distractors of the target's very shape (world 1) a depth agent
@@ -98,19 +98,19 @@ class EnvConfig:
     # from scratch still found the target in at most 24 % of episodes after 500k steps. A crate
     # seen from above, against the floor, is the one object whose top edge depth sees (world 3).
     box_height: float = 0.6  # the target box's height
-    distractor_height: float = 2.5
+    distractor_height: float = 2.5  # of the distractor boxes
     min_start_distance: float = 2.0  # from the drone's start to the target's centre
     max_steps: int = 200  # agent steps before truncation
     altitude: float = 1.0  # flight altitude above the floor
     forward_speed: float = 1.0  # m/s commanded by the forward actions
     yaw_rate: float = 90.0  # deg/s commanded by the yaw actions
-    agent_hz: int = 10
-    control_hz: int = 60
-    physics_hz: int = 240
+    agent_hz: int = 10  # actions per second (one env step each)
+    control_hz: int = 60  # the attitude controller's rate; must divide physics_hz
+    physics_hz: int = 240  # pybullet's step rate
     # Camera (forward, gimbal-levelled, 4:3 field of view like the paper's 640x480 sensor).
     fov_deg: float = 60.0  # vertical; horizontal is wider by the 4:3 aspect
     depth_range: float = 10.0  # far plane: depth maps linearly onto 0..255 over [0, depth_range]
-    image_size: int = 84
+    image_size: int = 84  # side of the square camera image, in pixels
     # Target-search observations are the last `frame_stack` images, oldest first, along the
     # channels. With one frame the source's turn towards an unseen target cannot be predicted
     # (zero-shot success 64 %, 300 episodes); with 3 the agent sees which way it turns (84 %).
@@ -227,19 +227,19 @@ class PPOConfig:
 
     n_envs: int = 8  # in subprocesses: more envs batch the policy's forward pass, which dominates rollouts
     n_steps: int = 512  # per env: one iteration = n_envs * n_steps = 4,096 env steps (RLlib's default batch)
-    batch_size: int = 256
-    n_epochs: int = 4
-    learning_rate: float = 3e-4
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    clip_range: float = 0.2
-    ent_coef: float = 0.01
-    vf_coef: float = 0.5
-    max_grad_norm: float = 0.5
+    batch_size: int = 256  # minibatch size of the update
+    n_epochs: int = 4  # passes over each rollout in the update
+    learning_rate: float = 3e-4  # Adam's, constant
+    gamma: float = 0.99  # discount factor
+    gae_lambda: float = 0.95  # GAE's lambda (bias against variance of the advantages)
+    clip_range: float = 0.2  # PPO's clip of the probability ratio
+    ent_coef: float = 0.01  # weight of the entropy bonus in the loss
+    vf_coef: float = 0.5  # weight of the value loss
+    max_grad_norm: float = 0.5  # gradient norm clipped to this
     target_kl: float | None = None  # stop an update's epochs early past this KL (SB3's target_kl)
-    success_threshold: float = 0.9
+    success_threshold: float = 0.9  # the stopping rule: an iteration's success rate at or above this
     patience: int = 5  # consecutive iterations at or above the threshold
-    max_steps: int = 1_000_000
+    max_steps: int = 1_000_000  # env step budget: the run stops here, not converged, if the rule is not met
     share_features: bool = False  # one CNN for the actor and the critic (False: two, as the paper's psi and phi)
 
     def __post_init__(self) -> None:
@@ -280,23 +280,23 @@ class PretrainConfig:
     MSE losses and early stopping, with the learning-rate schedule), the saved policy's temperature,
     the relabel rounds beyond the paper (0: the paper's Phase 2) and the evaluation after it."""
 
-    arch: Arch = "nature_cnn"
-    max_epochs: int = 1000
+    arch: Arch = "nature_cnn"  # the target's CNN (impala: IMPALA's deeper residual CNN)
+    max_epochs: int = 1000  # upper bound on the fit's epochs (early stopping ends it first)
     patience: int = 30  # the paper's early stopping on the validation loss
-    min_delta: float = MIN_DELTA
-    learning_rate: float = LEARNING_RATE
-    batch_size: int = 256
+    min_delta: float = MIN_DELTA  # the least fall of the validation loss that resets the patience
+    learning_rate: float = LEARNING_RATE  # Adam's peak rate (the paper's alpha)
+    batch_size: int = 256  # samples per minibatch
     # "auto": bfloat16 autocast where the device computes in it natively (a CUDA GPU that supports it, a CPU
     # with AVX512-BF16 or AMX: 2.4x faster there), else float32, since a CPU without them emulates bfloat16
     # 9-15x slower than float32 (docs/phase2.md, "Precision"). Or either by name.
     precision: Literal["auto", "bf16-mixed", "32-true"] = "auto"
     temperature: float = 1.0  # the saved policy samples from softmax(logits / T)
-    lr_schedule: Literal["cosine", "constant"] = LR_SCHEDULE
-    warmup_epochs: int = WARMUP_EPOCHS
-    schedule_epochs: int = SCHEDULE_EPOCHS
+    lr_schedule: Literal["cosine", "constant"] = LR_SCHEDULE  # cosine: warm up, anneal to 0; constant: the paper's
+    warmup_epochs: int = WARMUP_EPOCHS  # cosine: epochs of linear warm-up to the peak rate
+    schedule_epochs: int = SCHEDULE_EPOCHS  # cosine: the epoch where the rate reaches 0 and the fit ends
     accelerator: Literal["auto", "cpu", "gpu", "cuda"] = "auto"  # Lightning's: a GPU where there is one
     rounds: int = 0  # relabel rounds (DAgger) after the fit
-    round_episodes: int = 100
+    round_episodes: int = 100  # episodes the target agent flies in each relabel round
     round_epochs: int = 10  # each round's cosine schedule
     round_beta: float = 0.0  # the chance that a round's step is flown by the source (CollectConfig.beta)
     # Round k's chance is round_beta x round_beta_decay^(k-1): both at p give Ross et al.'s beta_i = p^(i-1),
@@ -350,7 +350,7 @@ class CollectConfig:
     its bytes (episodes, world seeds, how actions are drawn, shards). The processes that fly them
     (`workers`, Ray) are not among them: every episode has its own world seed."""
 
-    episodes: int = 300
+    episodes: int = 300  # episodes to fly, each in its own world
     seed: int = 0  # selects the block of collection world seeds (a seed's 100,000)
     round_index: int = 0  # with an actor: relabel round k (1-9) flies the k-th block of its seeds
     deterministic: bool = False  # the flying agent's argmax instead of a sample of its policy

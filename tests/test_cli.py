@@ -46,6 +46,33 @@ def test_help_and_unknown_flags_are_exit_codes_not_exceptions(capsys):
     assert main(["train", "--task", "navigation", "--set", "room_size=5"]) == 2  # the flag before tyro
 
 
+def test_every_flag_of_every_command_has_help_of_its_own():
+    # tyro takes each flag's help from its field's docstring or comment; a field without one shows only
+    # its default in --help, and a copied comment tells two flags apart by nothing. The argparse parser
+    # is read, not the rendered help, which rich wraps to the terminal's width.
+    import argparse
+    import collections
+    import warnings
+
+    import tyro.extras
+
+    from dronekt.pipeline.cli import COMMANDS, defaults
+
+    preset = defaults("default")
+    for name, cls in COMMANDS.items():
+        with warnings.catch_warnings():  # get_parser is deprecated in tyro 1.0, but still the parser tyro.cli runs
+            warnings.simplefilter("ignore", DeprecationWarning)
+            parser = tyro.extras.get_parser(cls, default=preset.get(name, tyro.MISSING))
+        texts = collections.Counter()
+        for action in parser._actions:
+            if isinstance(action, argparse._HelpAction):
+                continue
+            text = re.sub(r"\((default|required|fixed)[^)]*\)", "", action.help or "").strip()
+            assert text, f"dronekt {name} {'/'.join(action.option_strings) or action.dest}: no help text"
+            texts[text] += 1
+        assert not [t for t, n in texts.items() if n > 1], f"dronekt {name}: flags that share a help text"
+
+
 def test_a_run_folder_of_the_wrong_kind_is_one_line_that_names_it(tmp_path, capsys):
     run = tmp_path / "baseline"
     run.mkdir()
