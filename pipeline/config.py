@@ -85,7 +85,7 @@ class EnvConfig:
     """Difficulty and physics of one world. Every length is in metres, every angle in degrees."""
 
     room_size: float = 6.0  # side of the square room
-    wall_height: float = 2.5  # of the room's walls and the partitions
+    wall_height: float = 2.5  # of the walls, pillars and partitions (floor to ceiling)
     n_pillars: int = 3  # round obstacles placed at random
     pillar_radius: float = 0.25  # of each pillar
     n_distractors: int = 2  # boxes of the target's footprint in other colours, as tall as the walls
