@@ -105,7 +105,7 @@ class EnvConfig:
     forward_speed: float = 1.0  # m/s commanded by the forward actions
     yaw_rate: float = 90.0  # deg/s commanded by the yaw actions
     agent_hz: int = 10  # actions per second (one env step each)
-    control_hz: int = 60  # the attitude controller's rate; must divide physics_hz
+    control_hz: int = 60  # the onboard (cascaded) controller's rate; must divide physics_hz
     physics_hz: int = 240  # pybullet's step rate
     # Camera (forward, gimbal-levelled, 4:3 field of view like the paper's 640x480 sensor).
     fov_deg: float = 60.0  # vertical; horizontal is wider by the 4:3 aspect
