@@ -75,6 +75,7 @@ def test_report_means_spreads_reductions_and_missing_cells(tmp_path):
     assert "| s0: 1,000 (-), s1: 3,000 (25 %), s2: 9,999 (-) |" in text  # per seed, with the hypervisor's share
     for fig in ("fig2_baseline.png", "fig3_finetune.png", "fig4_seconds.png"):
         assert (tmp_path / fig).is_file() and f"]({fig})" in text
+    assert "Fig. 6" not in text  # no ladder beside these results: no hardest world to draw
     def runs(method, task):
         return [r for r in load_results(results) if (r["method"], r["task"]) == (method, task)]
 
@@ -136,6 +137,9 @@ def test_the_ladder_plots_each_worlds_saving_and_a_baseline_out_of_budget_as_a_b
     assert rows[1].startswith("| hard | rgb | 1, 1 | \u2265 2,000,000 | dagger | 40,000 | \u2265 98.0 % | "
                               "\u2265 98.0 % (CPU) |")
     assert (tmp_path / "fig5_ladder.png").stat().st_size > 10_000
+    # Fig. 6: the curves of the hardest world that ran, not the default world's.
+    assert "## Fig. 6: world `hard`, the top of the ladder" in text and "](fig6_ladder_curves.png)" in text
+    assert (tmp_path / "fig6_ladder_curves.png").stat().st_size > 10_000
     # A second baseline seed that met the rule: the mean over both seeds is still a bound, 1 - 40,000 / 1.5M.
     _write(hard, [_result("baseline", "search-rgb", 1, steps=1_000_000, seconds=10_000, cpu_seconds=20_000,
                           env=world)])

@@ -1,5 +1,6 @@
 """reports/REPORT.md: the paper's Tables 1-6 and Figs. 2-3, a Fig. 4 of seconds, from reports/results/*.json,
-and a Fig. 5 of the saving against difficulty, from those and reports/ladder/LEVEL/*.json.
+a Fig. 5 of the saving against difficulty, from those and reports/ladder/LEVEL/*.json, and a Fig. 6 of
+the hardest world's curves.
 
 Nothing in the report is typed by hand: every figure comes from a result file, and a cell
 without a finished run says so.
@@ -163,10 +164,11 @@ def fig2_baseline(runs, folder: Path) -> list[str]:
     return [f"## {title}", "", f"![{title}](fig2_baseline.png)", ""]
 
 
-def fig3_transfer(runs, folder: Path) -> list[str]:
-    """Fig. 3: baseline and proposed method on one axis of env steps, the proposed runs' fine-tuning
-    shifted right by their Phase 1 dataset, so that the gap between the curves is the saving."""
-    title = "Fig. 3: from scratch against the transfer, in env steps"
+def fig3_transfer(runs, folder: Path, title: str = "Fig. 3: from scratch against the transfer, in env steps",
+                  name: str = "fig3_finetune.png") -> list[str]:
+    """Fig. 3: baseline and transfer methods on one axis of env steps, the transfer runs' fine-tuning
+    shifted right by their dataset, so that the gap between the curves is the saving. The ladder's
+    hardest world gets the same figure (Fig. 6)."""
     present = [s for s in SENSORS if any(runs(m, SENSORS[s]) for m in TRANSFER)]
     if not present:
         return [f"## {title}", "", "missing: no result files yet", ""]
@@ -192,11 +194,11 @@ def fig3_transfer(runs, folder: Path) -> list[str]:
     handles = {label: h for ax in axes[0] for h, label in zip(*ax.get_legend_handles_labels())}
     fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=2, fontsize=7, frameon=False)
     fig.tight_layout(rect=(0, 0.08, 1, 1))  # the legend below the panels, off the curves
-    fig.savefig(folder / "fig3_finetune.png")
+    fig.savefig(folder / name)
     plt.close(fig)
     return [f"## {title}", "", "One line per seed. The transfer's curve starts after its dataset (the thick "
-            "segment on the axis: the env steps of Phase 1); what it saves is the distance between the curves "
-            "where each reaches the rule.", "", f"![{title}](fig3_finetune.png)", ""]
+            "segment on the axis: the env steps of Phase 1 and of any relabel rounds); what it saves is the "
+            "distance between the curves where each reaches the rule.", "", f"![{title}]({name})", ""]
 
 
 PHASES = [("collect_seconds", "Phase 1: the source collects the dataset", "tab:green"),
@@ -625,6 +627,10 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
     lines = (header(rs, results) + table1(runs) + table2(rs, runs, transfer_rows) + floor_table(runs, transfer_rows)
              + table3(runs) + table4(runs) + table5(transfer_rows) + table6(transfer_rows)
              + fig2_baseline(runs, out.parent) + fig3_transfer(runs, out.parent) + fig4_seconds(runs, out.parent)
-             + ladder_section(load_ladder(results, ladder or Path(results).parent / "ladder"), out.parent))
+             + ladder_section(levels := load_ladder(results, ladder or Path(results).parent / "ladder"), out.parent))
+    if (top := list(levels)[-1]) != "default":  # the curves behind the ladder's hardest point
+        lines += fig3_transfer(grid_runs(levels[top]), out.parent, name="fig6_ladder_curves.png",
+                               title=f"Fig. 6: world `{top}`, the top of the ladder: from scratch against the "
+                                     "transfer, in env steps")
     out.write_text("\n".join(lines) + "\n")
     return out
