@@ -624,10 +624,11 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
     # (sensor, row label, that method's runs): "depth" is the paper's method, "depth, dagger" ours.
     transfer_rows = [(sensor, sensor if m == "proposed" else f"{sensor}, {m}", runs(m, SENSORS[sensor]))
                      for sensor in SENSORS for m in shown]
+    levels = load_ladder(results, ladder or Path(results).parent / "ladder")
     lines = (header(rs, results) + table1(runs) + table2(rs, runs, transfer_rows) + floor_table(runs, transfer_rows)
              + table3(runs) + table4(runs) + table5(transfer_rows) + table6(transfer_rows)
              + fig2_baseline(runs, out.parent) + fig3_transfer(runs, out.parent) + fig4_seconds(runs, out.parent)
-             + ladder_section(levels := load_ladder(results, ladder or Path(results).parent / "ladder"), out.parent))
+             + ladder_section(levels, out.parent))
     if (top := list(levels)[-1]) != "default":  # the curves behind the ladder's hardest point
         lines += fig3_transfer(grid_runs(levels[top]), out.parent, name="fig6_ladder_curves.png",
                                title=f"Fig. 6: world `{top}`, the top of the ladder: from scratch against the "
