@@ -601,10 +601,10 @@ def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
     return lines + ["", f"![{title}](fig5_ladder.png)", ""]
 
 
-def load_ladder(results: str | Path, ladder: str | Path) -> dict[str, list[dict]]:
-    """The ladder's result files by world: the default world's from `results`, each other level's from
+def load_ladder(default: list[dict], ladder: str | Path) -> dict[str, list[dict]]:
+    """The ladder's result files by world: the default world's (already loaded), each other level's from
     `ladder/LEVEL/`, easiest first (config.LADDER); each folder must hold one world."""
-    levels = {"default": load_results(results)}
+    levels = {"default": default}
     for level in LADDER[1:]:
         if (Path(ladder) / level).is_dir():
             levels[level] = load_results(Path(ladder) / level)
@@ -624,7 +624,7 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
     # (sensor, row label, that method's runs): "depth" is the paper's method, "depth, dagger" ours.
     transfer_rows = [(sensor, sensor if m == "proposed" else f"{sensor}, {m}", runs(m, SENSORS[sensor]))
                      for sensor in SENSORS for m in shown]
-    levels = load_ladder(results, ladder or Path(results).parent / "ladder")
+    levels = load_ladder(rs, ladder or Path(results).parent / "ladder")
     lines = (header(rs, results) + table1(runs) + table2(rs, runs, transfer_rows) + floor_table(runs, transfer_rows)
              + table3(runs) + table4(runs) + table5(transfer_rows) + table6(transfer_rows)
              + fig2_baseline(runs, out.parent) + fig3_transfer(runs, out.parent) + fig4_seconds(runs, out.parent)
