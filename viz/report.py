@@ -360,7 +360,7 @@ def dagger_settings(dagger: list[dict]) -> str:
         rs = [r for r in dagger if r["task"] == task]
         if not rs:
             continue
-        parts = {f"{len(r.get('rounds', []))} round(s)" for r in rs}
+        parts = {f"{len(r['rounds'])} round(s)" if r.get("rounds") else "no round" for r in rs}
         parts |= {f"critic warm-up {r['critic_warmup']}" for r in rs if r.get('critic_warmup')}
         parts |= {f"images shifted by up to {r['pretrain_shift']} px, its own round 0" for r in rs
                   if r.get("pretrain_shift")}
