@@ -433,7 +433,7 @@ DAGGER: dict[str, Any] = {"pretrain": dict(temperature=0.5, rounds=1, round_epis
 # Phase 2's settings per sensor, over DAGGER's: shifting RGB's training images by up to 4 pixels lifted
 # its agent from 85 to 90 % before any round (seed 0, the same dataset and evaluation worlds; docs/dagger.md,
 # "Shifted images for RGB"). Its round 0 is then its own fit, not the paper's. RGB-D flies no round: its paper's
-# fit already succeeds 92-94 %, and the round's flight and fit cost more seconds than Phase 3 saved
+# fit already succeeds 92-93 %, and the round's flight and fit cost more seconds than Phase 3 saved
 # (world 3, 3 seeds: docs/dagger.md, "RGB-D without the round"; the ladder's RGB-D cells flew it).
 DAGGER_PRETRAIN: dict[str, dict[str, Any]] = {"rgb": dict(shift=4), "rgbd": dict(rounds=0)}
 # Phase 3's aids per sensor, over DAGGER's: none. Annealing T back to 1 halved RGB's Phase 3 when its agents

@@ -340,7 +340,7 @@ def test_a_finished_folder_from_before_a_setting_existed_is_reused_at_its_old_be
 def test_dagger_shifts_rgbs_images_and_fits_its_round_0_itself_there():
     # Shifted images lifted RGB's agent (docs/dagger.md); depth and RGB-D keep the paper's fit as round 0.
     assert pretrain_settings("default", "dagger", "rgb").shift == 4
-    # RGB-D's paper's fit flies 92-94 %: its round cost more seconds than it saved, so it flies none.
+    # RGB-D's paper's fit flies 92-93 %: its round cost more seconds than it saved, so it flies none.
     assert pretrain_settings("default", "dagger", "rgbd").rounds == 0
     assert pretrain_settings("default", "dagger", "depth").rounds == DAGGER["pretrain"]["rounds"] >= 1
     for sensor in ("depth", "rgbd", "rgb"):
