@@ -55,7 +55,7 @@ def with_changes(settings: Any, changes: dict[str, Any], what: str) -> Any:
     return dataclasses.replace(settings, **changes)
 
 
-GAP_LABELS = ("source", "marginal")  # PretrainConfig.gap_labels
+GAP_LABELS = ("source", "marginal", "search")  # PretrainConfig.gap_labels
 
 
 def check_shift(value: Any) -> int:
@@ -303,9 +303,11 @@ class PretrainConfig:
     # round 0 being their first, expert-only iteration; 1 keeps one beta for every round
     round_beta_decay: float = 1.0
     gap_weight: float = 1.0  # policy-loss weight of relabelled states whose frames never show the target
-    # The policy labels of states whose frames never show the target: the source's own ("source"), or
-    # ("marginal") its action distribution averaged over the target's bearing, which the student cannot see
-    gap_labels: Literal["source", "marginal"] = "source"
+    # The policy labels of states whose frames never show the target: the source's own ("source"),
+    # ("marginal") its action distribution averaged over the target's bearing, which the student cannot see,
+    # or ("search") the source's with the target put a quarter turn to the left (SEARCH_BEARING): one
+    # sweep that the student's frames can tell, round the obstacles the source sees
+    gap_labels: Literal["source", "marginal", "search"] = "source"
     # Training images moved by up to this many pixels each way, the edge rows repeated (DrQ's random
     # shift, Kostrikov et al. 2020), a new shift per sample and batch; 0 is the paper's fit
     shift: int = 0

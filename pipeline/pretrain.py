@@ -116,7 +116,8 @@ class TransferDataModule(L.LightningDataModule):
     `gap_weight` weighs the policy loss of relabelled samples whose frames never show the target:
     there the source turns towards a target the student cannot see (the imitation gap).
     `gap_labels` "marginal" replaces the policy labels of every such sample by the source's action
-    distribution averaged over the target's bearing (marginal_logits); "source" keeps its own.
+    distribution averaged over the target's bearing (marginal_logits), "search" by the source's logits
+    with the target a quarter turn to the left (search_logits); "source" keeps its own.
     `depth_grid` adds to each batch the source's coarse depth grid of each sample's state (the
     auxiliary target of PretrainConfig.depth_aux).
     """
@@ -203,7 +204,7 @@ class TransferDataModule(L.LightningDataModule):
             stacks.append(stack + offset)
             logits.append(f.logits)
             values.append(f.value)
-            if self.gap_labels == "marginal" or self.depth_grid:  # the source's views
+            if self.gap_labels != "source" or self.depth_grid:  # the source's views
                 nav.append(f.source_obs)
             is_val.append(np.isin(f.episode, val_episodes))
             offset += len(f.episode)
@@ -215,11 +216,12 @@ class TransferDataModule(L.LightningDataModule):
         self.weight = torch.where(self.relabel & ~self.seen, self.gap_weight, 1.0).float()
         # the source's view opens with its depth grid over [0, 1] (views.nav_view)
         self.grid = torch.from_numpy(np.concatenate(nav)[:, :math.prod(NAV_GRID)]) if self.depth_grid else None
-        if self.gap_labels == "marginal":
+        if self.gap_labels != "source":
             hidden = ~self.seen
             source, _ = load_agent(dataset_source(self.datasets[0]))
-            self.logits[hidden] = torch.from_numpy(marginal_logits(source, np.concatenate(nav)[hidden.numpy()],
-                                                                   self.logits[hidden].numpy()))
+            relabel = marginal_logits if self.gap_labels == "marginal" else search_logits
+            self.logits[hidden] = torch.from_numpy(relabel(source, np.concatenate(nav)[hidden.numpy()],
+                                                           self.logits[hidden].numpy()))
         val = np.concatenate(is_val)
         self.train_rows = torch.from_numpy(np.flatnonzero(~val))
         self.val_rows = torch.from_numpy(np.flatnonzero(val))
@@ -273,6 +275,26 @@ def marginal_logits(source, nav: np.ndarray, logits: np.ndarray, bearings: int =
         p = torch.softmax(lg.float(), -1).view(len(x), bearings, -1).mean(1)
         out[start:start + 2048] = p.clamp_min(1e-8).log().numpy()
     return out - out.mean(-1, keepdims=True) + logits.mean(-1, keepdims=True)
+
+
+# The target's bearing over pi that search labels assume: a quarter turn to the left, out of the camera's
+# 60 degrees, where the source turns left in place or flying (forward_left / yaw_left on 91 % of RGB seed 1's
+# hidden states, against 46 % left and 38 % right turns of its own labels there).
+SEARCH_BEARING = 0.5
+
+
+def search_logits(source, nav: np.ndarray, logits: np.ndarray, bearing: float = SEARCH_BEARING) -> np.ndarray:
+    """(N, A) logits of the source at each state of `nav` (its views) with the target's bearing set to
+    `bearing`: where the student cannot see the target, one consistent sweep that its frames can tell,
+    instead of turns towards a bearing they cannot. `logits` (the source's own) only gives the shape."""
+    x = nav.copy()
+    x[:, -1] = bearing  # the view's last entry is the bearing (views.nav_view)
+    out = np.empty_like(logits)
+    for start in range(0, len(x), 4096):
+        with torch.no_grad():
+            lg, _ = logits_and_value(source.policy, torch.from_numpy(x[start:start + 4096]))
+        out[start:start + 4096] = lg.float().numpy()
+    return out
 
 
 def build_policy(task: str, cfg: EnvConfig, arch: str, seed: int, share_features: bool = False):

@@ -23,12 +23,14 @@ from dronekt.pipeline.policies import logits_and_value
 from dronekt.pipeline.pretrain import (
     EARLIER,
     METRICS,
+    SEARCH_BEARING,
     PretrainModule,
     RunState,
     TransferDataModule,
     keep_metrics,
     marginal_logits,
     pretrain,
+    search_logits,
     val_losses,
 )
 from dronekt.pipeline.runinfo import SEED_BASE
@@ -224,6 +226,29 @@ def test_marginal_labels_are_the_sources_actions_averaged_over_the_bearing(tiny_
                        atol=1e-5)
     with pytest.raises(ValueError, match="gap_labels"):
         TransferDataModule(tiny_dataset, "depth", gap_labels="mean")
+
+
+def test_search_labels_are_the_sources_actions_with_the_target_a_quarter_turn_left(tiny_dataset, tiny_source):
+    source, _ = load_agent(tiny_source)
+    plain = TransferDataModule(tiny_dataset, "depth")
+    dm = TransferDataModule(tiny_dataset, "depth", gap_labels="search")
+    plain.setup(), dm.setup()
+    hidden = ~dm.seen
+    assert hidden.any() and dm.seen.any()
+    assert torch.equal(dm.logits[dm.seen], plain.logits[dm.seen])  # where the target shows: the source's own
+    assert not torch.allclose(dm.logits[hidden], plain.logits[hidden])
+    # By hand for one hidden state: the source's logits with the bearing entry at SEARCH_BEARING.
+    row = int(hidden.nonzero()[0, 0])
+    nav = Dataset(tiny_dataset).load().source_obs[row].copy()
+    nav[-1] = SEARCH_BEARING
+    with torch.no_grad():
+        expected = logits_and_value(source.policy, torch.from_numpy(nav[None]))[0][0]
+    assert torch.allclose(dm.logits[row], expected.float(), atol=1e-5)
+    # The label cannot tell where the target is: any bearing in the source's view gives the same.
+    turned = Dataset(tiny_dataset).load().source_obs[row][None].copy()
+    turned[0, -1] = -turned[0, -1] + 0.3
+    assert np.allclose(search_logits(source, turned, plain.logits[row][None].numpy()), dm.logits[row].numpy(),
+                       atol=1e-5)
 
 
 def test_target_in_view_agrees_with_the_bearing(tiny_dataset):
