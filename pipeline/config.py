@@ -437,7 +437,11 @@ DAGGER: dict[str, Any] = {"pretrain": dict(temperature=0.5, rounds=1, round_epis
 # "Shifted images for RGB"). Its round 0 is then its own fit, not the paper's. RGB-D flies no round: its paper's
 # fit already succeeds 92-93 %, and the round's flight and fit cost more seconds than Phase 3 saved
 # (world 3, 3 seeds: docs/dagger.md, "RGB-D without the round"; the ladder's RGB-D cells flew it).
-DAGGER_PRETRAIN: dict[str, dict[str, Any]] = {"rgb": dict(shift=4), "rgbd": dict(rounds=0)}
+# RGB's states that hide the target take search labels, its round's too (gap weight 1): its agent of seed 1
+# then met the rule in 5 iterations with 3 of 3 fine-tuning seeds, against 8-11 in every fine-tuning with the
+# source's labels (docs/dagger.md, "Search labels for the hidden target").
+DAGGER_PRETRAIN: dict[str, dict[str, Any]] = {"rgb": dict(shift=4, gap_labels="search", gap_weight=1.0),
+                                              "rgbd": dict(rounds=0)}
 # Phase 3's aids per sensor, over DAGGER's: none. Annealing T back to 1 halved RGB's Phase 3 when its agents
 # started at 64-80 %; from the better teacher (86-90 %) it took 10.75 iterations against 9.75 without (4 seeds).
 DAGGER_FINETUNE: dict[str, dict[str, Any]] = {}
