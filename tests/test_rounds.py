@@ -201,18 +201,24 @@ def test_the_gap_weight_drops_relabelled_states_that_hide_the_target(round_run, 
         TransferDataModule(paths, "depth", gap_weight=-1.0)
 
 
-def test_marginal_labels_are_the_sources_actions_averaged_over_the_bearing(tiny_dataset, tiny_source):
-    source, _ = load_agent(tiny_source)
-    plain = TransferDataModule(tiny_dataset, "depth")
-    dm = TransferDataModule(tiny_dataset, "depth", gap_labels="marginal")
+def relabelled_gap(dataset, gap_labels: str):
+    """The fit's data with the source's labels and with `gap_labels`, the first state whose frames hide the
+    target, and the source's view of it; checks that only the labels of such states changed."""
+    plain = TransferDataModule(dataset, "depth")
+    dm = TransferDataModule(dataset, "depth", gap_labels=gap_labels)
     plain.setup(), dm.setup()
     hidden = ~dm.seen
     assert hidden.any() and dm.seen.any()
     assert torch.equal(dm.logits[dm.seen], plain.logits[dm.seen])  # where the target shows: the source's own
     assert not torch.allclose(dm.logits[hidden], plain.logits[hidden])
-    # By hand for one hidden state: the mean of the source's softmax over 36 bearings around the drone.
     row = int(hidden.nonzero()[0, 0])
-    nav = Dataset(tiny_dataset).load().source_obs[row]
+    return plain, dm, row, Dataset(dataset).load().source_obs[row].copy()
+
+
+def test_marginal_labels_are_the_sources_actions_averaged_over_the_bearing(tiny_dataset, tiny_source):
+    source, _ = load_agent(tiny_source)
+    plain, dm, row, nav = relabelled_gap(tiny_dataset, "marginal")
+    # By hand for one hidden state: the mean of the source's softmax over 36 bearings around the drone.
     views = np.repeat(nav[None], 36, 0)
     views[:, -1] = np.arange(36) / 18 - 1
     with torch.no_grad():
@@ -230,23 +236,15 @@ def test_marginal_labels_are_the_sources_actions_averaged_over_the_bearing(tiny_
 
 def test_search_labels_are_the_sources_actions_with_the_target_a_quarter_turn_left(tiny_dataset, tiny_source):
     source, _ = load_agent(tiny_source)
-    plain = TransferDataModule(tiny_dataset, "depth")
-    dm = TransferDataModule(tiny_dataset, "depth", gap_labels="search")
-    plain.setup(), dm.setup()
-    hidden = ~dm.seen
-    assert hidden.any() and dm.seen.any()
-    assert torch.equal(dm.logits[dm.seen], plain.logits[dm.seen])  # where the target shows: the source's own
-    assert not torch.allclose(dm.logits[hidden], plain.logits[hidden])
+    plain, dm, row, nav = relabelled_gap(tiny_dataset, "search")
+    # The label cannot tell where the target is: any bearing in the source's view gives the same.
+    turned = nav.copy()[None]
+    turned[0, -1] = -turned[0, -1] + 0.3
     # By hand for one hidden state: the source's logits with the bearing entry at SEARCH_BEARING.
-    row = int(hidden.nonzero()[0, 0])
-    nav = Dataset(tiny_dataset).load().source_obs[row].copy()
     nav[-1] = SEARCH_BEARING
     with torch.no_grad():
         expected = logits_and_value(source.policy, torch.from_numpy(nav[None]))[0][0]
     assert torch.allclose(dm.logits[row], expected.float(), atol=1e-5)
-    # The label cannot tell where the target is: any bearing in the source's view gives the same.
-    turned = Dataset(tiny_dataset).load().source_obs[row][None].copy()
-    turned[0, -1] = -turned[0, -1] + 0.3
     assert np.allclose(search_logits(source, turned, plain.logits[row][None].numpy()), dm.logits[row].numpy(),
                        atol=1e-5)
 
