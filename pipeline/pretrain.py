@@ -219,9 +219,10 @@ class TransferDataModule(L.LightningDataModule):
         if self.gap_labels != "source":
             hidden = ~self.seen
             source, _ = load_agent(dataset_source(self.datasets[0]))
-            relabel = marginal_logits if self.gap_labels == "marginal" else search_logits
-            self.logits[hidden] = torch.from_numpy(relabel(source, np.concatenate(nav)[hidden.numpy()],
-                                                           self.logits[hidden].numpy()))
+            views = np.concatenate(nav)[hidden.numpy()]
+            labels = (marginal_logits(source, views, self.logits[hidden].numpy()) if self.gap_labels == "marginal"
+                      else search_logits(source, views))
+            self.logits[hidden] = torch.from_numpy(labels)
         val = np.concatenate(is_val)
         self.train_rows = torch.from_numpy(np.flatnonzero(~val))
         self.val_rows = torch.from_numpy(np.flatnonzero(val))
@@ -283,18 +284,15 @@ def marginal_logits(source, nav: np.ndarray, logits: np.ndarray, bearings: int =
 SEARCH_BEARING = 0.5
 
 
-def search_logits(source, nav: np.ndarray, logits: np.ndarray, bearing: float = SEARCH_BEARING) -> np.ndarray:
+def search_logits(source, nav: np.ndarray, bearing: float = SEARCH_BEARING) -> np.ndarray:
     """(N, A) logits of the source at each state of `nav` (its views) with the target's bearing set to
     `bearing`: where the student cannot see the target, one consistent sweep that its frames can tell,
-    instead of turns towards a bearing they cannot. `logits` (the source's own) only gives the shape."""
+    instead of turns towards a bearing they cannot. One batch: the source is a small MLP."""
     x = nav.copy()
     x[:, -1] = bearing  # the view's last entry is the bearing (views.nav_view)
-    out = np.empty_like(logits)
-    for start in range(0, len(x), 4096):
-        with torch.no_grad():
-            lg, _ = logits_and_value(source.policy, torch.from_numpy(x[start:start + 4096]))
-        out[start:start + 4096] = lg.float().numpy()
-    return out
+    with torch.no_grad():
+        logits, _ = logits_and_value(source.policy, torch.from_numpy(x))
+    return logits.float().numpy()
 
 
 def build_policy(task: str, cfg: EnvConfig, arch: str, seed: int, share_features: bool = False):

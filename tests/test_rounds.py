@@ -236,7 +236,7 @@ def test_marginal_labels_are_the_sources_actions_averaged_over_the_bearing(tiny_
 
 def test_search_labels_are_the_sources_actions_with_the_target_a_quarter_turn_left(tiny_dataset, tiny_source):
     source, _ = load_agent(tiny_source)
-    plain, dm, row, nav = relabelled_gap(tiny_dataset, "search")
+    _, dm, row, nav = relabelled_gap(tiny_dataset, "search")
     # The label cannot tell where the target is: any bearing in the source's view gives the same.
     turned = nav.copy()[None]
     turned[0, -1] = -turned[0, -1] + 0.3
@@ -245,8 +245,7 @@ def test_search_labels_are_the_sources_actions_with_the_target_a_quarter_turn_le
     with torch.no_grad():
         expected = logits_and_value(source.policy, torch.from_numpy(nav[None]))[0][0]
     assert torch.allclose(dm.logits[row], expected.float(), atol=1e-5)
-    assert np.allclose(search_logits(source, turned, plain.logits[row][None].numpy()), dm.logits[row].numpy(),
-                       atol=1e-5)
+    assert np.allclose(search_logits(source, turned), dm.logits[row].numpy(), atol=1e-5)
 
 
 def test_target_in_view_agrees_with_the_bearing(tiny_dataset):
