@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import time
 
@@ -148,17 +149,24 @@ def _gather_4d(dm, rows):
 
 def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs=None) -> dict:
     """Seconds to load a dataset, then per sensor and architecture the training samples/s of whole
-    Phase 2 steps (batch gather, forward, backward, Adam), alternated: "old" (the 4-D gather, bf16),
-    "new" (TransferDataModule.batch, bf16) and the new gather in float32; the seconds of one epoch
-    at the new gather's rates; and the precision Phase 2's "auto" picks on this CPU. What an epoch
-    costs, times the epochs early stopping runs, is Phase 2's seconds."""
+    Phase 2 steps (batch gather, forward, backward, Adam), alternated, in the precision Phase 2's
+    "auto" picks on this CPU: "old" (the 4-D gather), "new" (TransferDataModule.batch) and "shift"
+    (the same, each sample moved by up to config.DAGGER_PRETRAIN's RGB shift, as dagger's RGB fit
+    trains); where that precision is bfloat16, the new gather in float32 too (a CPU without native
+    bfloat16 emulates it an order of magnitude slower: docs/phase2.md, "Precision"). Then the
+    seconds of one epoch at the new gather's and the shift's rates. What an epoch costs, times the
+    epochs early stopping runs, is Phase 2's seconds."""
     import torch
 
-    from dronekt.pipeline.config import SENSORS, PretrainConfig
+    from dronekt.pipeline.config import DAGGER_PRETRAIN, SENSORS, PretrainConfig
     from dronekt.pipeline.policies import ARCHS
     from dronekt.pipeline.pretrain import PretrainModule, TransferDataModule, build_policy, precision
 
     torch.set_num_threads(max(1, __import__("os").cpu_count() or 1))
+    auto = precision(PretrainConfig(accelerator="cpu"))  # what Phase 2 picks on this CPU
+    bf16 = auto == "bf16-mixed"
+    name = "bf16" if bf16 else "float32"
+    pad = DAGGER_PRETRAIN["rgb"]["shift"]
     results: dict = {}
     for sensor in SENSORS:
         dm = TransferDataModule(dataset, sensor, batch_size=batch_size)
@@ -167,30 +175,36 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs
         load = time.perf_counter() - t0
         results[f"{sensor}/load"] = {"seconds": round(load, 3), "frame_mb": round(dm.frame_bytes / 1e6, 1),
                                      "train_samples": len(dm.train_rows)}
+        moved = TransferDataModule(dataset, sensor, batch_size=batch_size, shift=pad)
+        moved.setup()  # its frames padded once for the shift
+        generator = torch.Generator().manual_seed(0)
+        sides = {f"old_{name}": (functools.partial(_gather_4d, dm), bf16), f"new_{name}": (dm.batch, bf16),
+                 f"shift{pad}_{name}": (functools.partial(moved.batch, generator=generator), bf16)}
+        if bf16:
+            sides["new_float32"] = (dm.batch, False)
         order = dm.train_rows[torch.randperm(len(dm.train_rows), generator=torch.Generator().manual_seed(0))]
+        size = min(batch_size, len(order))
         for arch in archs or ARCHS:
             module = PretrainModule(build_policy(SENSORS[sensor], dm.env_config, arch, 0).policy)
             opt = module.configure_optimizers()
-            sides = {"old_bf16": (_gather_4d, True), "new_bf16": (TransferDataModule.batch, True),
-                     "new_float32": (TransferDataModule.batch, False)}
             timings: dict[str, list[float]] = {k: [] for k in sides}
             for k in range(batches + 2):
-                rows = order[(k * batch_size) % (len(order) - batch_size):][:batch_size]
-                for name, (gather, bf16) in sides.items():
+                rows = order[(k * size) % max(1, len(order) - size):][:size]
+                for side, (gather, autocast) in sides.items():
                     t0 = time.perf_counter()
-                    batch = gather(dm, rows)
-                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):  # Lightning's precision
+                    batch = gather(rows)
+                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):  # Lightning's precision
                         policy_loss, value_loss, _ = module._losses(batch)
                     opt.zero_grad()
                     (policy_loss + value_loss).backward()
                     opt.step()
                     if k >= 2:  # warm-up
-                        timings[name].append(time.perf_counter() - t0)
-            row = {f"samples_per_s_{name}": round(batch_size / float(np.median(t)), 1) for name, t in timings.items()}
-            for side in ("new_bf16", "new_float32"):
+                        timings[side].append(time.perf_counter() - t0)
+            row = {f"samples_per_s_{side}": round(size / float(np.median(t)), 1) for side, t in timings.items()}
+            for side in (f"new_{name}", f"shift{pad}_{name}"):
                 row[f"epoch_seconds_{side}"] = round(len(dm.train_rows) / row[f"samples_per_s_{side}"], 2)
             results[f"{sensor}/{arch}"] = row
-    results["auto_precision"] = precision(PretrainConfig(accelerator="cpu"))  # what Phase 2 picks on this CPU
+    results["auto_precision"] = auto
     return results
 
 

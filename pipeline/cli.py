@@ -491,6 +491,10 @@ class Bench:
     """collect: the source run (make source's)"""
     dataset: str = "datasets/navigation-default-s0"
     """pretrain, viz: the dataset (make collect's)"""
+    arch: tuple[Arch, ...] = ()
+    """pretrain: the networks timed (default: every one)"""
+    batches: int = 20
+    """pretrain: timed training steps per network and side"""
     episodes: int = 20
     """collect: episodes per measurement"""
     ray: str | None = None
@@ -512,7 +516,7 @@ class Bench:
         elif self.what == "collect":
             results = bench.bench_collect(self.source, self.episodes, ray=self.ray)
         elif self.what == "pretrain":
-            results = bench.bench_pretrain(self.dataset)
+            results = bench.bench_pretrain(self.dataset, batches=self.batches, archs=self.arch or None)
         elif self.what == "ppo":
             results = bench.bench_ppo(self.task, self.config)
         else:

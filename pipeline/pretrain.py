@@ -89,20 +89,7 @@ class Batches:
     def __iter__(self):
         rows = self.rows[torch.randperm(len(self.rows), generator=self.generator)] if self.shuffle else self.rows
         for i in range(0, len(rows), self.batch_size):
-            yield self.data.batch(rows[i:i + self.batch_size], self.shift, self.generator)
-
-
-def random_shift(obs: torch.Tensor, pad: int, generator: torch.Generator) -> torch.Tensor:
-    """Each (k*C, H, W) sample of `obs` moved by its own (dy, dx) in [-pad, pad]^2, the whole frame
-    stack alike, the edge rows and columns repeated into the gap (DrQ's random shift, in integers:
-    uint8 frames stay exact)."""
-    n, _, h, w = obs.shape
-    edge = (-1, -1, pad, -1)
-    obs = torch.cat([obs[:, :, :1].expand(*edge), obs, obs[:, :, -1:].expand(*edge)], 2)
-    edge = (-1, -1, -1, pad)  # cat, not index_select: 11 against 165 ms for a batch of 256 RGB stacks
-    obs = torch.cat([obs[..., :1].expand(*edge), obs, obs[..., -1:].expand(*edge)], 3)
-    dy, dx = torch.randint(0, 2 * pad + 1, (2, n), generator=generator).tolist()
-    return torch.stack([obs[i, :, y:y + h, x:x + w] for i, (y, x) in enumerate(zip(dy, dx))])
+            yield self.data.batch(rows[i:i + self.batch_size], self.generator if self.shift else None)
 
 
 class TransferDataModule(L.LightningDataModule):
@@ -140,7 +127,7 @@ class TransferDataModule(L.LightningDataModule):
         self.seed = seed
         self.gap_weight = check_number("gap_weight", gap_weight, zero=True)
         self.gap_labels = check_gap_labels(gap_labels)
-        self.shift = check_shift(shift)  # random_shift of the training batches
+        self.shift = check_shift(shift)  # the training batches' random shift (batch)
         self.depth_grid = depth_grid
         self.datasets = [Dataset(p) for p in self.paths]
         first = self.datasets[0].env_config
@@ -208,8 +195,13 @@ class TransferDataModule(L.LightningDataModule):
                 nav.append(f.source_obs)
             is_val.append(np.isin(f.episode, val_episodes))
             offset += len(f.episode)
-        # NCHW, C-contiguous: batch() gathers whole frames as rows of (N, C*H*W).
-        self.frames = torch.from_numpy(np.ascontiguousarray(np.concatenate(frames).transpose(0, 3, 1, 2)))
+        # NCHW, C-contiguous: batch() gathers whole frames as rows of (N, C*H*W). With a shift, each
+        # frame's edges are repeated `shift` pixels out once here, not in every batch, so that
+        # batch() crops each sample's window from the frames it gathers.
+        frames = np.concatenate(frames).transpose(0, 3, 1, 2)
+        if self.shift:
+            frames = np.pad(frames, ((0, 0), (0, 0), (self.shift,) * 2, (self.shift,) * 2), mode="edge")
+        self.frames = torch.from_numpy(np.ascontiguousarray(frames))
         self.stack = torch.from_numpy(np.concatenate(stacks))
         self.logits, self.value = torch.from_numpy(np.concatenate(logits)), torch.from_numpy(np.concatenate(values))
         self.seen, self.relabel = torch.from_numpy(np.concatenate(seen)), torch.from_numpy(np.concatenate(relabel))
@@ -230,17 +222,23 @@ class TransferDataModule(L.LightningDataModule):
         self.frame_bytes = self.frames.numel()
         self.loaded = True
 
-    def batch(self, rows: torch.Tensor, shift: int = 0, generator: torch.Generator | None = None
+    def batch(self, rows: torch.Tensor, generator: torch.Generator | None = None
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """(observations as the env shows them, channels first, each moved by up to `shift` pixels
-        (random_shift); logits; value; policy-loss weight; the source's depth grid, or None)."""
+        """(observations as the env shows them, channels first; logits; value; policy-loss weight;
+        the source's depth grid, or None). With a `generator` (training batches of a shift), each
+        sample's frame stack is moved whole by its own (dy, dx) in [-shift, shift]^2, the edge rows
+        and columns repeated into the gap: DrQ's random shift, in integers (uint8 frames stay exact)."""
         # index_select on (N, C*H*W) rows copies whole frames: 2x faster than indexing the 4-D tensor
         # with a 2-D index (RGB-D batch of 256: 5.9 against 12.4 ms, 17-19 % of a training step before).
         n, c, h, w = self.frames.shape
         obs = torch.index_select(self.frames.view(n, -1), 0, self.stack[rows].flatten())
         obs = obs.view(len(rows), self.frame_stack * c, h, w)  # (B, k*C, H, W), oldest frame first
-        if shift:
-            obs = random_shift(obs, shift, generator)
+        pad, (h, w) = self.shift, (h - 2 * self.shift, w - 2 * self.shift)  # the frames' padding, the env's size
+        if generator is None:
+            obs = obs[:, :, pad:pad + h, pad:pad + w]
+        else:
+            dy, dx = torch.randint(0, 2 * pad + 1, (2, len(rows)), generator=generator).tolist()
+            obs = torch.stack([obs[i, :, y:y + h, x:x + w] for i, (y, x) in enumerate(zip(dy, dx))])
         grid = self.grid[rows] if self.grid is not None else None
         return (obs.contiguous(memory_format=torch.channels_last), self.logits[rows], self.value[rows],
                 self.weight[rows], grid)

@@ -266,3 +266,19 @@ def test_bench_env_json(capsys):
     assert set(results) == {"nav", "depth", "rgb", "rgbd"}
     for row in results.values():
         assert row["steps_per_s"] > 0 and row["steps_per_s_2proc"] > 0 and row["render_ms"] > 0
+
+
+def test_bench_pretrain_times_the_shifted_batches_beside_the_plain_ones(tiny_dataset, capsys):
+    from dronekt.pipeline.cli import main
+    from dronekt.pipeline.config import SENSORS
+
+    assert main(["bench", "pretrain", "--dataset", str(tiny_dataset), "--arch", "nature_cnn", "--batches", "1",
+                 "--json"]) == 0
+    results = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    name = "bf16" if results["auto_precision"] == "bf16-mixed" else "float32"
+    assert set(results) == {*(f"{s}/{k}" for s in SENSORS for k in ("load", "nature_cnn")), "auto_precision"}
+    for sensor in SENSORS:
+        assert results[f"{sensor}/load"]["train_samples"] > 0
+        row = results[f"{sensor}/nature_cnn"]
+        assert {f"samples_per_s_{side}_{name}" for side in ("old", "new", "shift4")} <= set(row)
+        assert min(row.values()) > 0
