@@ -58,11 +58,15 @@ def test_every_flag_of_every_command_has_help_of_its_own():
 
     from dronekt.pipeline.cli import COMMANDS, defaults
 
+    # get_parser is deprecated in tyro 1.0 (still the parser tyro.cli runs) and may go in a later release.
+    get_parser = getattr(tyro.extras, "get_parser", None)
+    if get_parser is None:
+        pytest.skip(f"tyro {tyro.__version__} has no tyro.extras.get_parser to read the flags' help from")
     preset = defaults("default")
     for name, cls in COMMANDS.items():
-        with warnings.catch_warnings():  # get_parser is deprecated in tyro 1.0, but still the parser tyro.cli runs
+        with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
-            parser = tyro.extras.get_parser(cls, default=preset.get(name, tyro.MISSING))
+            parser = get_parser(cls, default=preset.get(name, tyro.MISSING))
         texts = collections.Counter()
         for action in parser._actions:
             if isinstance(action, argparse._HelpAction):
