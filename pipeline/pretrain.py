@@ -75,12 +75,12 @@ class Batches:
     Frames are kept once; each batch gathers its samples' frame stacks (the env's observations)."""
 
     def __init__(self, data: TransferDataModule, rows: torch.Tensor, batch_size: int, shuffle: bool,
-                 generator: torch.Generator, shift: int = 0) -> None:
+                 generator: torch.Generator, shifted: bool = False) -> None:
         self.data = data
         self.rows = rows
         self.batch_size = batch_size
         self.shuffle = shuffle
-        self.shift = shift
+        self.shifted = shifted  # each batch randomly shifted by data.shift (batch, from generator)
         self.generator = generator
 
     def __len__(self) -> int:
@@ -89,7 +89,7 @@ class Batches:
     def __iter__(self):
         rows = self.rows[torch.randperm(len(self.rows), generator=self.generator)] if self.shuffle else self.rows
         for i in range(0, len(rows), self.batch_size):
-            yield self.data.batch(rows[i:i + self.batch_size], self.generator if self.shift else None)
+            yield self.data.batch(rows[i:i + self.batch_size], self.generator if self.shifted else None)
 
 
 class TransferDataModule(L.LightningDataModule):
@@ -245,7 +245,7 @@ class TransferDataModule(L.LightningDataModule):
 
     def train_dataloader(self):
         return Batches(self, self.train_rows, self.batch_size, shuffle=True, generator=self.generator,
-                       shift=self.shift)
+                       shifted=self.shift > 0)
 
     def val_dataloader(self):
         return Batches(self, self.val_rows, 1024, shuffle=False, generator=torch.Generator())
