@@ -26,6 +26,7 @@ from dronekt.pipeline.config import (
     WORKERS,
     CollectConfig,
     PretrainConfig,
+    check_count,
     dagger_finetune,
     dagger_pretrain,
     env_config,
@@ -113,10 +114,14 @@ def check_settings(run_dir: Path, expected: dict[str, Any]) -> None:
 CHECKED = tuple(f.name for f in dataclasses.fields(PretrainConfig) if f.name not in ("accelerator", "eval_episodes"))
 
 
-def pretrain_settings(config: str, method: str, sensor: str) -> PretrainConfig:
-    """A method's Phase 2 settings under a preset: dagger's for the sensor, then the preset's (tiny keeps
-    its rounds tiny)."""
-    return pretrain_config(config, **(dagger_pretrain(sensor) if method == "dagger" else {}))
+def pretrain_settings(config: str, method: str, sensor: str, phase2_epochs: int | None = None) -> PretrainConfig:
+    """A method's Phase 2 settings under a preset: dagger's for the sensor (its fit's budget of epochs
+    `phase2_epochs` where given: the cosine schedule's length), then the preset's (tiny keeps its rounds tiny).
+    The paper's `proposed` keeps its own rule whatever `phase2_epochs` says."""
+    if method != "dagger":
+        return pretrain_config(config)
+    budget = {} if phase2_epochs is None else {"schedule_epochs": phase2_epochs}
+    return pretrain_config(config, **{**dagger_pretrain(sensor), **budget})
 
 
 # Phase 2's settings that only relabel rounds (and the saved policy's temperature) use.
@@ -124,10 +129,11 @@ ROUND_ONLY = ("temperature", "rounds", "round_episodes", "round_epochs", "round_
               "gap_weight")
 
 
-def shares_round0(config: str, method: str, sensor: str) -> bool:
+def shares_round0(config: str, method: str, sensor: str, phase2_epochs: int | None = None) -> bool:
     """Whether a method's round 0 is the paper's Phase 2 fit (the proposed cell's, fitted once and counted
     in both): its settings differ from the paper's in ROUND_ONLY alone."""
-    ours, paper = pretrain_settings(config, method, sensor), pretrain_settings(config, "proposed", sensor)
+    ours = pretrain_settings(config, method, sensor, phase2_epochs)
+    paper = pretrain_settings(config, "proposed", sensor)
     return all(getattr(ours, k) == getattr(paper, k) for k in CHECKED if k not in ROUND_ONLY)
 
 
@@ -177,12 +183,12 @@ def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, m
 
 
 def pretrain_cell(folders: Path, method: str, dataset: Path, sensor: str, seed: int, config: str, workers: int,
-                  **extra: Any) -> Path:
+                  phase2_epochs: int | None = None, **extra: Any) -> Path:
     """A method's Phase 2 folder for (sensor, seed): reused if finished under the same settings."""
     from dronekt.pipeline.pretrain import pretrain
 
     pre = _fresh(folders / "pretrain" / sensor / f"s{seed}", resumable=True)
-    settings = pretrain_settings(config, method, sensor)
+    settings = pretrain_settings(config, method, sensor, phase2_epochs)
     if (pre / "summary.json").exists():
         check_settings(pre, {"sensor": sensor, "seed": seed, "init": None,
                              **{k: getattr(settings, k) for k in CHECKED}, **extra})
@@ -195,9 +201,12 @@ def baseline_dir(runs: Path, task: str, seed: int) -> Path:
     return runs / "baseline" / task / f"s{seed}"
 
 
-def method_dir(runs: Path, method: str) -> Path:
-    """Where a transfer method's Phase 2 and 3 folders go: the paper's in `runs`, ours beside it."""
-    return runs if method == "proposed" else runs / method
+def method_dir(runs: Path, method: str, phase2_epochs: int | None = None) -> Path:
+    """Where a transfer method's Phase 2 and 3 folders go: the paper's in `runs`, ours beside it (a
+    Phase 2 budget of dagger's other than its own in a folder of that budget: runs/dagger/e5)."""
+    if method == "proposed":
+        return runs
+    return runs / method if phase2_epochs is None else runs / method / f"e{phase2_epochs}"
 
 
 def source_dir(runs: Path, source: str | Path | None = None) -> Path:
@@ -264,22 +273,25 @@ def dataset_cell(seed: int, runs: Path, results: Path, config: str, max_steps: i
 
 
 def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path, config: str,
-                 max_steps: int | None, episodes: int, workers: int, source: str | None = None) -> dict:
+                 max_steps: int | None, episodes: int, workers: int, source: str | None = None,
+                 phase2_epochs: int | None = None) -> dict:
     """One cell of a transfer method: "proposed" (the paper's three phases) or "dagger" (the same
     dataset, then Phase 2's relabel rounds and Phase 3's aids: dagger_pretrain, dagger_finetune), each in its
-    own run folders."""
+    own run folders. `phase2_epochs`: dagger's Phase 2 budget, where it is not the method's own."""
+    if method != "dagger":
+        phase2_epochs = None
     from dronekt.pipeline.finetune import finetune
 
     dataset = dataset_cell(seed, runs, results, config, max_steps, episodes, workers, source)
     source = source_dir(runs, source)
     source_weights = check_source(dataset, source)
     check_one_source(results, source_weights, source)
-    folders = method_dir(runs, method)
+    folders = method_dir(runs, method, phase2_epochs)
     # dagger's round 0: the proposed cell's Phase 2 (fitted once, its seconds counted in both), or its own fit
-    paper = method == "proposed" or shares_round0(config, method, sensor)
+    paper = method == "proposed" or shares_round0(config, method, sensor, phase2_epochs)
     round0 = pretrain_cell(runs, "proposed", dataset, sensor, seed, config, workers) if paper else None
     pre = round0 if method == "proposed" else pretrain_cell(
-        folders, method, dataset, sensor, seed, config, workers, round0=round0 and str(round0))
+        folders, method, dataset, sensor, seed, config, workers, phase2_epochs, round0=round0 and str(round0))
     pre_summary, pre_config = read_json(pre / "summary.json"), read_json(pre / "config.json")
     fine = _fresh(folders / "finetune" / sensor / f"s{seed}", resumable=True)
     ppo = ppo_config(config, **FINETUNE_OVERRIDES, max_steps=max_steps)
@@ -303,7 +315,8 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
               "pretrain_seconds_per_epoch": pre_summary.get("seconds_per_epoch"),
               "pretrain_lr_schedule": pre_config.get("lr_schedule", "constant"),
               "pretrain_temperature": pre_config.get("temperature", 1.0),
-              "pretrain_shift": pre_config.get("shift", 0), "config": config,
+              "pretrain_shift": pre_config.get("shift", 0),
+              "pretrain_schedule_epochs": pre_config.get("schedule_epochs"), "config": config,
               "env": _world(fine), "curve": _curve(fine), "cpu_steal": s.get("cpu_steal"), "machine": s["machine"],
               "git_revision": _revision(fine), "pretrain_git_revision": _revision(pre),
               "source_weights_sha256": source_weights, "source_run": str(source),
@@ -313,17 +326,20 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
     return result
 
 
-def plan(seeds: int, tasks: tuple[str, ...], methods: tuple[str, ...] = PAPER_METHODS) -> list[tuple[str, str, int]]:
-    """(method, task, seed), in the order of `tasks`, every seed completing its comparisons before the next.
+def plan(seeds: int, tasks: tuple[str, ...], methods: tuple[str, ...] = PAPER_METHODS,
+         first_seed: int = 0) -> list[tuple[str, str, int]]:
+    """(method, task, seed) for seeds first_seed .. first_seed + seeds - 1, in the order of `tasks`:
+    each (task, seed)'s baseline, then its transfer cells, back to back, so that a reduction in seconds
+    compares runs made on one machine at one code revision, one after the other (a pair).
 
     `methods` picks a part of the grid, e.g. only the baselines, which do not depend on the transfer method."""
     jobs = []
-    for seed in range(seeds):
+    for seed in range(first_seed, first_seed + seeds):
         for task in tasks:
             if task == "navigation":
                 jobs.append(("baseline", task, seed))
             else:
-                jobs += [("proposed", task, seed), ("dagger", task, seed), ("baseline", task, seed)]
+                jobs += [("baseline", task, seed), ("proposed", task, seed), ("dagger", task, seed)]
     return [job for job in jobs if job[0] in methods]
 
 
@@ -331,7 +347,7 @@ Job = tuple[str, str, int]  # (method, task, seed); "dataset": Phase 1 of a seed
 
 
 def run_job(job: Job, runs: Path, results: Path, config: str, max_steps: int | None, episodes: int,
-            workers: int, source: str | None = None) -> dict | None:
+            workers: int, source: str | None = None, phase2_epochs: int | None = None) -> dict | None:
     """One job of the grid, here or on a Ray worker: its result (None for a dataset)."""
     method, task, seed = job
     if method == "baseline":
@@ -342,13 +358,13 @@ def run_job(job: Job, runs: Path, results: Path, config: str, max_steps: int | N
         dataset_cell(seed, runs, results, config, max_steps, episodes, workers, source)
         return None
     return run_transfer(method, sensor_of(task), seed, runs, results, config, max_steps, episodes,
-                        workers, source)
+                        workers, source, phase2_epochs)
 
 
 SOURCE_JOB: Job = ("source", "navigation", 0)  # the grid's source agent: train_source
 
 
-def dependencies(jobs: list[Job], config: str) -> dict[Job, tuple[Job, ...]]:
+def dependencies(jobs: list[Job], config: str, phase2_epochs: int | None = None) -> dict[Job, tuple[Job, ...]]:
     """What each job must wait for on a cluster, in an order that lists a job after what it needs:
     a seed's dataset waits for the source agent where the grid trains it (SOURCE_JOB in `jobs`), the
     transfer cells for their seed's dataset, and a dagger cell for the proposed cell whose Phase 2 is
@@ -363,7 +379,8 @@ def dependencies(jobs: list[Job], config: str) -> dict[Job, tuple[Job, ...]]:
         dataset: Job = ("dataset", "datasets", seed)
         graph.setdefault(dataset, (SOURCE_JOB,) if trains_source else ())
         proposed: Job = ("proposed", task, seed)
-        waits = method == "dagger" and proposed in jobs and shares_round0(config, method, sensor_of(task))
+        waits = method == "dagger" and proposed in jobs and shares_round0(config, method, sensor_of(task),
+                                                                         phase2_epochs)
         graph[job] = (proposed,) if waits else (dataset,)
     return graph
 
@@ -376,10 +393,13 @@ def job_cpus(job: Job, config: str, workers: int) -> int:
 def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str | Path = "runs/benchmark",
              results: str | Path = RESULTS, config: str = "default", max_steps: int | None = None,
              episodes: int = 300, workers: int = WORKERS, methods: tuple[str, ...] = PAPER_METHODS,
-             ray: str | None = None, source: str | Path | None = None, log=print) -> list[dict[str, Any]]:
+             ray: str | None = None, source: str | Path | None = None, first_seed: int = 0,
+             phase2_epochs: int | None = None, log=print) -> list[dict[str, Any]]:
     """The grid's runs not finished yet, one after another, or with `ray` ("local", "auto" or HOST:PORT)
     as Ray tasks, as many at a time as the cluster's CPUs allow (pipeline.cluster.run_jobs).
-    `source`: a navigation run folder to use as the source agent instead of the grid's own (train_source)."""
+    `source`: a navigation run folder to use as the source agent instead of the grid's own (train_source).
+    `seeds` seeds from `first_seed`; `phase2_epochs`: dagger's Phase 2 budget instead of its own (the
+    Phase 2 trade study: its cells in their own run folders, `results` a folder of that budget)."""
     runs, results = Path(runs), Path(results)
     results.mkdir(parents=True, exist_ok=True)
     unknown = sorted(set(tasks) - set(BASELINE_TASKS))
@@ -393,7 +413,9 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
         check_source_run(source)
         source = str(source)
     jobs = []
-    for method, task, seed in plan(seeds, tasks, methods):
+    if phase2_epochs is not None:
+        check_count("benchmark phase2_epochs", phase2_epochs)
+    for method, task, seed in plan(seeds, tasks, methods, first_seed):
         path = result_path(results, method, task, seed)
         if path.exists():
             log(f"skip {method} {task} seed {seed}: {path} exists")
@@ -404,11 +426,11 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
     if source is None and transfers and not trained:  # trained again where its run folder is gone (a new machine)
         jobs.insert(0, SOURCE_JOB)  # its result file says what the transfer's teacher cost
     settings = dict(runs=runs, results=results, config=config, max_steps=max_steps, episodes=episodes,
-                    workers=workers, source=source)
+                    workers=workers, source=source, phase2_epochs=phase2_epochs)
     if ray is not None:
         from dronekt.pipeline.cluster import run_jobs
 
-        graph = dependencies(jobs, config)
+        graph = dependencies(jobs, config, phase2_epochs)
         return run_jobs(ray, graph, settings, {job: job_cpus(job, config, workers) for job in graph}, log)
     done = []
     for job in jobs:
@@ -470,11 +492,11 @@ def _transfer_progress(runs: Path, method: str, sensor: str, seed: int) -> str |
 
 
 def grid_status(seeds: int, tasks: tuple[str, ...], methods: tuple[str, ...], runs: str | Path,
-                results: str | Path) -> list[str]:
+                results: str | Path, first_seed: int = 0) -> list[str]:
     """A line per run of the grid: its result, how far a half-finished run got (from its folders),
     or that it waits; for a grid running in the background, or killed, before resuming it."""
     runs, results, lines = Path(runs), Path(results), []
-    jobs = plan(seeds, tasks, methods)
+    jobs = plan(seeds, tasks, methods, first_seed)
     if any(job[0] != "baseline" for job in jobs):  # the grid's source (none where --source gave one)
         path, run = result_path(results, *SOURCE_JOB), source_dir(runs)
         if path.is_file():

@@ -440,7 +440,9 @@ class Benchmark:
     action: Pos[Literal["run", "status", "report"]]
     """run: the grid's missing runs; status: how far each run got; report: reports/REPORT.md"""
     seeds: int = 3
-    """seeds 0 to N-1 of each cell"""
+    """N seeds of each cell, from --first-seed"""
+    first_seed: int = 0
+    """the first seed (3 with --seeds 3: seeds 3, 4, 5)"""
     tasks: tuple[Task, ...] = BASELINE_TASKS
     """the grid's tasks (navigation: its baseline only; a search task: its baseline and transfer cells)"""
     methods: tuple[Literal[METHODS], ...] = PAPER_METHODS  # type: ignore[valid-type]
@@ -462,6 +464,8 @@ class Benchmark:
     --runs on storage every node mounts)"""
     source: str | None = None
     """run: a navigation run folder as the source agent instead of the grid's own (runs/source/navigation-s0)"""
+    phase2_epochs: int | None = None
+    """run: dagger's Phase 2 budget in epochs instead of its own (the trade study; give it its own --results)"""
     out: str = "reports/REPORT.md"
     """report: the Markdown file to write"""
 
@@ -471,11 +475,13 @@ class Benchmark:
 
             run_grid(self.seeds, self.tasks, runs=self.runs, results=self.results, config=self.config,
                      max_steps=self.max_steps, episodes=self.episodes, workers=self.workers, methods=self.methods,
-                     ray=self.ray, source=self.source, log=lambda line: print(line, flush=True))
+                     ray=self.ray, source=self.source, first_seed=self.first_seed,
+                     phase2_epochs=self.phase2_epochs, log=lambda line: print(line, flush=True))
         elif self.action == "status":
             from dronekt.pipeline.benchmark import grid_status
 
-            print("\n".join(grid_status(self.seeds, self.tasks, self.methods, self.runs, self.results)))
+            print("\n".join(grid_status(self.seeds, self.tasks, self.methods, self.runs, self.results,
+                                         self.first_seed)))
         else:
             from dronekt.viz.report import build_report
 

@@ -53,8 +53,33 @@ def machine() -> dict[str, Any]:
                 break
     except OSError:
         pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+    return {"cpu": cpu, "cores": os.cpu_count(), "cpu_flags": speed_flags(), "python": platform.python_version(),
             "torch": torch.__version__, "platform": platform.platform()}
+
+
+# The CPU features that change how fast the networks run: AVX2 is float32's vector width; AVX512-BF16
+# and AMX compute bfloat16 natively (Phase 2 picks it there: `--precision auto`).
+SPEED_FLAGS = {"avx2": "avx2", "avx512f": "avx512f", "avx512_bf16": "avx512_bf16", "amx_bf16": "amx_bf16"}
+
+
+def speed_flags() -> list[str]:
+    """Which of SPEED_FLAGS this machine's CPU has, from /proc/cpuinfo (empty where it cannot be read)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                have = set(line.split(":", 1)[1].split())
+                return [name for name, flag in SPEED_FLAGS.items() if flag in have]
+    except OSError:
+        pass
+    return []
+
+
+def machine_key(record: dict[str, Any] | None) -> str | None:
+    """What makes two runs' seconds comparable: the CPU model, its speed flags and its cores (None where
+    a run did not record its CPU's flags: an older file, compared with nothing)."""
+    if not record or "cpu_flags" not in record:
+        return None
+    return f"{record.get('cpu')} [{' '.join(record['cpu_flags']) or 'no AVX2'}] x{record.get('cores')}"
 
 
 def cpu_jiffies() -> tuple[int, int] | None:

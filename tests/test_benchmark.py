@@ -7,6 +7,7 @@ import shutil
 import pytest
 
 from dronekt.pipeline.benchmark import (
+    METHODS,
     SOURCE_JOB,
     check_settings,
     check_source,
@@ -196,10 +197,13 @@ def test_report_refuses_results_of_different_worlds(tmp_path):
         results, tmp_path / "REPORT.md").read_text()
 
 
-def test_plan_orders_each_seed_completely():
+def test_plan_pairs_each_baseline_with_its_transfer_cells_seed_by_seed():
     jobs = plan(2, ("navigation", "search-rgb"))
-    assert jobs == [("baseline", "navigation", 0), ("proposed", "search-rgb", 0), ("baseline", "search-rgb", 0),
-                    ("baseline", "navigation", 1), ("proposed", "search-rgb", 1), ("baseline", "search-rgb", 1)]
+    assert jobs == [("baseline", "navigation", 0), ("baseline", "search-rgb", 0), ("proposed", "search-rgb", 0),
+                    ("baseline", "navigation", 1), ("baseline", "search-rgb", 1), ("proposed", "search-rgb", 1)]
+    assert plan(2, ("search-rgb",), METHODS, first_seed=3) == [
+        ("baseline", "search-rgb", 3), ("proposed", "search-rgb", 3), ("dagger", "search-rgb", 3),
+        ("baseline", "search-rgb", 4), ("proposed", "search-rgb", 4), ("dagger", "search-rgb", 4)]
     assert plan(2, ("navigation", "search-rgb"), ("baseline",)) == [
         ("baseline", "navigation", 0), ("baseline", "search-rgb", 0),
         ("baseline", "navigation", 1), ("baseline", "search-rgb", 1)]
