@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 
@@ -28,12 +29,13 @@ from dronekt.pipeline.config import (
     pretrain_config,
 )
 from dronekt.pipeline.errors import GridError
-from dronekt.viz.report import build_report, load_results, mean_seconds
+from dronekt.viz.report import build_report, load_results, mean_seconds, summary_table
 
 
 def _result(method, task, seed, converged=True, seconds=100.0, steps=1000, **extra):
     r = {"task": task, "method": method, "seed": seed, "converged": converged, "timesteps": steps,
-         "wall_seconds": seconds, "machine": {"cpu": "test cpu", "cores": 2}, "git_revision": "abc",
+         "wall_seconds": seconds, "machine": {"cpu": "test cpu", "cores": 2, "cpu_flags": ["avx2"]},
+         "git_revision": "abc",
          "curve": [[1, 4096, 0.5], [2, 8192, 0.95]]}
     if method == "proposed":
         r.update(collect_seconds=10.0, pretrain_seconds=20.0, finetune_seconds=seconds - 30, pretrain_epochs=40,
@@ -69,8 +71,10 @@ def test_report_means_spreads_reductions_and_missing_cells(tmp_path):
     assert "2,000 ± 1,414" in rgb  # baseline seconds: mean and sd of the two converged runs
     assert "(1 of 3 not converged)" in rgb
     assert "200 ± 141" in rgb  # proposed total seconds
-    assert "90.00 % (converged runs only)" in rgb  # 1 - 200 / 2000, and the same in steps
-    depth = next(line for line in text.splitlines() if line.startswith("| depth |") and "reduction" not in line)
+    assert "| 90.0 % (2 pairs) |" in rgb  # 1 - 200 / 2000 over the seeds of one machine and revision
+    assert "| 90.00 % (converged runs only) |" in rgb  # the same in steps, over every converged seed
+    depth = next(line for line in text.splitlines() if line.startswith("| depth |") and "reduction" not in line
+                 and "PPO from scratch" not in line)
     assert "missing" in depth
     assert "| target search, RGB | 0, 1, 2* |" in text
     assert "| s0: 1,000 (-), s1: 3,000 (25 %), s2: 9,999 (-) |" in text  # per seed, with the hypervisor's share
@@ -86,7 +90,7 @@ def test_report_means_spreads_reductions_and_missing_cells(tmp_path):
     assert "test cpu (2 cores)" in text
     phase2 = next(line for line in text.splitlines() if line.startswith("| rgb |") and "s0: 0.5, " in line)
     assert "s0: 0.5, constant (abc), s1: 0.5, constant (abc)" in phase2  # 20 s / 40 epochs, the rate, the code
-    assert "| not recorded |" in rgb  # no CPU seconds in these result files
+    assert "| refused: no same-machine pair (2 seeds cpu seconds not recorded) |" in rgb  # none in these files
 
 
 def test_report_gives_the_reduction_in_cpu_seconds_and_when_runs_finished(tmp_path):
@@ -96,16 +100,35 @@ def test_report_gives_the_reduction_in_cpu_seconds_and_when_runs_finished(tmp_pa
         _result("proposed", "search-rgb", 0, seconds=500, cpu_seconds=1000.0, finished_utc="2026-12-15T10:00"),
     ])
     text = build_report(results, tmp_path / "REPORT.md").read_text()
-    rgb = next(line for line in text.splitlines() if line.startswith("| rgb |") and "50.00 %" in line)
-    assert "| 50.00 % | 75.00 % |" in rgb  # 1 - 500 / 1000 in wall seconds, 1 - 1000 / 4000 in CPU seconds
+    rgb = next(line for line in text.splitlines() if line.startswith("| rgb |") and "50.0 %" in line)
+    assert "| 50.0 % (1 pair) | 75.0 % (1 pair) |" in rgb  # 1 - 500 / 1000 in wall s, 1 - 1000 / 4000 in CPU s
     assert ("Dates (UTC): baseline: 1 runs, 1 finished 2026-12-01, on test cpu; proposed: 1 runs, 1 finished "
             "2026-12-15, on test cpu. Seconds compare best between runs made back to back on one machine.\n") in text
     # A transfer run from another kind of CPU: the report says its seconds mix machines.
     _write(results, [_result("proposed", "search-rgb", 1, machine={"cpu": "other cpu", "cores": 2},
-                                   finished_utc="2026-12-16T10:00")])
+                                   finished_utc="2026-12-16T10:00"), _result("baseline", "search-rgb", 1)])
     text = build_report(results, tmp_path / "REPORT.md").read_text()
     assert "proposed: 2 runs, 2 finished 2026-12-15 to 2026-12-16, on other cpu and test cpu." in text
     assert "from more than one kind of CPU" in text
+    assert "(1 pair; left out: 1 seed on other machines) |" in text
+
+
+def test_seconds_are_compared_only_within_a_pair_of_one_machine_and_revision(tmp_path):
+    results = tmp_path / "results"
+    xeon = {"cpu": "Intel Xeon", "cores": 2, "cpu_flags": ["avx2", "avx512f", "avx512_bf16", "amx_bf16"]}
+    epyc = {"cpu": "AMD EPYC", "cores": 2, "cpu_flags": ["avx2"]}
+    _write(results, [_result("baseline", "search-rgb", 0, seconds=1000, machine=xeon),
+                     _result("proposed", "search-rgb", 0, seconds=100, steps=100, machine=epyc),
+                     _result("baseline", "search-depth", 0, seconds=1000, machine=epyc),
+                     _result("proposed", "search-depth", 0, seconds=100, steps=100, machine=epyc, git_revision="def"),
+                     _result("baseline", "search-rgbd", 0, seconds=1000, machine=epyc),
+                     _result("proposed", "search-rgbd", 0, seconds=100, steps=100, machine={**epyc, "cpu_flags": []})])
+    lines = build_report(results, tmp_path / "REPORT.md").read_text().splitlines()
+    row = {s: next(line for line in lines if line.startswith(f"| {s} | 1,000")) for s in ("rgb", "depth", "rgbd")}
+    assert "| refused: no same-machine pair (1 seed on other machines) |" in row["rgb"]
+    assert "| refused: no same-machine pair (1 seed other code revisions) |" in row["depth"]
+    assert "| refused: no same-machine pair (1 seed on other machines) |" in row["rgbd"]  # the same CPU without AVX2
+    assert all("90.0" in line.split("|")[11] + "|" for line in row.values())  # env steps do not depend on the machine
 
 
 def test_report_gives_the_stopping_rules_floor(tmp_path):
@@ -133,10 +156,11 @@ def test_the_ladder_plots_each_worlds_saving_and_a_baseline_out_of_budget_as_a_b
     text = build_report(results, tmp_path / "REPORT.md").read_text()
     rows = [line for line in text.splitlines() if line.startswith(("| default | rgb", "| hard | rgb"))]
     # Default: 1 - 10,500 / 55,000 in steps, 1 - 100 / 1,000 in wall seconds (no CPU seconds recorded).
-    assert rows[0] == "| default | rgb | 1, 1 | 55,000 | proposed | 10,500 | 80.9 % | 90.0 % (wall) | 90.0 % |"
+    assert rows[0] == ("| default | rgb | 1, 1 | 55,000 | proposed | 10,500 | 80.9 % | 90.0 % (wall, 1 pair) "
+                       "| 90.0 % |")
     # Hard: dagger is the best method run; the baseline never met the rule, so both savings are bounds.
     assert rows[1].startswith("| hard | rgb | 1, 1 | \u2265 2,000,000 | dagger | 40,000 | \u2265 98.0 % | "
-                              "\u2265 98.0 % (CPU) |")
+                              "\u2265 98.0 % (CPU, 1 pair) |")
     assert (tmp_path / "fig5_ladder.png").stat().st_size > 10_000
     # Fig. 6: the curves of the hardest world that ran, not the default world's.
     assert "## Fig. 6: world `hard`, the top of the ladder" in text and "](fig6_ladder_curves.png)" in text
@@ -496,3 +520,10 @@ def test_the_makefiles_source_trains_to_the_grids_threshold():
     makefile = (Path(__file__).parents[1] / "Makefile").read_text()
     assert f"SOURCE_THRESHOLD ?= {SOURCE_SUCCESS_THRESHOLD}\n" in makefile
     assert makefile.count("--success-threshold $(SOURCE_THRESHOLD)") == 2  # `make source` and the chain's rule
+
+
+def test_the_readmes_results_table_is_the_one_the_result_files_give():
+    # The README's numbers are not typed by hand: they are the report's summary of reports/results/.
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    table = "\n".join(summary_table(load_results(Path(__file__).resolve().parent.parent / "reports" / "results")))
+    assert table in readme, "README's results table differs from `dronekt benchmark report`'s: copy REPORT.md's"

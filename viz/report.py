@@ -22,6 +22,7 @@ from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from dronekt.pipeline.config import LADDER, SENSORS, PPOConfig  # noqa: E402
 from dronekt.pipeline.errors import GridError
+from dronekt.pipeline.runinfo import machine_key
 from dronekt.viz.curves import ema  # noqa: E402
 
 TRANSFER = ("proposed", "dagger")  # the paper's method; ours beyond it (relabel rounds, critic warm-up)
@@ -107,6 +108,52 @@ def reduction(base: list[dict], prop: list[dict], key: str) -> str:
     if any(not r["converged"] for r in base + prop):
         text += " (converged runs only)"
     return text
+
+
+def pairs(base: list[dict], moved: list[dict], key: str, bounds: bool = False) -> tuple[list[tuple[dict, dict]],
+                                                                                    list[str]]:
+    """The (baseline, transfer) runs of one seed that a ratio of `key` seconds may compare: both met the
+    rule (`bounds`: or the baseline ran to its budget, its seconds a lower bound), both recorded `key`, on
+    one machine (runinfo.machine_key: the CPU, its speed flags, its cores) at one code revision. With them,
+    why each other seed was left out (one short reason per seed)."""
+    by_seed = {r["seed"]: r for r in base}
+    kept, why = [], []
+    for m in sorted(moved, key=lambda r: r["seed"]):
+        b = by_seed.get(m["seed"])
+        machines = machine_key((b or {}).get("machine")), machine_key(m.get("machine"))
+        revisions = {(b or {}).get("git_revision"), m.get("git_revision"),
+                     m.get("pretrain_git_revision", m.get("git_revision"))}
+        if b is None:
+            why.append("without a baseline")
+        elif not ((b["converged"] or bounds) and m["converged"]):
+            why.append("rule not met")
+        elif b.get("machine", {}).get("cpu") != m.get("machine", {}).get("cpu") or (
+                None not in machines and machines[0] != machines[1]):
+            why.append("on other machines")
+        elif None in machines:
+            why.append("CPU flags not recorded")
+        elif b.get(key) is None or m.get(key) is None:
+            why.append(f"{key.split('_')[0]} seconds not recorded")
+        elif len(revisions) > 1:
+            why.append("other code revisions")
+        else:
+            kept.append((b, m))
+    return kept, why
+
+
+def paired_reduction(base: list[dict], moved: list[dict], key: str) -> str:
+    """The reduction in `key` seconds over the pairs of one machine and one revision (`pairs`), with how
+    many pairs it has; refused, with the reasons, where no seed makes a pair: seconds from two machines
+    measure the machines as much as the methods."""
+    if not base or not moved:
+        return "missing"
+    kept, why = pairs(base, moved, key)
+    reasons = ", ".join(f"{why.count(w)} seed{'s' * (why.count(w) > 1)} {w}" for w in dict.fromkeys(why))
+    if not kept:
+        return f"refused: no same-machine pair ({reasons})"
+    b, m = (statistics.fmean(r[key] for r in side) for side in zip(*kept))
+    return f"{100 * (1 - m / b):.1f} % ({len(kept)} pair{'s' * (len(kept) > 1)}" + (
+        f"; left out: {reasons})" if why else ")")
 
 
 def when(rs: list[dict]) -> str:
@@ -259,6 +306,47 @@ def fig4_seconds(runs, folder: Path) -> list[str]:
             "CPU seconds).", "", f"![{title}](fig4_seconds.png)", ""]
 
 
+SENSOR_NAMES = {"depth": "depth", "rgbd": "RGB-D", "rgb": "RGB"}
+
+
+def _mean(rs: list[dict], key: str, scale: float = 1.0, digits: int = 0) -> str:
+    values = [r[key] for r in rs if r.get(key) is not None]
+    return f"{scale * statistics.fmean(values):,.{digits}f}" if values else "-"
+
+
+def summary_table(rs: list[dict]) -> list[str]:
+    """The short results table that the README shows, from the result files alone (a test checks that the
+    README's copy is this one): per sensor, PPO from scratch against each transfer method in env steps,
+    zero-shot success and Phase 3 iterations, and the env steps and CPU seconds saved (seconds over
+    same-machine pairs only, `paired_reduction`)."""
+    runs = grid_runs(rs)
+    methods = [m for m in TRANSFER if any(r["method"] == m for r in rs)]
+    lines = ["| sensor | method | seeds | env steps | before RL (zero-shot) | Phase 3 iterations | env steps saved "
+             "(the rule's floor) | CPU seconds saved |", "|---|---|---|---|---|---|---|---|"]
+    for sensor, name in SENSOR_NAMES.items():
+        base = runs("baseline", SENSORS[sensor])
+        done = [r for r in base if r["converged"]]
+        lines.append(f"| {name} | PPO from scratch | {len(base)} | {_mean(done, 'timesteps')} | - | "
+                     f"{_mean(done, 'iterations', digits=1)} | - | - |")
+        for m in methods:
+            moved = [r for r in runs(m, SENSORS[sensor]) if r["converged"]]
+            floored = rule_floor(moved)
+            b = statistics.fmean(r["timesteps"] for r in done) if done else None
+            saved = "-"
+            if b and moved:
+                saved = f"{100 * (1 - statistics.fmean(r['timesteps'] for r in moved) / b):.1f} %"
+            if b and floored:
+                saved += f" ({100 * (1 - floored[1] / b):.1f} %)"
+            label = "the paper's method" if m == "proposed" else f"`{m}`"
+            # The zero-shot figure is the policy that Phase 3 starts from, at its temperature.
+            temps = "/".join(sorted({f"{r.get('pretrain_temperature', 1.0):g}" for r in moved})) or "-"
+            lines.append(f"| {name} | {label} | {len(runs(m, SENSORS[sensor]))} | {_mean(moved, 'timesteps')} | "
+                         f"{_mean(moved, 'pretrain_success_rate', 100, 1)} % (T = {temps}) | "
+                         f"{_mean(moved, 'iterations', digits=1)} | {saved} | "
+                         f"{paired_reduction(base, runs(m, SENSORS[sensor]), 'cpu_seconds')} |")
+    return lines
+
+
 def grid_runs(rs: list[dict]):
     """runs(method, task): that cell's result files, by seed."""
     def runs(method: str, task: str) -> list[dict]:
@@ -337,11 +425,15 @@ def table2(rs, runs, transfer_rows) -> list[str]:
         b = runs("baseline", task)
         lines.append(f"| {name} | {cell(b, 'wall_seconds')} | {cell(p, 'collect_seconds', 1)} | "
                      f"{cell(p, 'pretrain_seconds')} | {cell(p, 'finetune_seconds')} | {cell(p, 'wall_seconds')} | "
-                     f"{reduction(b, p, 'wall_seconds')} | {reduction(b, p, 'cpu_seconds')} | {cell(b, 'timesteps')} | "
+                     f"{paired_reduction(b, p, 'wall_seconds')} | {paired_reduction(b, p, 'cpu_seconds')} | "
+                     f"{cell(b, 'timesteps')} | "
                      f"{cell(p, 'timesteps')} | {reduction(b, p, 'timesteps')} | {PAPER['reduction'][sensor]} % |")
-    lines += ["", "Reduction (CPU s): the same over CPU seconds (user + system, every process of the run), which "
-              "a slower or shared host changes far less than wall seconds; \"not recorded\" where a result "
-              "file predates them. " + when(rs), ""]
+    lines += ["", "Reductions in seconds compare only pairs: a seed's baseline and transfer cell run on one machine "
+              "(the same CPU model, speed flags and cores) at one code revision, as `dronekt benchmark run` runs "
+              "them, back to back; each says how many pairs its mean has, and a row without a pair is refused "
+              "with the reason. Reduction (CPU s): the same over CPU seconds (user + system, every process of the "
+              "run), which a slower or shared host changes far less than wall seconds. Env steps do not depend "
+              "on the machine: their reduction takes every converged seed. " + when(rs), ""]
     dagger = [r for r in rs if r["method"] == "dagger"]
     if dagger:
         lines += ["Rows \"SENSOR, dagger\": the method beyond the paper (docs/dagger.md, settings in "
@@ -493,15 +585,18 @@ def ladder_point(level: str, sensor: str, runs) -> dict[str, Any] | None:
         return None
     bound = not all(r["converged"] for r in base)
     steps = statistics.fmean(r["timesteps"] for r in base)
-    # CPU seconds where both methods recorded them (a shared host changes them less), else wall seconds.
-    kind = "cpu_seconds" if all(r.get("cpu_seconds") for r in base + moved) else "wall_seconds"
-    seconds = statistics.fmean(r[kind] for r in base)
+    # Seconds over the pairs of one machine and revision only: CPU seconds where they were recorded (a
+    # shared host changes them less), else wall seconds; None (no saving drawn) without a pair.
+    kind = "cpu_seconds" if pairs(base, moved, "cpu_seconds", bounds=True)[0] else "wall_seconds"
+    kept = pairs(base, moved, kind, bounds=True)[0]
+    saved = (1 - statistics.fmean(m[kind] for _, m in kept) / statistics.fmean(b[kind] for b, _ in kept)
+             if kept else None)
     floored = rule_floor(moved)
     floor = floored[1] if floored else None
     return {"level": level, "sensor": sensor, "method": method, "bound": bound, "baseline_steps": steps,
             "seeds": (len(base), len(moved)), "steps": statistics.fmean(r["timesteps"] for r in moved),
             "steps_saved": 1 - statistics.fmean(r["timesteps"] for r in moved) / steps,
-            "seconds_saved": 1 - statistics.fmean(r[kind] for r in moved) / seconds,
+            "seconds_saved": saved, "seconds_pairs": len(kept),
             "seconds_kind": "CPU" if kind == "cpu_seconds" else "wall",
             "floor": floor, "floor_saved": None if floor is None else 1 - floor / steps}
 
@@ -550,7 +645,7 @@ def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
              "(its dataset plus 5 fine-tuning iterations). A row of dashes has no saving to give: one side "
              "has no result yet, or a transfer seed ran to its budget without meeting the rule.", "",
              "| world | sensor | seeds (baseline, transfer) | baseline env steps | method | transfer env steps | "
-             "steps saved | seconds saved (CPU, else wall) | the floor's saving |",
+             "steps saved | seconds saved (same-machine pairs; CPU, else wall) | the floor's saving |",
              "|---|---|---|---|---|---|---|---|---|"]
     if not points:
         return lines + (gaps or ["| missing | | | | | | | | |"]) + [""]
@@ -558,8 +653,10 @@ def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
         ge = "\u2265 " if p["bound"] else ""
         lines.append(f"| {p['level']} | {p['sensor']} | {p['seeds'][0]}, {p['seeds'][1]} | "
                      f"{ge}{p['baseline_steps']:,.0f} | {p['method']} | {p['steps']:,.0f} | "
-                     f"{ge}{100 * p['steps_saved']:.1f} % | {ge}{100 * p['seconds_saved']:.1f} % "
-                     f"({p['seconds_kind']}) | "
+                     f"{ge}{100 * p['steps_saved']:.1f} % | " + (
+                         "refused: no same-machine pair | " if p["seconds_saved"] is None else
+                         f"{ge}{100 * p['seconds_saved']:.1f} % ({p['seconds_kind']}, {p['seconds_pairs']} pair"
+                         f"{'s' * (p['seconds_pairs'] > 1)}) | ")
                      + ("missing |" if p["floor"] is None else f"{100 * p['floor_saved']:.1f} % |"))
     lines += gaps
     fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.8), dpi=110)
@@ -576,6 +673,8 @@ def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
             ax.plot([x / 1000 for x in grid], [100 * max(0.0, 1 - floor / x) for x in grid], color="grey",
                     linestyle="--", linewidth=1, label=f"the floor: {floor:,.0f} steps (mean)")
         for p in points:
+            if p[key] is None:  # no same-machine pair: no seconds to draw
+                continue
             filled = key == "steps_saved" or p["seconds_kind"] == "CPU"
             ax.scatter(p["baseline_steps"] / 1000, 100 * p[key], marker=shapes[p["level"]], s=36,
                        facecolors=colors[p["sensor"]] if filled else "none", edgecolors=colors[p["sensor"]],
@@ -625,7 +724,8 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
     transfer_rows = [(sensor, sensor if m == "proposed" else f"{sensor}, {m}", runs(m, SENSORS[sensor]))
                      for sensor in SENSORS for m in shown]
     levels = load_ladder(rs, ladder or Path(results).parent / "ladder")
-    lines = (header(rs, results) + table1(runs) + table2(rs, runs, transfer_rows) + floor_table(runs, transfer_rows)
+    lines = (header(rs, results) + ["## In short (the README's table)", ""] + summary_table(rs) + [""]
+             + table1(runs) + table2(rs, runs, transfer_rows) + floor_table(runs, transfer_rows)
              + table3(runs) + table4(runs) + table5(transfer_rows) + table6(transfer_rows)
              + fig2_baseline(runs, out.parent) + fig3_transfer(runs, out.parent) + fig4_seconds(runs, out.parent)
              + ladder_section(levels, out.parent))
