@@ -19,6 +19,7 @@ import torch
 from filelock import FileLock, Timeout
 
 from dronekt.pipeline.config import (
+    EPISODES_PER_SHARD,
     ROUND_SEEDS,
     WORKERS,
     CollectConfig,
@@ -36,6 +37,9 @@ from dronekt.pipeline.runinfo import SEED_BASE, agent_record, cpu_seconds, git_r
 from dronekt.pipeline.train import load_agent, model_path
 from dronekt.pipeline.views import IMAGE_VIEWS, NAV_DIM
 from dronekt.schemas.dronekt_pb2 import Step
+
+# What a run folder (train, pretrain, finetune) holds and a dataset folder never does.
+RUN_FILES = ("config.json", "summary.json", "model.zip", "checkpoint", "checkpoints")
 
 
 def fly_episode(env: DroneEnv, writer: ShardWriter, index: int, seed: int, actor, labeller=None,
@@ -100,6 +104,20 @@ class ShardJob:
 
 def _worker_init() -> None:
     torch.set_num_threads(1)  # one core per worker: the renderer, not the network, is the cost
+    _die_with_parent()
+
+
+def _die_with_parent() -> None:
+    """On Linux, a worker is killed when the process that forked it ends (the forkserver, which ends with
+    the collection's process): a killed collection leaves no orphan writing shards into its folder."""
+    try:
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):  # not Linux: the pool's own clean-up is all there is
+        pass
 
 
 def logging_env(task: str, cfg: EnvConfig) -> DroneEnv:
@@ -147,7 +165,9 @@ def _identity(d: dict[str, Any], agent_key: str) -> dict[str, Any]:
             f"source {agent_key}": (d.get("source") or {}).get(agent_key),
             f"actor {agent_key}": (d.get("actor") or {}).get(agent_key),
             "deterministic": d.get("deterministic"), "episodes": d.get("target_episodes"),
-            "beta": (d.get("collect_config") or {}).get("beta", 0.0)}  # absent before the mixture: 0
+            "beta": (d.get("collect_config") or {}).get("beta", 0.0),  # absent before the mixture: 0
+            # a shard's name stands for its episodes: another split would enter some twice or never
+            "episodes_per_shard": (d.get("collect_config") or {}).get("episodes_per_shard", EPISODES_PER_SHARD)}
 
 
 def _check_resume(root: Path, old: dict[str, Any], description: dict[str, Any]) -> None:
@@ -168,7 +188,7 @@ def _kept_shards(root: Path, old: dict[str, Any]) -> tuple[list[dict], list[dict
     for stale in root.glob("*.tmp"):  # a killed collection's half shard
         stale.unlink()
     kept = {}
-    for entry in old.get("shards", []):
+    for entry in old.get("shards", []) if old else []:
         path = root / entry["file"]
         if path.is_file() and path.stat().st_size == entry["bytes"] and sha256(path) == entry["sha256"]:
             kept[entry["file"]] = entry
@@ -195,6 +215,9 @@ def collect(source: str | Path, out: str | Path, settings: CollectConfig | None 
     """
     settings = with_changes(settings or CollectConfig(), changes, "collect")
     check_count("collect workers", workers)
+    if settings.round_index and actor is None:
+        raise ConfigError(f"collect round_index {settings.round_index}: a relabel round is flown by a target agent "
+                          "(--actor RUN); without one the source flies the collection's own worlds")
     if settings.beta and actor is None:
         raise ConfigError(f"collect beta {settings.beta}: the source's share of a flight needs an actor "
                           "(--actor) to share it with")
@@ -219,6 +242,9 @@ def collect(source: str | Path, out: str | Path, settings: CollectConfig | None 
     root = Path(out)
     if root.exists() and not root.is_dir():
         raise DatasetError(f"{root}: a file, not a dataset folder; choose another --out")
+    run_files = [name for name in RUN_FILES if (root / name).exists()]
+    if run_files:  # a train, pretrain or finetune run: a dataset beside its files would muddle both
+        raise DatasetError(f"{root}: holds a run ({', '.join(run_files)}), not a dataset; choose another --out")
     root.mkdir(parents=True, exist_ok=True)
     lock = FileLock(root / LOCK)
     try:
@@ -238,13 +264,18 @@ def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig,
                     progress: bool, ray: str | None = None) -> dict[str, Any]:
     episodes, episodes_per_shard, deterministic = settings.episodes, settings.episodes_per_shard, settings.deterministic
     old: dict[str, Any] = {}
-    if (root / MANIFEST).exists() or any(root.glob("*.mcap")):
+    if (root / MANIFEST).exists():
         if not resume:
             raise DatasetError(f"{root}: a dataset is already there; use --resume to finish it or choose another --out")
-        old = read_json(root / MANIFEST) if (root / MANIFEST).exists() else {"shards": [], "episodes": []}
+        old = read_json(root / MANIFEST)
         if not isinstance(old, dict):
             raise DatasetError(f"{root / MANIFEST}: not a dataset manifest (a JSON {type(old).__name__})")
         _check_resume(root, old, description)
+    elif any(root.glob("*.mcap")) or any(root.glob("*.mcap.tmp")):
+        # Killed before its first manifest: no shard of it was ever entered, so nothing of a dataset is lost.
+        if not resume:
+            raise DatasetError(f"{root}: holds shards but no manifest, a collection killed before its first shard "
+                               "was entered; --resume starts it again there, or choose another --out")
     done_shards, done_episodes = _kept_shards(root, old)
     done_files = {s["file"] for s in done_shards}
     jobs = []
@@ -255,6 +286,8 @@ def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig,
                                  str(root), str(source_zip), actor_zip and str(actor_zip), cfg.to_dict(),
                                  description, deterministic, settings.beta))
     t0, cpu0 = time.perf_counter(), cpu_seconds()
+    # The seconds of the part that a killed collection finished (its last manifest's), counted once.
+    before = ((old.get("collect_seconds") or 0.0), (old.get("collect_cpu_seconds") or 0.0)) if done_shards else (0, 0)
     shards, eps = list(done_shards), list(done_episodes)
     bar = None
     if progress:
@@ -271,7 +304,9 @@ def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig,
         for entry, new in finished:
             shards.append(entry)
             eps.extend(new)
-            write_manifest(root, description, shards, eps, complete=False)  # progress survives a kill
+            spent = {"collect_seconds": round(time.perf_counter() - t0 + before[0], 3),
+                     "collect_cpu_seconds": round(cpu_seconds() - cpu0 + before[1], 3)}
+            write_manifest(root, {**description, **spent}, shards, eps, complete=False)  # progress survives a kill
             if bar is not None:
                 bar.update(len(new))
                 steps = sum(e["length"] for e in eps)
@@ -279,9 +314,8 @@ def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig,
         cpu = cpu_seconds() - cpu0  # while the workers are alive
     if bar is not None:
         bar.close()
-    resumed = bool(done_shards)
-    seconds = time.perf_counter() - t0 + ((old.get("collect_seconds") or 0.0) if resumed else 0.0)
-    cpu += (old.get("collect_cpu_seconds") or 0.0) if resumed else 0.0
+    seconds = time.perf_counter() - t0 + before[0]
+    cpu += before[1]
     return write_manifest(root, {**description, "collect_seconds": round(seconds, 3),
                                  "collect_cpu_seconds": round(cpu, 3), "workers": workers,
                                  **({"ray": ray} if ray else {})},

@@ -38,6 +38,33 @@ def check_number(name: str, value: Any, zero: bool = False) -> Any:
     return value
 
 
+def check_rate(name: str, value: Any) -> Any:
+    """`value` if it is a learning rate: a finite number above 0 and at most 1 (Adam diverges far below it)."""
+    if not (_is_number(value) and math.isfinite(value) and 0 < value <= 1):
+        raise ConfigError(f"{name} must be a number above 0 and at most 1, got {value!r}")
+    return value
+
+
+MAX_FRAME_STACK = 16  # the most frames an observation stacks (84 x 84 x 4 x 16 bytes a sample)
+
+# Seeds pick blocks of world seeds (runinfo.SEED_BASE) and seed numpy's generators (below 2**32).
+MAX_SEED = 2**31 - 1
+
+
+def check_seed(name: str, value: Any) -> int:
+    """`value` if it is a seed: an integer from 0 to MAX_SEED, else a ConfigError naming it."""
+    if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= MAX_SEED:
+        raise ConfigError(f"{name} must be an integer from 0 to {MAX_SEED:,}, got {value!r}")
+    return value
+
+
+def check_temperature(name: str, value: Any) -> Any:
+    """`value` if it is a policy temperature from 0.01 to 100: softmax(logits / T) overflows far below it."""
+    if not (_is_number(value) and math.isfinite(value) and 0.01 <= value <= 100):
+        raise ConfigError(f"{name} must be a number from 0.01 to 100, got {value!r}")
+    return value
+
+
 def check_fraction(name: str, value: Any) -> Any:
     """`value` if it is a number from 0 to 1, else a ConfigError naming it."""
     if not (_is_number(value) and 0 <= value <= 1):
@@ -150,6 +177,13 @@ class EnvConfig:
         if self.depth_range * 1000 > 65535:
             raise ConfigError(f"EnvConfig.depth_range must be at most 65.535 m (uint16 mm), got {self.depth_range}")
         check_count("EnvConfig.frame_stack", self.frame_stack)
+        # Upper bounds where a larger value is a typo that would exhaust memory or overflow the geometry.
+        for name, most in (("room_size", 100.0), ("image_size", 512), ("frame_stack", MAX_FRAME_STACK),
+                           ("max_steps", 100_000),
+                           ("n_pillars", 1000), ("n_distractors", 1000), ("n_partitions", 1000),
+                           ("physics_hz", 10_000), ("wall_height", 100.0)):
+            if getattr(self, name) > most:
+                raise ConfigError(f"EnvConfig.{name} must be at most {most}, got {getattr(self, name)!r}")
         if self.image_size < 36:
             raise ConfigError(f"EnvConfig.image_size must be at least 36 (NatureCNN), got {self.image_size}")
         # Every object claims a disc of its footprint plus half the clearance between neighbours
@@ -192,6 +226,26 @@ class EnvConfig:
         if "distractor_height" not in data:  # written before distractors grew (up to revision 9fe78e8)
             data = {**data, "distractor_height": data.get("box_height", cls.box_height)}
         return cls(**data)
+
+
+def recorded_world(data: Any, where: str) -> EnvConfig:
+    """The world a file recorded (a manifest's or a model card's env_config), read strictly: an object
+    with every EnvConfig field, each checked by EnvConfig. A file without its world must not silently
+    fly or train in the default one."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: env_config is {data!r}, not the recorded world (an object of EnvConfig's "
+                          "fields)")
+    legacy = {"distractor_height"}  # absent before distractors grew (from_dict fills it)
+    missing = [f.name for f in dataclasses.fields(EnvConfig) if f.name not in data and f.name not in legacy]
+    if missing:
+        raise ConfigError(f"{where}: env_config has no {', '.join(missing)}; the file does not say which world "
+                          "it was made in")
+    try:
+        return EnvConfig.from_dict(data)
+    except ConfigError as err:
+        raise ConfigError(f"{where}: {err}") from None
+    except (TypeError, ValueError, OverflowError) as err:
+        raise ConfigError(f"{where}: env_config is not a valid world ({err})") from None
 
 
 def world_diff(a: EnvConfig, b: EnvConfig) -> dict[str, tuple[Any, Any]]:
@@ -245,7 +299,8 @@ class PPOConfig:
     def __post_init__(self) -> None:
         for name in ("n_envs", "n_steps", "batch_size", "n_epochs", "patience", "max_steps"):
             check_count(f"PPOConfig.{name}", getattr(self, name))
-        for name in ("learning_rate", "clip_range", "max_grad_norm"):
+        check_rate("PPOConfig.learning_rate", self.learning_rate)
+        for name in ("clip_range", "max_grad_norm"):
             check_number(f"PPOConfig.{name}", getattr(self, name))
         for name in ("ent_coef", "vf_coef"):
             check_number(f"PPOConfig.{name}", getattr(self, name), zero=True)
@@ -317,7 +372,9 @@ class PretrainConfig:
     eval_episodes: int = 100  # the pre-trained agent's success rate (Table 5); 0: none
 
     def __post_init__(self) -> None:
-        check_number("temperature", self.temperature)
+        check_temperature("pretrain temperature", self.temperature)
+        check_rate("pretrain learning_rate", self.learning_rate)
+        check_number("pretrain min_delta", self.min_delta, zero=True)
         check_number("pretrain gap_weight", self.gap_weight, zero=True)
         check_fraction("pretrain round_beta", self.round_beta)
         check_fraction("pretrain round_beta_decay", self.round_beta_decay)
@@ -364,7 +421,10 @@ class CollectConfig:
     def __post_init__(self) -> None:
         for name in ("episodes", "episodes_per_shard"):
             check_count(f"collect {name}", getattr(self, name))
-        check_count("collect seed", self.seed, zero=True)
+        # A seed's block of 100,000 collection worlds ends where the evaluation worlds begin (SEED_BASE).
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed <= 9:
+            raise ConfigError(f"collect seed must be an integer from 0 to 9 (its block of collection worlds), "
+                              f"got {self.seed!r}")
         check_fraction("collect beta", self.beta)
         if not isinstance(self.round_index, int) or not 0 <= self.round_index <= 9 or (
                 self.round_index and self.episodes > ROUND_SEEDS):
@@ -474,4 +534,4 @@ __all__ = ["CollectConfig", "EPISODES_PER_SHARD", "ROUND_SEEDS", "DAGGER", "DAGG
            "PretrainConfig", "MIN_DELTA", "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
            "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_fraction", "check_gap_labels", "check_number",
            "check_shift", "env_config",
-           "with_changes", "ppo_config", "preset", "pretrain_config"]
+           "with_changes", "ppo_config", "preset", "pretrain_config", "recorded_world"]

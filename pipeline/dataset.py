@@ -22,8 +22,8 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.reader import make_reader
 from mcap_protobuf.writer import Writer
 
-from dronekt.pipeline.config import EnvConfig, env_config
-from dronekt.pipeline.errors import DatasetError
+from dronekt.pipeline.config import EnvConfig, recorded_world
+from dronekt.pipeline.errors import ConfigError, DatasetError
 from dronekt.pipeline.runinfo import read_json, sha256, write_json
 from dronekt.pipeline.views import IMAGE_VIEWS, image_view
 from dronekt.schemas.dronekt_pb2 import Step
@@ -169,6 +169,103 @@ def write_manifest(root: Path, description: dict[str, Any], shards: list[dict], 
 
 
 # ---- reading --------------------------------------------------------------------------------
+KINDS = ("collect", "relabel", "eval")  # who flew: the source, a target agent the source labels, an evaluation
+MAX_COUNT = 2**31 - 1  # beyond any real dataset: a count above it is a damaged or hand-edited manifest
+
+
+def _is_int(v: Any, low: int = 0, high: int = MAX_COUNT) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and low <= v <= high
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def check_manifest(m: dict[str, Any], path: Path) -> None:
+    """Every field of a manifest that dronekt reads, of the type and range datasets/README.md gives, and
+    its counts those of its lists: a DatasetError naming the first field that is not."""
+    def bad(field: str, what: str) -> DatasetError:
+        return DatasetError(f"{path}: {field} is {_short(m_get(field))}, {what}")
+
+    def m_get(field: str) -> Any:
+        value: Any = m
+        for part in field.split("."):
+            value = value.get(part) if isinstance(value, dict) else None
+        return value
+
+    version = m.get("format_version")
+    if not _is_int(version) or version != FORMAT_VERSION:
+        raise DatasetError(f"{path}: format_version {version!r} is not supported (this dronekt reads the integer "
+                           f"{FORMAT_VERSION})")
+    if m.get("kind", "collect") not in KINDS:
+        raise bad("kind", f"not one of {list(KINDS)}")
+    if not isinstance(m.get("complete", False), bool):
+        raise bad("complete", "not true or false")
+    for field in ("shards", "episodes"):
+        if not isinstance(m.get(field), list):
+            raise bad(field, "not a list")
+    for k, e in enumerate(m["shards"]):
+        if not isinstance(e, dict):
+            raise DatasetError(f"{path}: shards entry {k} is not an object")
+        for key, ok, what in (("file", lambda v: isinstance(v, str) and v.endswith(".mcap") and "/" not in v,
+                               "a shard's file name in the folder"),
+                              ("sha256", lambda v: isinstance(v, str) and len(v) == 64, "a sha256 in hex"),
+                              ("bytes", _is_int, "a size in bytes"),
+                              ("messages", lambda v: isinstance(v, dict) and all(_is_int(n) for n in v.values()),
+                               "message counts per topic"),
+                              ("episodes", lambda v: isinstance(v, list) and all(_is_int(i) for i in v),
+                               "a list of episode indices")):
+            if key in e and not ok(e[key]):
+                raise DatasetError(f"{path}: shards entry {k}: {key} is {_short(e[key])}, not {what}")
+    files = [e.get("file") for e in m["shards"]]
+    if len(set(files)) != len(files):
+        raise DatasetError(f"{path}: a shard is listed twice")
+    for k, e in enumerate(m["episodes"]):
+        if not isinstance(e, dict):
+            raise DatasetError(f"{path}: episodes entry {k} is not an object")
+        for key, ok, what in (("index", _is_int, "an index"), ("shard", lambda v: isinstance(v, str), "a file name"),
+                              ("seed", _is_int, "a world seed"), ("length", lambda v: _is_int(v, 1), "a step count"),
+                              ("return", _is_num, "a finite number"), ("success", lambda v: isinstance(v, bool),
+                                                                       "true or false"),
+                              ("start_ns", lambda v: _is_int(v, 0, 2**63 - 1), "a log time in ns"),
+                              ("end_ns", lambda v: _is_int(v, 0, 2**63 - 1), "a log time in ns"),
+                              ("outcome", lambda v: isinstance(v, str), "an outcome's name")):
+            if key in e and not ok(e[key]):
+                raise DatasetError(f"{path}: episodes entry {k}: {key} is {_short(e[key])}, not {what}")
+    counts = m.get("counts")
+    if counts is not None:
+        if not isinstance(counts, dict):
+            raise bad("counts", "not an object of counts")
+        eps = [e for e in m["episodes"] if isinstance(e, dict)]
+        actual = {"episodes": len(eps), "shards": len(m["shards"]), "steps": sum(e.get("length", 0) for e in eps),
+                  "successes": sum(bool(e.get("success")) for e in eps)}
+        for key, n in actual.items():
+            if key in counts and counts[key] != n or key in counts and not _is_int(counts[key]):
+                raise bad(f"counts.{key}", f"where its lists hold {n}")
+    if "target_episodes" in m and not _is_int(m["target_episodes"], 1):
+        raise bad("target_episodes", "not a positive episode count")
+    if m.get("success_rate") is not None and not (_is_num(m["success_rate"]) and 0 <= m["success_rate"] <= 1):
+        raise bad("success_rate", "not a fraction from 0 to 1")
+    if "bytes" in m and not _is_int(m["bytes"], 0, 2**62):
+        raise bad("bytes", "not a size in bytes")
+    for field in ("collect_seconds", "collect_cpu_seconds"):
+        if m.get(field) is not None and not (_is_num(m[field]) and m[field] >= 0):
+            raise bad(field, "not a non-negative number of seconds")
+    if "views" in m and not (isinstance(m["views"], list) and m["views"] and set(m["views"]) <= set(IMAGE_VIEWS)):
+        raise bad("views", f"not a list of the views {list(IMAGE_VIEWS)}")
+    for agent in ("source", "actor"):
+        a = m.get(agent)
+        if agent == "actor" and a is None:
+            continue
+        if not (isinstance(a, dict) and isinstance(a.get("path"), str) and isinstance(a.get("task"), str)
+                and isinstance(a.get("sha256"), str)):
+            raise bad(agent, "not the record of an agent (its path, task and sha256)")
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
 @dataclass
 class Episode:
     index: int
@@ -222,14 +319,14 @@ class Dataset:
         if not isinstance(self.manifest, dict):
             raise DatasetError(f"{self.manifest_path}: a JSON {type(self.manifest).__name__}, not the manifest's "
                                "object (datasets/README.md)")
-        version = self.manifest.get("format_version")
-        if version != FORMAT_VERSION:
-            raise DatasetError(f"{self.manifest_path}: format_version {version!r} is not supported "
-                               f"(this dronekt reads {FORMAT_VERSION})")
         for key in ["env_config", "shards", "episodes"]:
             if key not in self.manifest:
                 raise DatasetError(f"{self.manifest_path}: no {key!r}")
-        self.env_config = env_config(self.manifest["env_config"])
+        check_manifest(self.manifest, self.manifest_path)
+        try:
+            self.env_config = recorded_world(self.manifest["env_config"], str(self.manifest_path))
+        except ConfigError as err:
+            raise DatasetError(str(err)) from None
         self.verify = verify
         self._verified: set[str] = set()
         self.shards = {s["file"]: s for s in self._entries("shards", SHARD_KEYS)}
@@ -271,7 +368,7 @@ class Dataset:
         for e in self.episodes:
             if e.index == index:
                 return e
-        raise KeyError(f"{self.root}: no episode {index} (the dataset has {len(self.episodes)} episodes, "
+        raise DatasetError(f"{self.root}: no episode {index} (the dataset has {len(self.episodes)} episodes, "
                        f"indices {self.episodes[0].index if self.episodes else '-'}.."
                        f"{self.episodes[-1].index if self.episodes else '-'})")
 
@@ -286,8 +383,29 @@ class Dataset:
                                    "(truncated or replaced)")
             if sha256(path) != entry["sha256"]:
                 raise DatasetError(f"{path}: sha256 does not match the manifest (the file is damaged)")
+            self._check_world(path, self._metadata(path))
             self._verified.add(name)
         return path
+
+    @staticmethod
+    def _metadata(path: Path) -> dict[str, str] | None:
+        """The shard's dronekt metadata record (None where it has none)."""
+        try:
+            with open(path, "rb") as f:
+                return next((m.metadata for m in make_reader(f).iter_metadata() if m.name == METADATA_NAME), None)
+        except Exception as err:  # mcap raises several types on damaged input
+            raise DatasetError(f"{path}: unreadable MCAP ({type(err).__name__}: {err})") from None
+
+    def _check_world(self, path: Path, meta: dict[str, str] | None) -> None:
+        """The shard records the world it was flown in: the manifest must say the same one."""
+        try:
+            world = json.loads(meta["description"])["env_config"] if meta else None
+        except (KeyError, TypeError, ValueError):
+            raise DatasetError(f"{path}: its metadata has no readable description of its world") from None
+        if world is not None and EnvConfig.from_dict(world) != self.env_config:
+            diff = {k: (v, world.get(k)) for k, v in self.env_config.to_dict().items() if world.get(k) != v}
+            told = ", ".join(f"{k}: {b!r} in the shard, {a!r} in the manifest" for k, (a, b) in diff.items())
+            raise DatasetError(f"{path}: flown in another world than the manifest says ({told})")
 
     def _messages(self, name: str, start_ns: int | None = None, end_ns: int | None = None):
         path = self._check_shard(name)
@@ -410,6 +528,7 @@ class Dataset:
                 raise DatasetError(f"{path}: message counts {counts} disagree with the manifest's {entry['messages']}")
             if meta is None or meta.get("format_version") != str(FORMAT_VERSION):
                 raise DatasetError(f"{path}: no dronekt metadata of format version {FORMAT_VERSION}")
+            self._check_world(path, meta)
             shard_eps = sorted(e["index"] for e in json.loads(meta["episodes"]))
             manifest_eps = sorted(e.index for e in self.episodes if e.shard == name)
             if shard_eps != manifest_eps:

@@ -16,7 +16,15 @@ from stable_baselines3.common.callbacks import BaseCallback
 from torch import nn
 from torch.nn import functional as F
 
-from dronekt.pipeline.config import FINETUNE_OVERRIDES, PPOConfig, check_count, check_number, env_config, ppo_config
+from dronekt.pipeline.config import (
+    FINETUNE_OVERRIDES,
+    PPOConfig,
+    check_count,
+    check_number,
+    check_seed,
+    env_config,
+    ppo_config,
+)
 from dronekt.pipeline.dataset import Dataset
 from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.policies import logits_and_value
@@ -355,6 +363,7 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
     on the source's view (SourceCritic). 0 and False for all five, the default, is the paper's
     fine-tuning.
     `resume` continues a killed run in `out` from its checkpoint (train's `resume`)."""
+    check_seed("finetune seed", seed)
     check_count("finetune critic_warmup", critic_warmup, zero=True)
     check_number("finetune distill", distill, zero=True)
     check_count("finetune distill_iterations", distill_iterations)

@@ -28,6 +28,7 @@ from torch.nn import functional as F
 from dronekt.pipeline.collect import collect
 from dronekt.pipeline.config import (
     LR_SCHEDULES,
+    MAX_FRAME_STACK,
     SCHEDULE_EPOCHS,
     SENSORS,
     WARMUP_EPOCHS,
@@ -38,6 +39,7 @@ from dronekt.pipeline.config import (
     check_count,
     check_gap_labels,
     check_number,
+    check_seed,
     check_shift,
     env_config,
     ppo_config,
@@ -837,6 +839,12 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     task = SENSORS[check_sensor(sensor)]
     settings = with_changes(settings or PretrainConfig(), changes, "pretrain")
     check_count("pretrain workers", workers)
+    check_seed("pretrain seed", seed)
+    if frame_stack is not None and not (check_count("pretrain frame_stack", frame_stack) <= MAX_FRAME_STACK):
+        raise ConfigError(f"pretrain frame_stack must be at most {MAX_FRAME_STACK}, got {frame_stack}")
+    if settings.accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
+        raise ConfigError(f"pretrain accelerator {settings.accelerator!r}: this machine has no CUDA GPU that "
+                          "torch can use; use --accelerator auto or cpu")
     if round0 is not None and init is not None:
         raise ConfigError("pretrain round0 does not go with init: round0 is the fit that init would start from")
     t0, cpu0 = time.perf_counter(), cpu_seconds()

@@ -20,7 +20,15 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
-from dronekt.pipeline.config import EnvConfig, PPOConfig, check_count, check_number, env_config
+from dronekt.pipeline.config import (
+    EnvConfig,
+    PPOConfig,
+    check_count,
+    check_seed,
+    check_temperature,
+    env_config,
+    recorded_world,
+)
 from dronekt.pipeline.env import TASKS, DroneEnv, check_task
 from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.policies import policy_logits, policy_spec, sample_action
@@ -275,6 +283,7 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
     none. A resumed run goes on from the checkpoint's iteration, steps, streak and seconds; the
     iterations flown after the checkpoint are dropped and flown again (the summary's `resumed`)."""
     check_task(task)
+    check_seed("train seed", seed)
     check_count("checkpoint_every", checkpoint_every, zero=True)
     device = resolve_device(device, task)
     config = {"task": task, "seed": seed, "arch": arch, "env": env_cfg.to_dict(), "ppo": ppo.to_dict(),
@@ -367,6 +376,10 @@ def load_agent(path: str | Path, task: str | None = None, device: str = "cpu") -
         cfg = read_json(run_cfg)
         meta = {"task": cfg["task"], "view": TASKS[cfg["task"]], "arch": cfg.get("arch"), "env_config": cfg["env"]}
         model.dronekt = meta  # callers (Phase 1, fine-tuning) read the description from the model
+    # The world it was trained in, read strictly: callers fly and train in it (Phase 1, fine-tuning).
+    meta = {**meta, "env_config": recorded_world(meta.get("env_config"), str(card if card.is_file() else zip_path))
+            .to_dict()}
+    model.dronekt = meta
     if task is not None:
         check_task(task)
         expected = observation_space(TASKS[task], env_config(meta["env_config"])).shape
@@ -385,7 +398,7 @@ def load_agent(path: str | Path, task: str | None = None, device: str = "cpu") -
 
 def check_sampling(deterministic: bool, temperature: float) -> None:
     """A temperature changes sampled actions only: with argmax it would be recorded but never used."""
-    check_number("temperature", temperature)
+    check_temperature("temperature", temperature)
     if deterministic and temperature != 1.0:
         raise ConfigError(f"temperature {temperature}: a temperature samples actions, so it does not go "
                          "with deterministic (argmax) actions")
@@ -408,6 +421,7 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
     Episode k's world and its action draws both come from seed `seed_base + k`, as in collect: a
     rerun flies the same episodes, and so does `evaluate --log`."""
     check_sampling(deterministic, temperature)
+    check_seed("evaluate seed_base", seed_base)
     if not isinstance(episodes, int) or episodes < 1:
         raise ConfigError(f"evaluate: episodes must be at least 1, got {episodes!r}")
     cfg = env_cfg or env_config(meta["env_config"])

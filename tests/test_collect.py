@@ -30,7 +30,9 @@ def test_settings_and_changes_to_them_are_one_collection(tiny_source, tmp_path):
 
 @pytest.mark.parametrize("changes, named", [
     ({"episodes": 0}, "collect episodes must be a positive integer, got 0"),
-    ({"seed": -1}, "collect seed must be a non-negative integer, got -1"),
+    ({"seed": -1}, "collect seed must be an integer from 0 to 9 (its block of collection worlds), got -1"),
+    ({"seed": 10}, "got 10"),  # block 10 would be the evaluation worlds
+    ({"round_index": 3}, "a relabel round is flown by a target agent (--actor RUN)"),
     ({"round_index": 10}, "rounds are 0-9"),
     ({"round_index": 1, "episodes": ROUND_SEEDS + 1}, f"of at most {ROUND_SEEDS:,} episodes"),
     ({"nope": 1}, "collect: unknown setting(s) ['nope']; CollectConfig has"),

@@ -62,7 +62,7 @@ def test_manifest_episodes_and_time_ranges(tiny_dataset):
     steps = list(ds.steps(ds.episodes[1].index))
     assert [s["step"].step for s in steps] == list(range(ds.episodes[1].length))
     assert steps[-1]["step"].terminated or steps[-1]["step"].truncated
-    with pytest.raises(KeyError, match="no episode 99"):
+    with pytest.raises(DatasetError, match="no episode 99"):
         ds.episode(99)
 
 
@@ -142,6 +142,7 @@ def test_manifest_that_disagrees_with_the_shards(tiny_dataset, tmp_path):
     ds = _copy(tiny_dataset, tmp_path)
     m = json.loads((ds / MANIFEST).read_text())
     m["episodes"][0]["length"] += 1
+    m["counts"]["steps"] += 1  # the manifest agrees with itself, not with the shard
     (ds / MANIFEST).write_text(json.dumps(m))
     with pytest.raises(DatasetError, match="shard-00000.mcap.*steps"):
         Dataset(ds).validate()

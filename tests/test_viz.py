@@ -73,7 +73,7 @@ def test_curves_png_has_one_line_per_run(tiny_source, tmp_path):
 
 
 def test_bad_episode_dataset_and_output(tiny_dataset, tmp_path, capsys):
-    with pytest.raises(KeyError, match="no episode 42"):
+    with pytest.raises(DatasetError, match="no episode 42"):
         record_episodes(tiny_dataset, [42], tmp_path / "x.rrd")
     assert not (tmp_path / "x.rrd").exists()
     broken = tmp_path / "broken"
