@@ -8,6 +8,7 @@ defaults that the other flags then change.
 
 from __future__ import annotations
 
+import errno
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -185,7 +186,8 @@ def _info(ds) -> list[str]:
         f", DAMAGED: {'; '.join(damaged)}" if damaged else "; shard sizes match (checksums: `dataset validate`)")
     lines = [f"dataset {ds.root} (format {m['format_version']}, {m.get('kind', 'collect')}, {state})",
              f"  episodes {len(ds.episodes)}, steps {len(ds)}, shards {len(ds.shards)}, "
-             f"{m['bytes'] / 1e6:.1f} MB, success rate {m['success_rate']:.1%}"]
+             f"{m.get('bytes', 0) / 1e6:.1f} MB, success rate "
+             + ("-" if m.get("success_rate") is None else f"{m['success_rate']:.1%}")]
     if lengths:
         lines.append(f"  episode length mean {sum(lengths) / len(lengths):.1f}, min {min(lengths)}, max {max(lengths)}")
     if m.get("actor"):
@@ -197,7 +199,7 @@ def _info(ds) -> list[str]:
         f"  views {', '.join(ds.views)} ({ds.env_config.image_size}x{ds.env_config.image_size}); "
         f"source_obs {m.get('source_obs_dim')}; actions {m.get('action_names')}",
         f"  source {m['source']['path']} ({m['source']['task']}, sha256 {m['source']['sha256'][:12]})",
-        f"  collected in {m.get('collect_seconds', float('nan')):.1f} s at code {m.get('code_revision')}",
+        f"  collected in {m.get('collect_seconds') or float('nan'):.1f} s at code {m.get('code_revision')}",
         f"  env config {m['env_config']}"]
 
 
@@ -560,6 +562,9 @@ def parse(argv: list[str]):
     return tyro.cli(Union[tuple(commands)], args=argv, prog="dronekt", description=__doc__.split("\n")[0])  # noqa: UP007 (a Union built at run time)
 
 
+FULL = (errno.EFBIG, errno.ENOSPC, errno.EDQUOT)  # a disk or a file-size limit ran out
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     name = next((a for a in argv if a in COMMANDS), "dronekt")
@@ -573,6 +578,19 @@ def main(argv: list[str] | None = None) -> int:
         # else is a bug and shows its traceback
         print(f"dronekt {name}: error: {err}", file=sys.stderr)
         return 2
+    except OSError as err:
+        if err.errno not in FULL:
+            raise
+        print(f"dronekt {name}: error: {err.strerror} writing {err.filename or 'a file'}; nothing half-written is "
+              "kept: free space or lift the limit, then run the command again with --resume", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        # What a phase finished is on disk (shards, checkpoints); the same command with --resume goes on.
+        kept = {"collect": "the shards it finished", "evaluate": "nothing (an evaluation is flown again)"}.get(
+            name, "the run's last checkpoint")
+        print(f"dronekt {name}: interrupted; kept: {kept}; run the same command again with --resume to go on",
+              file=sys.stderr)
+        return 130
     return 0
 
 

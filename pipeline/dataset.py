@@ -28,6 +28,8 @@ from dronekt.pipeline.runinfo import read_json, sha256, write_json
 from dronekt.pipeline.views import IMAGE_VIEWS, image_view
 from dronekt.schemas.dronekt_pb2 import Step
 
+ACTIONS = 5  # the discrete actions (env.ACTION_NAMES; not imported: env imports the simulator)
+
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
 LOCK = ".lock"  # held (an OS file lock) while a collection writes the folder
@@ -232,25 +234,41 @@ def check_manifest(m: dict[str, Any], path: Path) -> None:
                               ("outcome", lambda v: isinstance(v, str), "an outcome's name")):
             if key in e and not ok(e[key]):
                 raise DatasetError(f"{path}: episodes entry {k}: {key} is {_short(e[key])}, not {what}")
+    eps = m["episodes"]
+    for k, e in enumerate(m["shards"]):
+        held = sorted(x.get("index") for x in eps if x.get("shard") == e.get("file"))
+        if "episodes" in e and sorted(e["episodes"]) != held:
+            raise DatasetError(f"{path}: shards entry {k} lists episodes {_short(e['episodes'])} where the episodes "
+                               f"say it holds {_short(held)}")
     counts = m.get("counts")
-    if counts is not None:
-        if not isinstance(counts, dict):
-            raise bad("counts", "not an object of counts")
-        eps = [e for e in m["episodes"] if isinstance(e, dict)]
-        actual = {"episodes": len(eps), "shards": len(m["shards"]), "steps": sum(e.get("length", 0) for e in eps),
-                  "successes": sum(bool(e.get("success")) for e in eps)}
-        for key, n in actual.items():
-            if key in counts and counts[key] != n or key in counts and not _is_int(counts[key]):
-                raise bad(f"counts.{key}", f"where its lists hold {n}")
+    if not isinstance(counts, dict):
+        raise bad("counts", "not an object of counts (episodes, steps, shards, successes)")
+    actual = {"episodes": len(eps), "shards": len(m["shards"]), "steps": sum(e.get("length", 0) for e in eps),
+              "successes": sum(bool(e.get("success")) for e in eps)}
+    for key, n in actual.items():
+        if not _is_int(counts.get(key)) or counts[key] != n:
+            raise bad(f"counts.{key}", f"where its lists hold {n}")
+    rate = actual["successes"] / len(eps) if eps else None
+    if m.get("success_rate") != rate and not (rate is not None and _is_num(m.get("success_rate"))
+                                               and abs(m["success_rate"] - rate) < 1e-9):
+        raise bad("success_rate", f"where its episodes give {rate!r}")
+    for field, ok, what in (("seed_base", _is_int, "a world seed"),
+                            ("n_actions", lambda v: v == ACTIONS, f"the {ACTIONS} actions"),
+                            ("source_obs_dim", lambda v: _is_int(v, 1), "a vector's length"),
+                            ("agent_hz", lambda v: _is_int(v, 1), "a rate in Hz"),
+                            ("deterministic", lambda v: isinstance(v, bool), "true or false"),
+                            ("workers", lambda v: _is_int(v, 1), "a count of processes")):
+        if field in m and not ok(m[field]):
+            raise bad(field, f"not {what}")
     if "target_episodes" in m and not _is_int(m["target_episodes"], 1):
         raise bad("target_episodes", "not a positive episode count")
     if m.get("success_rate") is not None and not (_is_num(m["success_rate"]) and 0 <= m["success_rate"] <= 1):
         raise bad("success_rate", "not a fraction from 0 to 1")
     if "bytes" in m and not _is_int(m["bytes"], 0, 2**62):
         raise bad("bytes", "not a size in bytes")
-    for field in ("collect_seconds", "collect_cpu_seconds"):
-        if m.get(field) is not None and not (_is_num(m[field]) and m[field] >= 0):
-            raise bad(field, "not a non-negative number of seconds")
+    for field in ("collect_seconds", "collect_cpu_seconds"):  # None: written before they were recorded
+        if m.get(field) is not None and not (_is_num(m[field]) and 0 <= m[field] < 1e9):
+            raise bad(field, "not a number of seconds")
     if "views" in m and not (isinstance(m["views"], list) and m["views"] and set(m["views"]) <= set(IMAGE_VIEWS)):
         raise bad("views", f"not a list of the views {list(IMAGE_VIEWS)}")
     for agent in ("source", "actor"):
@@ -529,10 +547,22 @@ class Dataset:
             if meta is None or meta.get("format_version") != str(FORMAT_VERSION):
                 raise DatasetError(f"{path}: no dronekt metadata of format version {FORMAT_VERSION}")
             self._check_world(path, meta)
-            shard_eps = sorted(e["index"] for e in json.loads(meta["episodes"]))
+            described = json.loads(meta["description"])
+            differ = sorted(k for k, v in described.items() if self.manifest.get(k) != v)
+            if differ:  # the shard's description is what it was flown with; the manifest copies it
+                raise DatasetError(f"{self.manifest_path}: {', '.join(differ)} differ from shard {name}'s "
+                                   "description of its collection")
+            recorded = sorted(json.loads(meta["episodes"]), key=lambda e: e["index"])
+            shard_eps = [e["index"] for e in recorded]
             manifest_eps = sorted(e.index for e in self.episodes if e.shard == name)
             if shard_eps != manifest_eps:
                 raise DatasetError(f"{path}: holds episodes {shard_eps} where the manifest says {manifest_eps}")
+            listed = {e["index"]: e for e in self.manifest["episodes"] if e["shard"] == name}
+            for e in recorded:  # the shard's own record of each episode is the truth the manifest copies
+                diff = sorted(k for k, v in e.items() if listed[e["index"]].get(k) != v)
+                if diff:
+                    raise DatasetError(f"{self.manifest_path}: episode {e['index']}'s {', '.join(diff)} differ from "
+                                       f"its shard {name}'s record")
             steps = sum(e.length for e in self.episodes if e.shard == name)
             if counts.get(TOPIC_STEP, 0) != steps:
                 raise DatasetError(f"{path}: {counts.get(TOPIC_STEP, 0)} steps where the episodes sum to {steps}")

@@ -564,7 +564,13 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progre
         for stale in (checkpoints, logs):
             shutil.rmtree(stale, ignore_errors=True)
     else:
-        kept = torch.load(last, map_location="cpu", weights_only=True)
+        try:
+            kept = torch.load(last, map_location="cpu", weights_only=True)
+            if not isinstance(kept, dict) or not isinstance(kept.get("epoch"), int):
+                raise ValueError("no epoch")
+        except Exception as err:  # torch raises several types on a truncated or altered file
+            raise RunError(f"{last}: unreadable ({type(err).__name__}); the fit cannot resume from it: run the "
+                           "command again with --overwrite") from None
         keep_metrics(logs, kept)
         resumed = {"resumed_after_epoch": kept["epoch"] + 1}  # the epochs the killed fit kept
     before = val_losses(module, dm)
@@ -587,7 +593,10 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progre
                    LearningRateMonitor("epoch")],
         enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0,
         log_every_n_steps=1, deterministic=False)
-    trainer.fit(module, datamodule=dm, ckpt_path=last)
+    try:
+        trainer.fit(module, datamodule=dm, ckpt_path=last)
+    except SystemExit:  # Lightning's answer to Ctrl-C, after it shut down: the epochs saved are kept
+        raise KeyboardInterrupt from None
     fit_seconds = clock.seconds()
     if last:  # the rows before the resume, then this process's
         _write_rows(logs / METRICS, _rows(logs / EARLIER) + _rows(logs / METRICS))
@@ -700,6 +709,9 @@ class RunState:
     """A Phase 2 run's checkpoint/state.json: how far it got (the round, the epochs of that round's fit) and the
     wall and CPU seconds of the work it keeps, saved after each epoch's last.ckpt and each round's flight.
     A killed run resumes from there; the seconds of the work it lost are not counted."""
+
+    FIELDS = {"round": int, "epochs": int, "round_start": (int, float), "wall_seconds": (int, float),
+              "cpu_seconds": (int, float), "resumed": list}  # state.json's, with the types a resume reads
 
     def __init__(self, out: Path, state: dict[str, Any] | None, t0: float, cpu0: float) -> None:
         """`t0`, `cpu0`: this process's perf_counter and cpu_seconds when the run (or its resume) began."""
@@ -860,7 +872,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
               **settings.to_dict(), "init": init and str(init), "round0": round0 and str(round0),
               "frame_stack": dm.frame_stack, "env": cfg.to_dict(),
               "train_episodes": dm.train_episodes, "val_episodes": dm.val_episodes}
-    out, state = open_run(out, config, overwrite, resume)
+    out, state = open_run(out, config, overwrite, resume, required=RunState.FIELDS)
     if state is not None:
         state["resumed"] = [*state["resumed"], {"round": state["round"], "epochs": state["epochs"],
                                                 "utc": utc_now()}]

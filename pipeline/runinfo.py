@@ -238,10 +238,11 @@ def start_run(out: str | Path, config: dict[str, Any], overwrite: bool = False) 
     return out
 
 
-def resume_state(run_dir: Path, config: dict[str, Any]) -> dict[str, Any] | None:
+def resume_state(run_dir: Path, config: dict[str, Any], required: dict[str, type | tuple[type, ...]] | None = None
+                 ) -> dict[str, Any] | None:
     """The state to resume `run_dir` from (its checkpoint/state.json: a PPO run's or a Phase 2 run's), or None
-    where it has none (the run starts over).
-    Refuses a finished run and one made with other settings, so that nothing of it is lost."""
+    where it has none (the run starts over). `required`: the fields it must have, with their types.
+    Refuses a finished run, one made with other settings and a damaged state, so that nothing of it is lost."""
     recorded = run_dir / "config.json"
     if not recorded.is_file():
         return None
@@ -250,16 +251,25 @@ def resume_state(run_dir: Path, config: dict[str, Any]) -> dict[str, Any] | None
     if read_json(recorded) != json.loads(json.dumps(config, default=str)):
         raise RunError(f"{run_dir}: made with other settings than this command's (its config.json); "
                          "resume it with its own command (command.txt) or choose another --out")
-    state = run_dir / CHECKPOINT / "state.json"
-    return read_json(state) if state.is_file() else None
+    path = run_dir / CHECKPOINT / "state.json"
+    if not path.is_file():
+        return None
+    state = read_json(path)
+    bad = [k for k, kind in (required or {}).items() if not isinstance(state, dict) or k not in state
+           or not isinstance(state[k], kind) or isinstance(state[k], bool)]  # no field of a state is a bool
+    if not isinstance(state, dict) or bad:
+        what = f"a JSON {type(state).__name__}" if not isinstance(state, dict) else f"no valid {', '.join(bad)}"
+        raise RunError(f"{path}: not a checkpoint's state ({what}); the run cannot resume from it: run the "
+                       "command again with --overwrite to start it over")
+    return state
 
 
-def open_run(out: str | Path, config: dict[str, Any], overwrite: bool = False, resume: bool = False
-             ) -> tuple[Path, dict[str, Any] | None]:
+def open_run(out: str | Path, config: dict[str, Any], overwrite: bool = False, resume: bool = False,
+             required: dict[str, type | tuple[type, ...]] | None = None) -> tuple[Path, dict[str, Any] | None]:
     """The run folder and, with `resume`, the state to go on from (resume_state); None where the run starts
     from nothing in a new folder (start_run), which replaces a run of these settings killed before its
     first checkpoint."""
-    state = resume_state(Path(out), config) if resume else None
+    state = resume_state(Path(out), config, required) if resume else None
     if state is not None:
         return Path(out), state
     return start_run(out, config, overwrite=overwrite or (resume and Path(out, "config.json").is_file())), None

@@ -8,6 +8,7 @@ import math
 import os
 import shutil
 import time
+import zipfile
 from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
@@ -169,6 +170,28 @@ class IterationCallback(BaseCallback):
         self._flush()
 
 
+# What a PPO run's checkpoint/state.json holds (save_checkpoint), with the types a resume reads.
+PPO_STATE = {"iteration": int, "timesteps": int, "streak": int, "model": str, "wall_seconds": (int, float),
+             "cpu_seconds": (int, float), "resumed": list}
+
+
+def check_checkpoint_model(run_dir: Path, state: dict[str, Any]) -> None:
+    """The state's model zip is its own iteration's, in its own folder, and loads: a resume never goes on
+    from another run's weights or a half-written zip."""
+    folder, expected = run_dir / CHECKPOINT, f"model-{state['iteration']}.zip"
+    if state["model"] != expected:
+        raise RunError(f"{folder / 'state.json'}: names the model {state['model']!r} where iteration "
+                       f"{state['iteration']}'s is {expected!r}; run the command again with --overwrite")
+    try:
+        with zipfile.ZipFile(folder / expected) as z:
+            bad = z.testzip()
+    except (OSError, zipfile.BadZipFile) as err:
+        raise RunError(f"{folder / expected}: unreadable ({err}); the run cannot resume from it: run the command "
+                       "again with --overwrite") from None
+    if bad is not None:
+        raise RunError(f"{folder / expected}: {bad} inside it is damaged; run the command again with --overwrite")
+
+
 def save_checkpoint(model: PPO, run_dir: Path, state: dict[str, Any]) -> None:
     """`checkpoint/model-ITERATION.zip` (weights, optimiser, step count) and then `state.json` naming
     it (written by rename): a run killed at any moment leaves the last complete pair to resume from."""
@@ -288,8 +311,9 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
     device = resolve_device(device, task)
     config = {"task": task, "seed": seed, "arch": arch, "env": env_cfg.to_dict(), "ppo": ppo.to_dict(),
               "device": device, **(extra_config or {})}
-    out, state = open_run(out, config, overwrite, resume)
+    out, state = open_run(out, config, overwrite, resume, required=PPO_STATE)
     if state is not None:
+        check_checkpoint_model(out, state)
         dropped = max(0, len(read_progress(out / "progress.csv")) - state["iteration"])
         state["resumed"] = [*state["resumed"], {"iteration": state["iteration"], "timesteps": state["timesteps"],
                                                 "dropped_iterations": dropped, "utc": utc_now()}]
