@@ -1,0 +1,30 @@
+"""The repository stays light: no tracked file over 5 MB, nothing under runs/ (checkpoints and run
+folders stay on the machine that made them)."""
+
+import subprocess
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+LIMIT = 5 * 1024 * 1024
+
+
+def _tracked() -> list[str]:
+    try:
+        out = subprocess.run(["git", "ls-files", "-z"], cwd=ROOT, capture_output=True, check=True)
+    except (OSError, subprocess.CalledProcessError):
+        pytest.skip("not a git checkout")
+    return [name for name in out.stdout.decode().split("\0") if name]
+
+
+def test_no_tracked_file_is_over_5_mb():
+    big = [(name, (ROOT / name).stat().st_size) for name in _tracked()
+           if (ROOT / name).is_file() and (ROOT / name).stat().st_size > LIMIT]
+    assert not big, f"tracked files over 5 MB (keep them out of git): {big}"
+
+
+def test_no_run_folder_or_checkpoint_is_tracked():
+    tracked = _tracked()
+    assert not [n for n in tracked if n.startswith("runs/")]
+    assert not [n for n in tracked if n.endswith((".zip", ".ckpt", ".mcap", ".rrd"))]
