@@ -439,8 +439,9 @@ class Rerun:
 class Benchmark:
     """The paper's experiment grid (resumable) and its report."""
 
-    action: Pos[Literal["run", "status", "report"]]
-    """run: the grid's missing runs; status: how far each run got; report: reports/REPORT.md"""
+    action: Pos[Literal["run", "status", "report", "trade"]]
+    """run: the grid's missing runs; status: how far each run got; report: reports/REPORT.md; trade: the Phase 2
+    trade figure (--out PNG) and table from the cells of `run --phase2-epochs N --results RESULTS/eN`"""
     seeds: int = 3
     """N seeds of each cell, from --first-seed"""
     first_seed: int = 0
@@ -469,7 +470,7 @@ class Benchmark:
     phase2_epochs: int | None = None
     """run: dagger's Phase 2 budget in epochs instead of its own (the trade study; give it its own --results)"""
     out: str = "reports/REPORT.md"
-    """report: the Markdown file to write"""
+    """report: the Markdown file to write; trade: the figure (a .png, default docs/phase2-budget.png)"""
 
     def run(self) -> None:
         if self.action == "run":
@@ -484,6 +485,12 @@ class Benchmark:
 
             print("\n".join(grid_status(self.seeds, self.tasks, self.methods, self.runs, self.results,
                                          self.first_seed)))
+        elif self.action == "trade":
+            from dronekt.viz.report import budget_figure
+
+            out = self.out if self.out.endswith(".png") else "docs/phase2-budget.png"
+            print("\n".join(budget_figure(self.results, out)))
+            print(f"wrote {out}")
         else:
             from dronekt.viz.report import build_report
 

@@ -28,7 +28,7 @@ from dronekt.pipeline.config import (
     ppo_config,
     pretrain_config,
 )
-from dronekt.pipeline.errors import GridError
+from dronekt.pipeline.errors import ConfigError, GridError
 from dronekt.viz.report import build_report, load_results, mean_seconds, summary_table
 
 
@@ -527,3 +527,28 @@ def test_the_readmes_results_table_is_the_one_the_result_files_give():
     readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
     table = "\n".join(summary_table(load_results(Path(__file__).resolve().parent.parent / "reports" / "results")))
     assert table in readme, "README's results table differs from `dronekt benchmark report`'s: copy REPORT.md's"
+
+
+def test_the_phase2_trade_study_fits_each_budget_and_draws_its_seconds(tiny_dataset, tiny_source, tmp_path):
+    from dronekt.viz.report import budget_figure
+
+    runs, results = tmp_path / "runs", tmp_path / "budget"
+    shutil.copytree(tiny_dataset, runs / "datasets" / "s0")
+    cells = {}
+    for epochs in (2, 3):
+        [cells[epochs]] = run_grid(1, ("search-depth",), runs=runs, results=results / f"e{epochs}", config="tiny",
+                                   methods=("dagger",), source=tiny_source, phase2_epochs=epochs,
+                                   workers=1, log=lambda _: None)
+    # Each budget is dagger's own fit in its own folder, with the cosine of that many epochs.
+    assert [cells[e]["pretrain_schedule_epochs"] for e in (2, 3)] == [2, 3]
+    for e in (2, 3):
+        assert (runs / "dagger" / f"e{e}" / "pretrain" / "depth" / "s0" / "summary.json").is_file()
+    assert not (runs / "pretrain").exists()  # the paper's fit is not made: no budget shares it
+    lines = budget_figure(results, tmp_path / "trade.png")
+    assert (tmp_path / "trade.png").stat().st_size > 10_000
+    rows = [line for line in lines if line.startswith("| depth |")]
+    assert [row.split(" | ")[1] for row in rows] == ["2", "3"]
+    assert all("avx2" in row or "no AVX2" in row for row in rows)  # the machine is named
+    with pytest.raises(ConfigError, match="phase2_epochs must be a positive integer"):
+        run_grid(1, ("search-depth",), runs=runs, results=results / "e0", config="tiny", methods=("dagger",),
+                 source=tiny_source, phase2_epochs=0, log=lambda _: None)

@@ -735,3 +735,71 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
                                      "transfer, in env steps")
     out.write_text("\n".join(lines) + "\n")
     return out
+
+
+def load_budget(results: str | Path) -> list[dict[str, Any]]:
+    """The Phase 2 trade study's cells: every result file under `results`/e*/ (`benchmark run --phase2-epochs N
+    --results results/eN`), each with its budget."""
+    cells = []
+    for folder in sorted(Path(results).glob("e*")):
+        for r in load_results(folder):
+            if r["method"] != "source":
+                cells.append({**r, "budget": r.get("pretrain_schedule_epochs") or int(folder.name[1:])})
+    return cells
+
+
+def budget_figure(results: str | Path, out: str | Path) -> list[str]:
+    """The Phase 2 trade figure: per sensor, the total CPU seconds of Phase 1 + 2 + 3 (stacked) and the
+    zero-shot success against Phase 2's budget of epochs; a cell whose Phase 3 did not meet the rule within
+    its step cap is drawn hatched, its seconds a lower bound. With it, the table of the cells."""
+    cells = load_budget(results)
+    if not cells:
+        raise GridError(f"{results}: no result files under e*/ (run `dronekt benchmark run --phase2-epochs N "
+                        f"--results {results}/eN` first)")
+    sensors = [s for s in SENSORS if any(c["task"] == SENSORS[s] for c in cells)]
+    fig, axes = plt.subplots(1, len(sensors), figsize=(4.2 * len(sensors), 3.8), dpi=150, squeeze=False)
+    lines = ["| sensor | Phase 2 epochs | before RL | Phase 3 iterations | env steps | CPU s: Phase 1 / 2 / 3 | "
+             "CPU s total | wall s total | machine |", "|---|---|---|---|---|---|---|---|---|"]
+    for ax, sensor in zip(axes[0], sensors):
+        mine = sorted((c for c in cells if c["task"] == SENSORS[sensor]), key=lambda c: c["budget"])
+        x = list(range(len(mine)))
+        bottom = [0.0] * len(mine)
+        for (_, label, color), cpu_key in zip(PHASES, ("collect_cpu_seconds", "pretrain_cpu_seconds",
+                                                         "finetune_cpu_seconds")):
+            heights = [c.get(cpu_key) or 0.0 for c in mine]
+            ax.bar(x, heights, bottom=bottom, color=color, label=label.split(":")[0],
+                   hatch=None, edgecolor="white")
+            bottom = [b + h for b, h in zip(bottom, heights)]
+        for xi, c, top in zip(x, mine, bottom):
+            ax.text(xi, top, ("" if c["converged"] else "\u2265 ") + f"{top:,.0f}", ha="center", va="bottom",
+                    fontsize=8)
+            if not c["converged"]:  # ran to its step cap: the seconds are a lower bound
+                ax.bar([xi], [top], fill=False, hatch="//", edgecolor="black", linewidth=0)
+        ax.set_xticks(x, [str(c["budget"]) for c in mine])
+        ax.set_xlabel("Phase 2 budget (epochs of the fit)")
+        ax.set_ylabel("CPU seconds, Phase 1 + 2 + 3")
+        ax.set_title(f"{SENSOR_NAMES[sensor]}, seed {mine[0]['seed']}", fontsize=10)
+        ax.set_ylim(0, max(bottom) * 1.25)
+        twin = ax.twinx()
+        twin.plot(x, [100 * c["pretrain_success_rate"] for c in mine], "ko-", label="before RL (zero-shot)")
+        twin.set_ylim(0, 100)
+        twin.set_ylabel("success before RL (%)")
+        if ax is axes[0][0]:
+            handles = ax.get_legend_handles_labels()[0] + twin.get_legend_handles_labels()[0]
+            ax.legend(handles, [h.get_label() for h in handles], fontsize=7, loc="upper left")
+        for c in mine:
+            phases = " / ".join(f"{c.get(k) or 0:,.0f}" for k in ("collect_cpu_seconds", "pretrain_cpu_seconds",
+                                                                  "finetune_cpu_seconds"))
+            ge = "" if c["converged"] else "\u2265 "
+            lines.append(f"| {SENSOR_NAMES[sensor]} | {c['budget']} | {100 * c['pretrain_success_rate']:.0f} % | "
+                         f"{c['iterations']}{'' if c['converged'] else ' (rule not met)'} | {c['timesteps']:,} | "
+                         f"{phases} | {ge}{c['cpu_seconds'] or 0:,.0f} | {ge}{c['wall_seconds']:,.0f} | "
+                         f"{machine_key(c.get('machine')) or '?'} |")
+    fig.suptitle("Phase 2's budget against the transfer's seconds (dagger; hatched: the rule not met in its cap)",
+                 fontsize=10)
+    fig.tight_layout()
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out)
+    plt.close(fig)
+    return lines
