@@ -56,12 +56,18 @@ if not any(isinstance(f, _OldNames) for f in sys.meta_path):
     sys.meta_path.insert(0, _OldNames())
 
 
-def __getattr__(name: str):
-    if name == "DroneEnv":
-        from dronekt.pipeline.env import DroneEnv
+# The Python API (dronekt.pipeline.api), the settings it takes and the architecture registry, loaded on
+# first use so that `import dronekt` stays light (no torch, no simulator).
+_LAZY = {"DroneEnv": "dronekt.pipeline.env", "register_architecture": "dronekt.pipeline.policies",
+         **{name: "dronekt.pipeline.api" for name in ("collect", "pretrain", "finetune", "evaluate", "CollectResult",
+                                                      "PretrainResult", "FinetuneResult", "EvaluateResult")},
+         **{name: "dronekt.pipeline.config" for name in ("CollectConfig", "PretrainConfig", "PPOConfig", "EnvConfig")}}
 
-        return DroneEnv
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'dronekt' has no attribute {name!r}")
 
 
-__all__ = ["ENV_IDS", "TASKS", "DroneEnv", "__version__"]
+__all__ = ["ENV_IDS", "TASKS", "__version__", *_LAZY]

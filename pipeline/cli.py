@@ -59,8 +59,9 @@ class Train:
     """run folder (default runs/source|baseline/TASK-CONFIG-sSEED)"""
     config: PresetName = "default"
     """the world and PPO preset; the --env.* and PPO flags change it"""
-    arch: Literal["mlp", Arch] | None = None
-    """network (default navigation: mlp; search: nature_cnn)"""
+    arch: Arch | None = None
+    """network (default navigation: mlp; search: nature_cnn); search: impala, or package.module:Class of any SB3
+    BaseFeaturesExtractor"""
     env: EnvConfig = EnvConfig()
     ppo: Flat[PPOConfig] = PPOConfig()
     device: str = "auto"

@@ -325,7 +325,9 @@ MIN_DELTA = 0.02
 # change at rate 0); "constant" is the paper's Adam at 5e-4 under patience 30. A peak of 2e-3 over
 # 30 epochs under-fitted RGB-D seed 2 (57 % zero-shot); measured in docs/phase2.md.
 LR_SCHEDULES = ("cosine", "constant")
-Arch = Literal["nature_cnn", "impala"]  # the target's CNNs (policies.ARCHS)
+# A target network: a registered name (policies.ARCHITECTURES: "nature_cnn", "impala") or the import path
+# "package.module:Class" of any SB3 BaseFeaturesExtractor (policies.architecture resolves it).
+Arch = str
 LR_SCHEDULE, LEARNING_RATE, WARMUP_EPOCHS, SCHEDULE_EPOCHS = "cosine", 5e-4, 1, 60
 
 
@@ -335,7 +337,8 @@ class PretrainConfig:
     MSE losses and early stopping, with the learning-rate schedule), the saved policy's temperature,
     the relabel rounds beyond the paper (0: the paper's Phase 2) and the evaluation after it."""
 
-    arch: Arch = "nature_cnn"  # the target's CNN (impala: IMPALA's deeper residual CNN)
+    # the target's network: nature_cnn, impala (IMPALA's deeper residual CNN), or package.module:Class
+    arch: Arch = "nature_cnn"
     max_epochs: int = 1000  # upper bound on the fit's epochs (early stopping ends it first)
     patience: int = 30  # the paper's early stopping on the validation loss
     min_delta: float = MIN_DELTA  # the least fall of the validation loss that resets the patience
@@ -372,6 +375,9 @@ class PretrainConfig:
     eval_episodes: int = 100  # the pre-trained agent's success rate (Table 5); 0: none
 
     def __post_init__(self) -> None:
+        if not isinstance(self.arch, str) or not self.arch:
+            raise ConfigError(f"pretrain arch must be a registered architecture's name or package.module:Class, "
+                              f"got {self.arch!r}")
         check_temperature("pretrain temperature", self.temperature)
         check_rate("pretrain learning_rate", self.learning_rate)
         check_number("pretrain min_delta", self.min_delta, zero=True)

@@ -6,7 +6,8 @@ weights load into PPO as they are.
 
 from __future__ import annotations
 
-from typing import Any, get_args
+import importlib
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -18,8 +19,6 @@ from torch import nn
 
 from dronekt.pipeline.config import Arch, check_number
 from dronekt.pipeline.errors import ConfigError
-
-ARCHS = get_args(Arch)  # ("nature_cnn", "impala")
 
 
 class NatureCNNChannelsLast(NatureCNN):
@@ -64,6 +63,37 @@ class ImpalaCNN(BaseFeaturesExtractor):
         return self.linear(self.cnn(observations.contiguous(memory_format=torch.channels_last)))
 
 
+# The registered target networks, by the names `--arch` takes; register_architecture adds one.
+ARCHITECTURES: dict[str, type[BaseFeaturesExtractor]] = {"nature_cnn": NatureCNNChannelsLast, "impala": ImpalaCNN}
+ARCHS = tuple(ARCHITECTURES)  # the built-in ones, in the order benchmarks time them
+
+
+def register_architecture(name: str, extractor: type[BaseFeaturesExtractor]) -> None:
+    """Make `extractor` (an SB3 BaseFeaturesExtractor taking the observation space and `features_dim`) the
+    target network `name` of every phase (`--arch NAME` in this process)."""
+    if not (isinstance(extractor, type) and issubclass(extractor, BaseFeaturesExtractor)):
+        raise ConfigError(f"architecture {name!r}: {extractor!r} is not an SB3 BaseFeaturesExtractor")
+    ARCHITECTURES[name] = extractor
+
+
+def architecture(arch: Arch) -> type[BaseFeaturesExtractor]:
+    """The features extractor of `arch`: a registered name, or "package.module:Class" imported here (the
+    module must be importable wherever the saved agent is loaded again, as SB3 pickles the class by name)."""
+    if arch in ARCHITECTURES:
+        return ARCHITECTURES[arch]
+    if not isinstance(arch, str) or ":" not in arch:
+        raise ConfigError(f"unknown architecture {arch!r}; choose from {list(ARCHITECTURES)} or give "
+                          "package.module:Class of an SB3 BaseFeaturesExtractor")
+    module_name, _, class_name = arch.partition(":")
+    try:
+        extractor = getattr(importlib.import_module(module_name), class_name)
+    except (ImportError, AttributeError, ValueError) as err:
+        raise ConfigError(f"architecture {arch!r}: cannot import it ({err})") from None
+    if not (isinstance(extractor, type) and issubclass(extractor, BaseFeaturesExtractor)):
+        raise ConfigError(f"architecture {arch!r}: {extractor!r} is not an SB3 BaseFeaturesExtractor")
+    return extractor
+
+
 def policy_spec(task: str, arch: str | None = None,
                 share_features: bool = False) -> tuple[str | type[ActorCriticCnnPolicy], dict[str, Any]]:
     """(SB3 policy, policy_kwargs) for a task. Navigation: SB3's MlpPolicy as the paper's FCN of
@@ -72,10 +102,7 @@ def policy_spec(task: str, arch: str | None = None,
         if arch not in (None, "mlp"):
             raise ConfigError(f"the navigation task uses the 'mlp' architecture, got arch={arch!r}")
         return "MlpPolicy", {"net_arch": {"pi": [256, 256], "vf": [256, 256]}}
-    arch = arch or "nature_cnn"
-    if arch not in ARCHS:
-        raise ConfigError(f"unknown architecture {arch!r}; choose from {list(ARCHS)}")
-    extractor = NatureCNNChannelsLast if arch == "nature_cnn" else ImpalaCNN
+    extractor = architecture(arch or "nature_cnn")
     return TargetCnnPolicy, {"features_extractor_class": extractor,
                          "features_extractor_kwargs": {"features_dim": 256},
                          "share_features_extractor": share_features,
