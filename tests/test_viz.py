@@ -41,12 +41,31 @@ def test_episode_recording_has_one_row_per_step(tiny_dataset, tmp_path):
     rows, columns = _read(out)
     n = ep.length
     assert rows["/world/camera/rgb"] == n and "Image:buffer" in columns["/world/camera/rgb"]
-    assert rows["/world/camera/depth"] == n and "DepthImage:buffer" in columns["/world/camera/depth"]
+    assert rows["/camera/depth"] == n and "DepthImage:buffer" in columns["/camera/depth"]
     assert rows["/world/drone"] == n and "Transform3D:translation" in columns["/world/drone"]
     for entity in ["/plots/reward", "/plots/value", "/plots/action", "/plots/action_prob/forward"]:
         assert rows[entity] == n and "Scalars:scalars" in columns[entity], entity
     assert "Boxes3D:centers" in columns["/world/target"]
     assert _series_name(out, "/plots/value") == "value v_t (source)"
+
+
+def _recording_name(rrd):
+    for chunk in RrdReader(rrd).stream():
+        batch = chunk.to_record_batch()
+        if chunk.entity_path == "/__properties" and "RecordingInfo:name" in batch.schema.names:
+            return batch.to_pylist()[0]["RecordingInfo:name"][0]
+    return None
+
+
+def test_plots_break_between_episodes(tiny_dataset, tmp_path):
+    ds = Dataset(tiny_dataset)
+    first, second = ds.episodes[0], ds.episodes[1]
+    out = tmp_path / "two.rrd"
+    record_episodes(ds, [first.index, second.index], out)
+    clears = [chunk.to_record_batch().select(["frame", "Clear:is_recursive"]).to_pylist()
+              for chunk in RrdReader(out).stream() if chunk.entity_path == "/plots"]
+    # One recursive clear of the plots, at the second episode's first frame: a hole in every line there.
+    assert [[(r["frame"], r["Clear:is_recursive"]) for r in rows] for rows in clears] == [[(first.length, [True])]]
 
 
 def test_rollout_recording(tiny_source, tmp_path):
@@ -55,6 +74,7 @@ def test_rollout_recording(tiny_source, tmp_path):
     _verify(out)
     rows, _ = _read(out)
     assert result["episodes"] == [0, 1] and rows["/world/camera/rgb"] == result["steps"]
+    assert _recording_name(out) == f"{tiny_source.name} rollouts: episodes 0, 1"  # not a temporary folder's
     assert _series_name(out, "/plots/value") == "value v_t (agent)"  # the agent that flew labelled itself
 
 

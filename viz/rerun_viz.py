@@ -63,11 +63,17 @@ def labeller(ds: Dataset) -> str:
     return "agent" if ds.manifest.get("kind") == "eval" else "source"
 
 
+# The plots name their lines' colours in their titles: a legend inside a plot covers its first frames.
+COLOR_NAMES = ["blue", "orange", "green", "red", "purple"]
+ACTION_KEY = ", ".join(f"{c} {n}" for c, n in zip(COLOR_NAMES, ACTION_NAMES))
+NO_LEGEND = rrb.PlotLegend(visible=False)
+
+
 def blueprint(room_size: float, agent_hz: float, relabel: bool = False, labels: str = "source") -> rrb.Blueprint:
     """The 3D view opens above a corner of the room looking at its centre; the time panel on `frame`,
-    which the viewer plays from the first episode's first frame at the agent's rate (real time).
-    A relabel round (the target agent flew, the source labelled) adds the actor's probabilities
-    and where the two differ."""
+    which the viewer plays at the agent's rate (real time), looping over the recording. A relabel
+    round (the target agent flew, the source labelled) adds the actor's probabilities and where the
+    two differ. Each plot's title says which colour is which line, and lines break between episodes."""
     eye = rrb.EyeControls3D(position=[-0.9 * room_size, -1.1 * room_size, 1.3 * room_size], look_target=[0, 0, 0],
                             eye_up=[0, 0, 1])
     return rrb.Blueprint(
@@ -75,23 +81,25 @@ def blueprint(room_size: float, agent_hz: float, relabel: bool = False, labels: 
             rrb.Spatial3DView(name="world", origin="world", eye_controls=eye),
             rrb.Vertical(
                 rrb.Spatial2DView(name="rgb", origin="world/camera/rgb"),
-                rrb.Spatial2DView(name="depth", origin="world/camera/depth"),
+                rrb.Spatial2DView(name="depth", origin="camera/depth"),
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(name=f"{labels}'s action probabilities" + (" (the labels)" if relabel else ""),
-                                   origin="plots/action_prob", plot_legend=rrb.PlotLegend("LeftTop")),
-                *([rrb.TimeSeriesView(name="actor's action probabilities (it flew)", origin="plots/actor_prob",
-                                      plot_legend=rrb.PlotLegend("LeftTop")),
-                   rrb.TimeSeriesView(name="source against actor", contents=["plots/disagreement",
-                                                                              "plots/source_flew"],
-                                      plot_legend=rrb.PlotLegend("LeftTop"))] if relabel else []),
-                rrb.TimeSeriesView(name="value and reward", contents=["plots/value", "plots/reward"],
-                                   plot_legend=rrb.PlotLegend("LeftTop")),
-                rrb.TimeSeriesView(name="action", origin="plots/action", plot_legend=rrb.PlotLegend("LeftTop")),
+                rrb.TimeSeriesView(name=f"{labels}'s action probabilities" + (" (the labels)" if relabel else "")
+                                   + f": {ACTION_KEY}", origin="plots/action_prob", plot_legend=NO_LEGEND),
+                *([rrb.TimeSeriesView(name=f"actor's action probabilities (it flew): {ACTION_KEY}",
+                                      origin="plots/actor_prob", plot_legend=NO_LEGEND),
+                   rrb.TimeSeriesView(name="red: total variation, source against actor (0 the same, 1 nothing in "
+                                           "common); green squares: 1 where the source flew the step",
+                                      contents=["plots/disagreement", "plots/source_flew"], plot_legend=NO_LEGEND)]
+                  if relabel else []),
+                rrb.TimeSeriesView(name=f"black: value v_t ({labels}); orange: reward r_t",
+                                   contents=["plots/value", "plots/reward"], plot_legend=NO_LEGEND),
+                rrb.TimeSeriesView(name="action taken: " + ", ".join(f"{i} {n}" for i, n in enumerate(ACTION_NAMES)),
+                                   origin="plots/action", plot_legend=NO_LEGEND),
             ),
             column_shares=[3, 1, 2],
         ),
-        rrb.TimePanel(timeline="frame", state="expanded", fps=agent_hz),
+        rrb.TimePanel(timeline="frame", state="expanded", fps=agent_hz, loop_mode="all"),
         collapse_panels=True,
     )
 
@@ -151,7 +159,7 @@ def _log_world(rec: rr.RecordingStream, ds: Dataset, layout: Layout) -> None:
 
 
 def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str | Path,
-                    recording_id: str | None = None) -> dict:
+                    recording_id: str | None = None, name: str | None = None) -> dict:
     """Write the given dataset episodes into one .rrd file; returns counts for the caller.
     Each file gets its own recording id (a new UUID unless given), so that files opened together
     stay apart in the viewer; give the same id on purpose to merge them."""
@@ -170,7 +178,7 @@ def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str
     relabel = ds.manifest.get("kind") == "relabel"
     labels = labeller(ds)
     rec.send_blueprint(blueprint(cfg.room_size, cfg.agent_hz, relabel, labels))
-    rec.send_recording_name(f"{ds.root.name}: episodes {', '.join(str(e.index) for e in episodes)}")
+    rec.send_recording_name(f"{name or ds.root.name}: episodes {', '.join(str(e.index) for e in episodes)}")
     _log_series_styles(rec, relabel, labels)
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
     rec.log("world/drone/body", rr.Ellipsoids3D(half_sizes=[[0.15, 0.15, 0.05]], colors=[40, 40, 40],
@@ -189,6 +197,8 @@ def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str
             rec.set_time("episode", sequence=ep.index)
             if step.step == 0:
                 _log_world(rec, ds, layout)
+                if frame:  # a hole in every plot where one episode ends and the next begins
+                    rec.log("plots", rr.Clear(recursive=True))
             pos, quat = record["position"], record["quaternion"]
             rec.log("world/drone", rr.Transform3D(translation=pos, quaternion=rr.Quaternion(xyzw=quat)))
             trajectory.append(pos)
@@ -196,9 +206,9 @@ def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str
             eye, rotation = camera_pose(pos, quat, CAMERA_OFFSET)
             rec.log("world/camera", rr.Transform3D(translation=eye, mat3x3=rotation))
             rec.log("world/camera/rgb", rr.Image(record["rgb"]))
-            # Back-projected into the 3D view as sparse points, so that the scene behind them shows.
-            rec.log("world/camera/depth", rr.DepthImage(record["depth_mm"], meter=1000.0, point_fill_ratio=0.2,
-                                                        depth_range=[0.0, cfg.depth_range * 1000]))
+            # Beside the world, not in it: back-projected, its sheets of points hid the drone from the 3D eye.
+            rec.log("camera/depth", rr.DepthImage(record["depth_mm"], meter=1000.0,
+                                                  depth_range=[0.0, cfg.depth_range * 1000]))
             probs = softmax(step.logits)
             for name, prob in zip(ACTION_NAMES, probs):
                 rec.log(f"plots/action_prob/{name}", rr.Scalars(prob))
@@ -229,4 +239,5 @@ def record_rollouts(checkpoint: str | Path, episodes: int, out: str | Path, dete
         collect(checkpoint, Path(tmp) / "log", episodes=episodes, deterministic=deterministic, workers=1,
                 kind="eval")
         ds = Dataset(Path(tmp) / "log")
-        return record_episodes(ds, [e.index for e in ds.episodes], out, recording_id=recording_id)
+        name = f"{Path(checkpoint).name} rollouts" + (" (argmax)" if deterministic else "")
+        return record_episodes(ds, [e.index for e in ds.episodes], out, recording_id=recording_id, name=name)
