@@ -47,7 +47,7 @@ def plot_curves(runs: list[str | Path], out: str | Path, title: str = "", thresh
     if not out.parent.is_dir():
         raise FileNotFoundError(f"{out.parent}: no such folder for the figure")
     curves = [(label(r), *read_progress(r)) for r in runs]
-    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=120)
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=150)
     for name, iterations, rates in curves:
         ax.plot(iterations, [100 * v for v in ema(rates, alpha)], label=name, linewidth=1.5)
     ax.axhline(100 * threshold, color="grey", linestyle="--", linewidth=1,
@@ -58,7 +58,7 @@ def plot_curves(runs: list[str | Path], out: str | Path, title: str = "", thresh
     ax.set_ylim(-2, 102)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="lower right")
+    ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     fig.savefig(out)
     plt.close(fig)

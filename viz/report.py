@@ -194,7 +194,7 @@ def fig2_baseline(runs, folder: Path) -> list[str]:
     present = [t for t in TASK_NAMES if runs("baseline", t)]
     if not present:
         return [f"## {title}", "", "missing: no result files yet", ""]
-    fig, axes = plt.subplots(1, len(present), figsize=(3.6 * len(present), 3.3), dpi=110, squeeze=False)
+    fig, axes = plt.subplots(1, len(present), figsize=(3.6 * len(present), 3.3), dpi=150, squeeze=False)
     for ax, task in zip(axes[0], present):
         for r in runs("baseline", task):
             curve = r.get("curve") or []
@@ -203,7 +203,7 @@ def fig2_baseline(runs, folder: Path) -> list[str]:
         ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_title(TASK_NAMES[task], fontsize=9)
         ax.set_xlabel("PPO iteration (4,096 env steps)")
-        ax.legend(fontsize=6)
+        ax.legend(fontsize=8)
     axes[0][0].set_ylabel("success rate per iteration (%), EMA 0.3")
     fig.tight_layout()
     fig.savefig(folder / "fig2_baseline.png")
@@ -219,28 +219,43 @@ def fig3_transfer(runs, folder: Path, title: str = "Fig. 3: from scratch against
     present = [s for s in SENSORS if any(runs(m, SENSORS[s]) for m in TRANSFER)]
     if not present:
         return [f"## {title}", "", "missing: no result files yet", ""]
-    fig, axes = plt.subplots(1, len(present), figsize=(4.2 * len(present), 3.4), dpi=110, squeeze=False)
+    fig, axes = plt.subplots(1, len(present), figsize=(4.4 * len(present), 4.0), dpi=150, squeeze=False)
     colors = {"baseline": "tab:grey", "proposed": "tab:blue", "dagger": "tab:orange"}
     labels = {"baseline": "PPO from scratch",
               "proposed": "transfer (the paper's): Phase 1 dataset, then Phase 3 (Phase 2 takes no env steps)",
               "dagger": "transfer with relabel rounds: dataset and the agent's own flights, then Phase 3"}
+    # A log axis of env steps: the transfer's curves, a tenth of the baseline's length, get room of their own.
+    # Each method's dataset is a bar of its own below the curves (the paper's, then dagger's), not one on another.
+    start = 2.0  # thousands of env steps where the axis begins (the first PPO iteration is 4,096)
     for ax, sensor in zip(axes[0], present):
         task = SENSORS[sensor]
         for method in ("baseline", *TRANSFER):
             for k, r in enumerate(runs(method, task)):
                 curve = r.get("curve") or []
                 offset = r.get("dataset_steps", 0) if method != "baseline" else 0
-                ax.plot([(offset + c[1]) / 1000 for c in curve], [100 * v for v in ema([c[2] for c in curve])],
-                        color=colors[method], linewidth=1.2, label=None if k else labels[method])
+                xs, ys = [(offset + c[1]) / 1000 for c in curve], [100 * v for v in ema([c[2] for c in curve])]
+                ax.plot(xs, ys, color=colors[method], linewidth=1.2, label=None if k else labels[method])
+                if curve and not r["converged"]:  # ran to its step budget without meeting the rule
+                    ax.plot(xs[-1], ys[-1], marker="X", markersize=8, color=colors[method], markeredgecolor="black",
+                            linestyle="none", label="ran to its budget: the rule not met")
                 if method != "baseline":
-                    ax.plot([0, offset / 1000], [0, 0], color=colors[method], linewidth=4, solid_capstyle="butt")
+                    y = -4 - 5 * TRANSFER.index(method)
+                    ax.plot([start, offset / 1000], [y, y], color=colors[method], linewidth=3, solid_capstyle="butt",
+                            label=None if k else f"{method}'s dataset (env steps before Phase 3)")
         _rule_line(ax)
+        ax.set_xscale("log")
+        ax.set_xlim(start, None)
+        top = ax.get_xlim()[1]
+        ticks = [t for t in (2, 5, 10, 20, 50, 100, 200, 500, 2000) if t <= top]
+        ax.set_xticks(ticks, [f"{t:,}" for t in ticks])
+        ax.minorticks_off()
+        ax.set_ylim(-4 - 5 * len(TRANSFER), 100)
         ax.set_title(TASK_NAMES[task], fontsize=9)
-        ax.set_xlabel("env steps (thousands)")
-    axes[0][0].set_ylabel("success rate per iteration (%), EMA 0.3")
+        ax.set_xlabel("env steps (thousands, log)")
+    axes[0][0].set_ylabel("success per iteration (%), EMA 0.3")
     handles = {label: h for ax in axes[0] for h, label in zip(*ax.get_legend_handles_labels())}
-    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=2, fontsize=7, frameon=False)
-    fig.tight_layout(rect=(0, 0.08, 1, 1))  # the legend below the panels, off the curves
+    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=2, fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.12, 1, 1))  # the legend below the panels, off the curves
     fig.savefig(folder / name)
     plt.close(fig)
     return [f"## {title}", "", "One line per seed. The transfer's curve starts after its dataset (the thick "
@@ -274,36 +289,46 @@ def fig4_seconds(runs, folder: Path) -> list[str]:
     present = [s for s in SENSORS if any(runs(m, SENSORS[s]) for m in TRANSFER)]
     if not present:
         return [f"## {title}", "", "missing: no result files yet", ""]
-    fig, axes = plt.subplots(1, len(present), figsize=(4.2 * len(present), 3.6), dpi=110, squeeze=False)
+    fig, axes = plt.subplots(1, len(present), figsize=(4.2 * len(present), 3.6), dpi=150, squeeze=False)
     for ax, sensor in zip(axes[0], present):
         task = SENSORS[sensor]
         seconds = mean_seconds(runs, task)
         base = seconds.pop("baseline", None)
-        names = ["PPO from\nscratch", *("the paper's\ntransfer" if m == "proposed" else
-                                         "relabel rounds\n(dagger, ours)" for m in seconds)]
+        # Each bar names the CPU its runs ran on; a reduction is written only over same-machine pairs.
+        names = [f"PPO from\nscratch\n({_cpus(runs('baseline', task))})",
+                 *(("the paper's\ntransfer" if m == "proposed" else "dagger\n(ours)") + f"\n({_cpus(runs(m, task))})"
+                   for m in seconds)]
         if base:
             ax.bar(0, base, color="tab:grey", label="PPO from scratch")
             ax.text(0, base, f"{base:,.0f} s", ha="center", va="bottom", fontsize=7)
-        for x, phases in enumerate(seconds.values(), start=1):
+        for x, (method, phases) in enumerate(seconds.items(), start=1):
             bottom = 0.0
             for height, (_, label, color) in zip(phases, PHASES):
                 ax.bar(x, height, bottom=bottom, color=color, label=label)
                 bottom += height
-            note = f"{bottom:,.0f} s" + (f"\n-{100 * (1 - bottom / base):.0f} %" if base else "")
+            paired = paired_reduction(runs("baseline", task), runs(method, task), "wall_seconds")
+            unpaired = paired.startswith(("refused", "missing"))
+            note = f"{bottom:,.0f} s\n" + ("not paired" if unpaired else f"-{paired.split(' %')[0]} %")
             ax.text(x, bottom, note, ha="center", va="bottom", fontsize=7)
         ax.set_xticks(range(len(names)), names, fontsize=7)
         ax.set_title(TASK_NAMES[task], fontsize=9)
         ax.margins(y=0.2)
     axes[0][0].set_ylabel("wall seconds, mean of converged seeds")
     handles = {label: h for ax in axes[0] for h, label in zip(*ax.get_legend_handles_labels())}
-    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=2, fontsize=7, frameon=False)
+    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=2, fontsize=8, frameon=False)
     fig.tight_layout(rect=(0, 0.12, 1, 1))
     fig.savefig(folder / "fig4_seconds.png")
     plt.close(fig)
     return [f"## {title}", "", "Mean wall seconds of the converged seeds, each transfer method stacked by phase; "
-            "the label above each bar gives its total and its reduction against PPO from scratch. Seconds depend "
-            "on the host: compare them with the dates under Table 2 in mind (Table 2 also gives the reduction in "
-            "CPU seconds).", "", f"![{title}](fig4_seconds.png)", ""]
+            "under each bar the CPU its runs ran on, above it its total and its reduction against PPO from scratch "
+            "over same-machine pairs only (\"not paired\" where the two ran on other machines or revisions: "
+            "Table 2 says why).", "", f"![{title}](fig4_seconds.png)", ""]
+
+
+def _cpus(rs: list[dict]) -> str:
+    """The CPUs a cell's runs ran on, short ("Intel Xeon", "AMD EPYC")."""
+    names = {(r.get("machine") or {}).get("cpu", "?").replace("(R)", "").replace(" Processor", "") for r in rs}
+    return " + ".join(sorted(" ".join(n.split()) for n in names)) or "-"
 
 
 SENSOR_NAMES = {"depth": "depth", "rgbd": "RGB-D", "rgb": "RGB"}
@@ -587,7 +612,7 @@ def ladder_point(level: str, sensor: str, runs) -> dict[str, Any] | None:
     steps = statistics.fmean(r["timesteps"] for r in base)
     # Seconds over the pairs of one machine and revision only: CPU seconds where they were recorded (a
     # shared host changes them less), else wall seconds; None (no saving drawn) without a pair.
-    kind = "cpu_seconds" if pairs(base, moved, "cpu_seconds", bounds=True)[0] else "wall_seconds"
+    kind = "cpu_seconds"  # a shared host moves wall seconds far more
     kept = pairs(base, moved, kind, bounds=True)[0]
     saved = (1 - statistics.fmean(m[kind] for _, m in kept) / statistics.fmean(b[kind] for b, _ in kept)
              if kept else None)
@@ -645,7 +670,7 @@ def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
              "(its dataset plus 5 fine-tuning iterations). A row of dashes has no saving to give: one side "
              "has no result yet, or a transfer seed ran to its budget without meeting the rule.", "",
              "| world | sensor | seeds (baseline, transfer) | baseline env steps | method | transfer env steps | "
-             "steps saved | seconds saved (same-machine pairs; CPU, else wall) | the floor's saving |",
+             "steps saved | CPU seconds saved (same-machine pairs) | the floor's saving |",
              "|---|---|---|---|---|---|---|---|---|"]
     if not points:
         return lines + (gaps or ["| missing | | | | | | | | |"]) + [""]
@@ -655,11 +680,11 @@ def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
                      f"{ge}{p['baseline_steps']:,.0f} | {p['method']} | {p['steps']:,.0f} | "
                      f"{ge}{100 * p['steps_saved']:.1f} % | " + (
                          "refused: no same-machine pair | " if p["seconds_saved"] is None else
-                         f"{ge}{100 * p['seconds_saved']:.1f} % ({p['seconds_kind']}, {p['seconds_pairs']} pair"
+                         f"{ge}{100 * p['seconds_saved']:.1f} % ({p['seconds_pairs']} pair"
                          f"{'s' * (p['seconds_pairs'] > 1)}) | ")
                      + ("missing |" if p["floor"] is None else f"{100 * p['floor_saved']:.1f} % |"))
     lines += gaps
-    fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.8), dpi=110)
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.4), dpi=150)
     colors = {"depth": "tab:blue", "rgbd": "tab:purple", "rgb": "tab:red"}
     shapes = dict(zip(levels, "osD^v"))
     ticks = [50, 100, 200, 500, 1000, 2000, 5000]  # thousands of env steps: from world 3 up to the paper's
@@ -668,22 +693,27 @@ def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
     floors = [p["floor"] for p in points if p["floor"] is not None]
     floor = statistics.fmean(floors) if floors else None
     for ax, key, name in ((axes[0], "steps_saved", "env steps saved (%)"),
-                          (axes[1], "seconds_saved", "seconds saved (%): CPU (filled), wall (open)")):
+                          (axes[1], "seconds_saved", "CPU seconds saved (%), same-machine pairs")):
         if key == "steps_saved" and floor is not None:
             ax.plot([x / 1000 for x in grid], [100 * max(0.0, 1 - floor / x) for x in grid], color="grey",
                     linestyle="--", linewidth=1, label=f"the floor: {floor:,.0f} steps (mean)")
+        drawn = 0
         for p in points:
             if p[key] is None:  # no same-machine pair: no seconds to draw
                 continue
-            filled = key == "steps_saved" or p["seconds_kind"] == "CPU"
-            ax.scatter(p["baseline_steps"] / 1000, 100 * p[key], marker=shapes[p["level"]], s=36,
-                       facecolors=colors[p["sensor"]] if filled else "none", edgecolors=colors[p["sensor"]],
-                       label=f"{p['level']}, {p['sensor']}")
+            # The three sensors of a world sit a little apart, so that their markers do not hide each other.
+            x = p["baseline_steps"] / 1000 * (0.93, 1.0, 1.07)[list(colors).index(p["sensor"])]
+            ax.scatter(x, 100 * p[key], marker=shapes[p["level"]], s=40, facecolors=colors[p["sensor"]],
+                       edgecolors="black", linewidths=0.4, label=f"{p['level']}, {p['sensor']}")
+            drawn += 1
             if p["bound"]:  # a lower bound: the true point lies up and to the right
-                ax.annotate("", xy=(p["baseline_steps"] / 1000 * 1.4, 100 * p[key] + 4),
-                            xytext=(p["baseline_steps"] / 1000, 100 * p[key]),
+                ax.annotate("", xy=(x * 1.4, 100 * p[key] + 4), xytext=(x, 100 * p[key]),
                             arrowprops=dict(arrowstyle="->", color=colors[p["sensor"]]))
-        ax.axhline(95 if key == "steps_saved" else 90, color="black", linewidth=0.6, linestyle=":")
+        goal = 95 if key == "steps_saved" else 80
+        ax.axhline(goal, color="black", linewidth=0.6, linestyle=":", label=f"{goal} %: the goal")
+        if not drawn:
+            ax.text(0.5, 0.5, "no same-machine pairs yet:\nseconds saved are drawn only between\nruns of one "
+                    "machine at one revision", transform=ax.transAxes, ha="center", va="center", fontsize=8)
         ax.set_xscale("log")
         ax.set_xlim(0.9 * low, high)  # both panels alike, with room for a bound's arrow
         ax.set_xticks([t for t in ticks if low <= t <= high], [f"{t:,}" for t in ticks if low <= t <= high])
@@ -691,9 +721,10 @@ def ladder_section(levels: dict[str, list[dict]], folder: Path) -> list[str]:
         ax.set_xlabel("PPO from scratch: env steps to the rule (thousands, log)")
         ax.set_ylabel(name)
         ax.set_ylim(0, 100)
-    axes[0].legend(fontsize=6, loc="lower right")
-    axes[0].set_title("env steps (dotted: 95 %)", fontsize=9)
-    axes[1].set_title("seconds (dotted: 90 %)", fontsize=9)
+    for ax in axes:
+        ax.legend(fontsize=7, loc="lower right")
+    axes[0].set_title("env steps; arrows: lower bounds (a baseline ran out of budget)", fontsize=9)
+    axes[1].set_title("CPU seconds", fontsize=9)
     fig.tight_layout()
     fig.savefig(folder / "fig5_ladder.png")
     plt.close(fig)

@@ -22,7 +22,7 @@ def world_figure(out: str | Path, config="default", seed: int = 13, steps: int =
     for _ in range(steps):
         obs, *_, info = env.step(0)
     cfg, lay = env.cfg, env.world.layout
-    fig = plt.figure(figsize=(11, 4.2), dpi=110)
+    fig = plt.figure(figsize=(11, 4.2), dpi=150)
     grid = fig.add_gridspec(2, 4, width_ratios=[2.2, 1, 1, 1])
     ax = fig.add_subplot(grid[:, 0])
     half = cfg.room_size / 2
