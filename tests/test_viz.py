@@ -89,7 +89,12 @@ def test_curves_png_has_one_line_per_run(tiny_source, tmp_path):
     fig = plot_curves([tiny_source, tiny_source], out)
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     ax = fig.axes[0]
-    assert len(ax.get_lines()) == 2 + 1  # two runs and the threshold
+    lines = [line for line in ax.get_lines() if line.get_linestyle() == "-"]
+    assert len(lines) == 2  # one smoothed line per run, beside its points and the threshold
+    assert {line.get_label() for line in ax.get_lines()} >= {"navigation seed 0 (EMA 0.3)"}
+    # The tiny source ran to its 256 steps: no star says it met its rule, and the threshold is its own (96 %).
+    assert not [line for line in ax.get_lines() if line.get_marker() == "*"]
+    assert any("96%" in line.get_label() for line in ax.get_lines())
 
 
 def test_bad_episode_dataset_and_output(tiny_dataset, tmp_path, capsys):
