@@ -11,7 +11,7 @@ WORKERS ?= $(shell nproc 2>/dev/null || echo 2)
 RUNS ?= runs
 SOURCE ?= $(RUNS)/source/navigation-$(CONFIG)-s$(SEED)
 # The source trains on past the stopping rule, as the grid's does (config.SOURCE_SUCCESS_THRESHOLD):
-# a better teacher makes better pre-trained agents (docs/dagger.md, "A better teacher").
+# a better teacher makes better pre-trained agents (reports/lab/dagger.md, "A better teacher").
 SOURCE_THRESHOLD ?= 0.96
 # Named by its source agent, which also gives the block of collection seeds.
 DATASET ?= datasets/navigation-$(CONFIG)-s$(SEED)
@@ -112,7 +112,7 @@ SEEDS ?= 3
 benchmark: install
 	$(DRONEKT) benchmark run --seeds $(SEEDS) --config $(CONFIG)
 
-# One rung of the ladder of worlds (docs/ladder.md): PPO from scratch against the best transfer
+# One rung of the ladder of worlds (reports/lab/ladder.md): PPO from scratch against the best transfer
 # method, in a world of its own (LEVEL=medium|hard), its results under reports/ladder/LEVEL.
 LEVEL ?= hard
 ladder: install

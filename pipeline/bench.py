@@ -153,7 +153,7 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs
     "auto" picks on this CPU: "old" (the 4-D gather), "new" (TransferDataModule.batch) and "shift"
     (the same, each sample moved by up to config.DAGGER_PRETRAIN's RGB shift, as dagger's RGB fit
     trains); where that precision is bfloat16, the new gather in float32 too (a CPU without native
-    bfloat16 emulates it an order of magnitude slower: docs/phase2.md, "Precision"). Then the
+    bfloat16 emulates it an order of magnitude slower: reports/lab/phase2.md, "Precision"). Then the
     seconds of one epoch at the new gather's and the shift's rates. What an epoch costs, times the
     epochs early stopping runs, is Phase 2's seconds."""
     import torch

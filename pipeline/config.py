@@ -255,7 +255,7 @@ def world_diff(a: EnvConfig, b: EnvConfig) -> dict[str, tuple[Any, Any]]:
     return {k: (v, db[k]) for k, v in da.items() if db[k] != v and k != "frame_stack"}
 
 
-LADDER = ("default", "medium", "hard")  # the worlds of the ladder (docs/ladder.md, Fig. 5), easiest first
+LADDER = ("default", "medium", "hard")  # the worlds of the ladder (reports/lab/ladder.md, Fig. 5), easiest first
 
 
 def env_config(preset: str | EnvConfig | dict | None = None, **overrides: Any) -> EnvConfig:
@@ -315,7 +315,7 @@ class PPOConfig:
 
 
 # Phase 2: the least fall of the summed validation MSE that resets the patience. Replayed on the six
-# benchmark pre-trainings of 2026-12-13 (docs/calibration.md), 0.02 leaves five stopping at the same
+# benchmark pre-trainings of 2026-12-13 (reports/lab/calibration.md), 0.02 leaves five stopping at the same
 # epoch with the same checkpoint and stops RGB seed 1 at 75 epochs instead of 246 (gains under 1 %
 # each kept resetting the paper's rule, which counts any fall), zero-shot 68 % against 66 %.
 MIN_DELTA = 0.02
@@ -323,7 +323,7 @@ MIN_DELTA = 0.02
 # Phase 2's learning rate (pretrain.PretrainModule): "cosine" warms up to LEARNING_RATE (the paper's
 # alpha) over WARMUP_EPOCHS and anneals it to 0 at SCHEDULE_EPOCHS, where the fit ends (nothing can
 # change at rate 0); "constant" is the paper's Adam at 5e-4 under patience 30. A peak of 2e-3 over
-# 30 epochs under-fitted RGB-D seed 2 (57 % zero-shot); measured in docs/phase2.md.
+# 30 epochs under-fitted RGB-D seed 2 (57 % zero-shot); measured in reports/lab/phase2.md.
 LR_SCHEDULES = ("cosine", "constant")
 # A target network: a registered name (policies.ARCHITECTURES: "nature_cnn", "impala") or the import path
 # "package.module:Class" of any SB3 BaseFeaturesExtractor (policies.architecture resolves it).
@@ -346,7 +346,7 @@ class PretrainConfig:
     batch_size: int = 256  # samples per minibatch
     # "auto": bfloat16 autocast where the device computes in it natively (a CUDA GPU that supports it, a CPU
     # with AVX512-BF16 or AMX: 2.4x faster there), else float32, since a CPU without them emulates bfloat16
-    # 9-15x slower than float32 (docs/phase2.md, "Precision"). Or either by name.
+    # 9-15x slower than float32 (reports/lab/phase2.md, "Precision"). Or either by name.
     precision: Literal["auto", "bf16-mixed", "32-true"] = "auto"
     temperature: float = 1.0  # the saved policy samples from softmax(logits / T)
     lr_schedule: Literal["cosine", "constant"] = LR_SCHEDULE  # cosine: warm up, anneal to 0; constant: the paper's
@@ -459,7 +459,7 @@ PRESETS: dict[str, Preset] = {
                    ppo=dict(n_envs=1, n_steps=128, batch_size=64, n_epochs=2, max_steps=256),
                    pretrain=dict(max_epochs=2, eval_episodes=2, round_episodes=3, round_epochs=2)),
     "default": Preset(EnvConfig()),
-    # The difficulty ladder (docs/ladder.md): what makes search hard for PPO from scratch (a larger
+    # The difficulty ladder (reports/lab/ladder.md): what makes search hard for PPO from scratch (a larger
     # room, the target farther from the start, more pillars and distractors, partitions that hide
     # it), with the source still flying to the target from its distance and bearing.
     "medium": Preset(EnvConfig(room_size=8.0, n_pillars=4, n_distractors=3, min_start_distance=3.0, max_steps=300)),
@@ -481,31 +481,31 @@ FINETUNE_OVERRIDES: dict[str, Any] = dict(learning_rate=1e-4, ent_coef=0.001, ta
 
 
 # The grid's source agent trains on past the stopping rule, until this success rate holds for the
-# rule's 5 iterations: a better teacher lifted every sensor's pre-trained agent (docs/dagger.md, "A better
+# rule's 5 iterations: a better teacher lifted every sensor's pre-trained agent (reports/lab/dagger.md, "A better
 # teacher": depth seed 0, 79 to 90 % zero-shot). The navigation baseline (PPO from scratch) keeps the rule.
 SOURCE_SUCCESS_THRESHOLD = 0.96
 
 
 # The `dagger` method of the grid (beyond the paper): the proposed method's dataset and Phase 2 fit
 # (round 0), then relabel rounds in Phase 2 (pretrain's keyword arguments) and fine-tuning aids in
-# Phase 3 (finetune's). Chosen in docs/dagger.md, "Measurements": the agent, sharpened to T = 0.5,
+# Phase 3 (finetune's). Chosen in reports/lab/dagger.md, "Measurements": the agent, sharpened to T = 0.5,
 # flies one round of 50 episodes, the labels of its states that hide the target are left out of the
 # policy loss, and the critic warms up for 2 iterations. T = 0.25 lifted zero-shot success more but
 # stalled Phase 3 on half the cells; distillation (weight 1 over 10 updates) made it worse, so it is off.
 # The round's fit runs 3 epochs over all the data: 10 cost more seconds than the round saved where the
-# paper's agent already met the rule in 5-7 iterations, and flew depth's agents worse (docs/dagger.md,
+# paper's agent already met the rule in 5-7 iterations, and flew depth's agents worse (reports/lab/dagger.md,
 # "A cheaper round").
 DAGGER: dict[str, Any] = {"pretrain": dict(temperature=0.5, rounds=1, round_episodes=50, round_epochs=3,
                                            gap_weight=0.0),
                           "finetune": dict(critic_warmup=2, distill=0.0, distill_iterations=10)}
 # Phase 2's settings per sensor, over DAGGER's: shifting RGB's training images by up to 4 pixels lifted
-# its agent from 85 to 90 % before any round (seed 0, the same dataset and evaluation worlds; docs/dagger.md,
+# its agent from 85 to 90 % before any round (seed 0, the same dataset and evaluation worlds; reports/lab/dagger.md,
 # "Shifted images for RGB"). Its round 0 is then its own fit, not the paper's. RGB-D flies no round: its paper's
 # fit already succeeds 92-93 %, and the round's flight and fit cost more seconds than Phase 3 saved
-# (world 3, 3 seeds: docs/dagger.md, "RGB-D without the round"; the ladder's RGB-D cells flew it).
+# (world 3, 3 seeds: reports/lab/dagger.md, "RGB-D without the round"; the ladder's RGB-D cells flew it).
 # RGB's states that hide the target take search labels, its round's too (gap weight 1): its agent of seed 1
 # then met the rule in 5 iterations with 3 of 3 fine-tuning seeds, against 8-11 in every fine-tuning with the
-# source's labels (docs/dagger.md, "Search labels for the hidden target").
+# source's labels (reports/lab/dagger.md, "Search labels for the hidden target").
 DAGGER_PRETRAIN: dict[str, dict[str, Any]] = {"rgb": dict(shift=4, gap_labels="search", gap_weight=1.0),
                                               "rgbd": dict(rounds=0)}
 # Phase 3's aids per sensor, over DAGGER's: none. Annealing T back to 1 halved RGB's Phase 3 when its agents

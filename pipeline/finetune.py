@@ -95,7 +95,7 @@ class ActorRamp(BaseCallback):
     damped: the j-th moves its parameters j / (iterations + 1) of the way PPO moved them, then every
     update takes its whole step (a learning-rate warm-up for the actor, as PIRLNav ramps it). Tried
     because the first full-step updates of a pre-trained RGB agent were followed by dips to 0.80-0.82;
-    a quarter step dipped as deep, and the ramp did not shorten Phase 3 (docs/dagger.md).
+    a quarter step dipped as deep, and the ramp did not shorten Phase 3 (reports/lab/dagger.md).
     Damping the step, not the learning rate, leaves the critic's steps and SB3's optimiser as they are
     (Adam's steps do not scale with the gradient). Checkpoints are written before an update, so a
     resumed run makes that update again and damps it by the same fraction."""
@@ -254,7 +254,7 @@ class SourceCritic(BaseCallback):
     critic into the run folder (`source-critic.pt`).
 
     Measured in `hard` (depth seed 1, 30 iterations): it explains the returns better than the camera
-    critic and the agent flies worse, collisions nearly doubled (docs/ladder.md, "A critic that sees
+    critic and the agent flies worse, collisions nearly doubled (reports/lab/ladder.md, "A critic that sees
     the target"); `dagger` does not use it."""
 
     def __init__(self, source, run_dir: str | Path) -> None:

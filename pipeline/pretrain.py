@@ -410,7 +410,7 @@ class ScheduleEnd(Callback):
     """Ends the fit once the cosine schedule has brought the rate to 0. From then on Adam's steps are
     0 and the validation loss cannot change, so the epochs that patience 30 would still run change
     nothing: the best checkpoint is the one early stopping would keep. Depth seed 0 ran 55 epochs,
-    epochs 30-54 at rate 0 with one validation loss, to the fit of epoch 25 (docs/phase2.md)."""
+    epochs 30-54 at rate 0 with one validation loss, to the fit of epoch 25 (reports/lab/phase2.md)."""
 
     def on_validation_end(self, trainer, module) -> None:
         if module.lr_schedule != "constant" and trainer.global_step >= module.schedule_steps:

@@ -366,7 +366,7 @@ def test_a_finished_folder_from_before_a_setting_existed_is_reused_at_its_old_be
 
 
 def test_dagger_shifts_rgbs_images_and_fits_its_round_0_itself_there():
-    # Shifted images lifted RGB's agent (docs/dagger.md); depth and RGB-D keep the paper's fit as round 0.
+    # Shifted images lifted RGB's agent (reports/lab/dagger.md); depth and RGB-D keep the paper's fit as round 0.
     rgb = pretrain_settings("default", "dagger", "rgb")
     assert rgb.shift == 4
     assert (rgb.gap_labels, rgb.gap_weight) == ("search", 1.0)  # RGB's round keeps its hidden states

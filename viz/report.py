@@ -461,7 +461,7 @@ def table2(rs, runs, transfer_rows) -> list[str]:
               "on the machine: their reduction takes every converged seed. " + when(rs), ""]
     dagger = [r for r in rs if r["method"] == "dagger"]
     if dagger:
-        lines += ["Rows \"SENSOR, dagger\": the method beyond the paper (docs/dagger.md, settings in "
+        lines += ["Rows \"SENSOR, dagger\": the method beyond the paper (reports/lab/dagger.md, settings in "
                   "`dronekt.pipeline.config.DAGGER`, `dagger_pretrain` and `dagger_finetune`): the same dataset, "
                   "then relabel rounds (the agent flies, the source labels its states), the policy sharpened to a "
                   "temperature, and Phase 3's aids. Its steps count the rounds' flights, its Phase 2 seconds the "
