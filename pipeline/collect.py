@@ -9,6 +9,7 @@ The same writer logs evaluation flights (`dronekt evaluate --log`).
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -316,8 +317,9 @@ def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig,
         bar.close()
     seconds = time.perf_counter() - t0 + before[0]
     cpu += before[1]
+    # `cwd`: where the collection ran, the folder its agents' relative paths are relative to (`dronekt rerun`)
     return write_manifest(root, {**description, "collect_seconds": round(seconds, 3),
-                                 "collect_cpu_seconds": round(cpu, 3), "workers": workers,
+                                 "collect_cpu_seconds": round(cpu, 3), "workers": workers, "cwd": os.getcwd(),
                                  **({"ray": ray} if ray else {})},
                           shards, eps, complete=True)
 

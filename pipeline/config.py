@@ -240,6 +240,11 @@ def recorded_world(data: Any, where: str) -> EnvConfig:
     if missing:
         raise ConfigError(f"{where}: env_config has no {', '.join(missing)}; the file does not say which world "
                           "it was made in")
+    ints = [f.name for f in dataclasses.fields(EnvConfig) if f.type in ("int", int)]
+    wrong = [k for k in ints if k in data and (not isinstance(data[k], int) or isinstance(data[k], bool))]
+    if wrong:
+        raise ConfigError(f"{where}: env_config's {', '.join(wrong)} must be integers, got "
+                          f"{', '.join(repr(data[k]) for k in wrong)}")
     try:
         return EnvConfig.from_dict(data)
     except ConfigError as err:

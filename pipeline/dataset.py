@@ -271,6 +271,8 @@ def check_manifest(m: dict[str, Any], path: Path) -> None:
             raise bad(field, "not a number of seconds")
     if "views" in m and not (isinstance(m["views"], list) and m["views"] and set(m["views"]) <= set(IMAGE_VIEWS)):
         raise bad("views", f"not a list of the views {list(IMAGE_VIEWS)}")
+    if "cwd" in m and not (isinstance(m["cwd"], str) and os.path.isabs(m["cwd"])):
+        raise bad("cwd", "not the absolute path of the folder the collection ran in")
     for agent in ("source", "actor"):
         a = m.get(agent)
         if agent == "actor" and a is None:
@@ -534,7 +536,7 @@ class Dataset:
                     for _, channel, message in reader.iter_messages():
                         counts[channel.topic] = counts.get(channel.topic, 0) + 1
                         if channel.topic == TOPIC_STEP:
-                            _check_finite(path, Step.FromString(message.data))
+                            _check_step(path, Step.FromString(message.data), self.manifest)
                     for m in reader.iter_metadata():
                         if m.name == METADATA_NAME:
                             meta = m.metadata
@@ -570,7 +572,16 @@ class Dataset:
         return checked
 
 
-def _check_finite(path: Path, step: Step) -> None:
+def _check_step(path: Path, step: Step, manifest: dict[str, Any]) -> None:
+    """A step's labels are what Phase 2 can train on: one logit per action and the source's whole
+    observation (the manifest's counts), all finite."""
+    n_actions, obs_dim = manifest.get("n_actions", ACTIONS), manifest.get("source_obs_dim")
+    if len(step.logits) != n_actions:
+        raise DatasetError(f"{path}: episode {step.episode}, step {step.step}: {len(step.logits)} logits where the "
+                           f"dataset has {n_actions} actions")
+    if obs_dim is not None and step.source_obs and len(step.source_obs) != obs_dim:
+        raise DatasetError(f"{path}: episode {step.episode}, step {step.step}: a source observation of "
+                           f"{len(step.source_obs)} values where the dataset says {obs_dim}")
     if not (np.isfinite(step.logits).all() and math.isfinite(step.value)):
         raise DatasetError(f"{path}: episode {step.episode}, step {step.step}: NaN or infinite labels "
                            f"(logits {list(step.logits)}, value {step.value})")

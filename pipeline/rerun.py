@@ -6,6 +6,7 @@ dataset's manifest does the same for its collection, which gives the same bytes 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 from pathlib import Path
 from typing import Any
@@ -50,11 +51,28 @@ def recollect(dataset: Path, out: str | Path, progress: bool = False) -> dict[st
     except (KeyError, TypeError) as err:
         raise RunError(f"{dataset / MANIFEST}: cannot collect this dataset again from it ({type(err).__name__}: "
                        f"{err})") from None
+    base = None
     for role, agent in agents.items():  # another agent at the same path would fly another dataset
-        if not Path(agent["path"]).is_file() or not same_agent(agent["path"], agent):
+        found = agent_base(agent["path"], dataset, m.get("cwd"))
+        if found is None or not same_agent(found / agent["path"], agent):
             raise RunError(f"{dataset / MANIFEST}: its {role}, {agent['path']}, is gone or is another agent now "
                            f"(sha256 {agent['sha256'][:12]}... recorded)")
-    return collect(out=out, progress=progress, **call)
+        base = base or found
+    # From the folder the agents' recorded paths are relative to: the shards record those paths as they were,
+    # so the bytes are the first collection's.
+    out = Path(out).resolve()
+    with contextlib.chdir(base or Path.cwd()):
+        return collect(out=out, progress=progress, **call)
+
+
+def agent_base(recorded: str, dataset: Path, cwd: str | None) -> Path | None:
+    """The folder a manifest's agent path is relative to now: the one the collection ran in (newer manifests
+    record it as `cwd`), this one, or, for older ones, a folder above the dataset (a dataset under datasets/
+    names runs/... from the checkout's root); an absolute path's root. None where it is nowhere."""
+    if Path(recorded).is_absolute():
+        return Path("/") if Path(recorded).is_file() else None
+    candidates = [*([Path(cwd)] if cwd else []), Path.cwd(), *dataset.resolve().parents]
+    return next((c for c in candidates if (c / recorded).is_file()), None)
 
 
 def rerun(run: str | Path, out: str | Path, overwrite: bool = False, progress: bool = False) -> dict[str, Any]:

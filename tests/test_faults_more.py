@@ -281,3 +281,12 @@ def test_a_ppo_resume_refuses_a_state_naming_another_zip_or_a_damaged_one(tiny_s
     _error([*argv, "--resume"], capsys, "unreadable")
     state.write_text("[]")
     _error([*argv, "--resume"], capsys, "not a checkpoint's state (a JSON list)")
+
+
+def test_a_step_with_the_wrong_number_of_logits_fails_validate_not_pretrain(tmp_path, capsys):
+    sys.path.insert(0, os.path.dirname(__file__))
+    from test_pretrain import _synthetic
+
+    ds = _synthetic(tmp_path, 2, n_logits=4)
+    _error(["dataset", "validate", str(ds)], capsys, "episode 0, step 0: 4 logits where the dataset has 5 actions")
+    _error(["pretrain", "--dataset", str(ds), "--sensor", "rgb", "--out", str(tmp_path / "p")], capsys, "4 logits")

@@ -217,7 +217,7 @@ def test_action_count_and_env_config_that_do_not_fit(tiny_dataset, tmp_path):
         pretrain(tiny_dataset, "rgb", tmp_path / "r2", env_cfg=env_config("default"))
 
 
-def _synthetic(tmp_path, episodes, logit=0.0):
+def _synthetic(tmp_path, episodes, logit=0.0, n_logits=5):
     """A dataset written by the real writer with crafted labels."""
     root = tmp_path / "synthetic"
     root.mkdir(parents=True)
@@ -232,7 +232,8 @@ def _synthetic(tmp_path, episodes, logit=0.0):
             obs, info = env.reset(seed=k)
             start = writer.next_episode_ns()
             for t in range(3):
-                writer.write_step(start + t * 100_000_000, Step(episode=k, step=t, logits=[logit] * 5, value=1.0),
+                writer.write_step(start + t * 100_000_000, Step(episode=k, step=t, logits=[logit] * n_logits,
+                                                                               value=1.0),
                                   info["views"]["rgb8"], info["views"]["depth_mm"], *env.pose())
             entry = {"index": k, "shard": writer.path.name, "seed": k, "length": 3, "return": 0.0, "success": False,
                      "start_ns": start, "end_ns": writer.last_ns}

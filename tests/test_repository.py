@@ -28,3 +28,26 @@ def test_no_run_folder_or_checkpoint_is_tracked():
     tracked = _tracked()
     assert not [n for n in tracked if n.startswith("runs/")]
     assert not [n for n in tracked if n.endswith((".zip", ".ckpt", ".mcap", ".rrd"))]
+
+
+def test_every_relative_link_in_the_docs_resolves():
+    import re
+
+    broken = []
+    for name in _tracked():
+        if not name.endswith(".md"):
+            continue
+        page = ROOT / name
+        for target in re.findall(r"\]\(([^)#\s]+)(?:#[^)]*)?\)", page.read_text()):
+            if not target.startswith(("http:", "https:", "mailto:")) and not (page.parent / target).exists():
+                broken.append(f"{name}: {target}")
+    assert not broken, broken
+
+
+def test_no_page_refers_to_tracker_items():
+    import re
+
+    pattern = re.compile(r"\bissue #?\d+|\bthe issue's\b", re.IGNORECASE)
+    hits = [name for name in _tracked() if name.endswith((".md", ".py")) and name != "tests/test_repository.py"
+            and pattern.search((ROOT / name).read_text())]
+    assert not hits, hits

@@ -81,3 +81,17 @@ def test_a_folder_that_is_no_run_is_refused_by_name(tmp_path):
     with pytest.raises(RunError, match="cannot rerun this finetune run.*pretrained"):
         rerun(odd, tmp_path / "z")
     assert not (tmp_path / "x").exists() and not (tmp_path / "z").exists()
+
+
+def test_a_dataset_of_a_relative_source_path_is_collected_again_from_another_folder(tiny_source, tmp_path,
+                                                                                      monkeypatch):
+    from dronekt.pipeline.collect import collect
+
+    monkeypatch.chdir(tiny_source.parent)
+    first = collect(tiny_source.name, tmp_path / "rel", episodes=2, workers=1)
+    assert first["source"]["path"] == f"{tiny_source.name}/model.zip" and first["cwd"] == str(tiny_source.parent)
+    monkeypatch.chdir(tmp_path)
+    again = rerun(tmp_path / "rel", tmp_path / "again")
+    assert again["counts"] == first["counts"]
+    for shard in first["shards"]:
+        assert (tmp_path / "again" / shard["file"]).read_bytes() == (tmp_path / "rel" / shard["file"]).read_bytes()
