@@ -64,8 +64,12 @@ def test_plots_break_between_episodes(tiny_dataset, tmp_path):
     record_episodes(ds, [first.index, second.index], out)
     clears = [chunk.to_record_batch().select(["frame", "Clear:is_recursive"]).to_pylist()
               for chunk in RrdReader(out).stream() if chunk.entity_path == "/plots"]
-    # One recursive clear of the plots, at the second episode's first frame: a hole in every line there.
+    # One recursive clear of the plots, in an empty frame after the first episode: a hole in every line there.
     assert [[(r["frame"], r["Clear:is_recursive"]) for r in rows] for rows in clears] == [[(first.length, [True])]]
+    frames = [chunk.to_record_batch().select(["frame"]).to_pylist() for chunk in RrdReader(out).stream()
+              if chunk.entity_path == "/plots/value" and not chunk.is_static]
+    logged = sorted(r["frame"] for rows in frames for r in rows)
+    assert logged == [*range(first.length), *range(first.length + 1, first.length + 1 + second.length)]
 
 
 def test_rollout_recording(tiny_source, tmp_path):
@@ -129,13 +133,12 @@ def test_a_recording_of_two_episodes_shows_each_its_own_world_and_values(tiny_da
     record_episodes(ds, [e.index for e in episodes], out)
     targets = _series(out, "/world/target", "Boxes3D:centers")
     values = _series(out, "/plots/value", "Scalars:scalars")
-    assert [f for f, _ in targets] == [0, episodes[0].length]  # each world at its episode's first frame
-    first = 0
-    for e, layout, (_, centers) in zip(episodes, layouts, targets):
+    # Each world at its episode's first frame, the second after the empty frame between the two.
+    assert [f for f, _ in targets] == [0, episodes[0].length + 1]
+    for e, layout, (first, centers) in zip(episodes, layouts, targets):
         np.testing.assert_allclose(centers[0][:2], layout.target, atol=1e-6)
         logged = [v[0] for f, v in values if first <= f < first + e.length]
         np.testing.assert_allclose(logged, ds.load([e.index]).value, rtol=1e-6)
-        first += e.length
     assert all("step" not in chunk.timeline_names for chunk in RrdReader(out).stream())
 
 

@@ -3,7 +3,8 @@
 A recording holds one or more logged episodes of a dataset: the 3D world (floor, outlined walls,
 pillars, boxes, the red target), the drone's pose and trajectory, the camera as a pinhole with the
 RGB and depth streams, and time series of reward, value, action probabilities and the action.
-Timelines: `frame` (steps counted through the recording, the one the viewer opens on), `sim_time`
+Timelines: `frame` (steps counted through the recording, one empty frame between episodes; the one the
+viewer opens on), `sim_time`
 (the dataset's log time: episodes are consecutive time ranges) and `episode`. Episodes follow one
 another on every timeline, each with its own world, logged at its first step; there is no
 per-episode step timeline, where several episodes would share each step and their plots mix.
@@ -65,7 +66,9 @@ def labeller(ds: Dataset) -> str:
 
 # The plots name their lines' colours in their titles: a legend inside a plot covers its first frames.
 COLOR_NAMES = ["blue", "orange", "green", "red", "purple"]
-ACTION_KEY = ", ".join(f"{c} {n}" for c, n in zip(COLOR_NAMES, ACTION_NAMES))
+SHORT_NAMES = {"forward": "fwd", "forward_left": "fwd+left", "forward_right": "fwd+right", "yaw_left": "left",
+               "yaw_right": "right"}  # the titles must fit the plots' width
+ACTION_KEY = ", ".join(f"{c} {SHORT_NAMES.get(n, n)}" for c, n in zip(COLOR_NAMES, ACTION_NAMES))
 NO_LEGEND = rrb.PlotLegend(visible=False)
 
 
@@ -84,9 +87,9 @@ def blueprint(room_size: float, agent_hz: float, relabel: bool = False, labels: 
                 rrb.Spatial2DView(name="depth", origin="camera/depth"),
             ),
             rrb.Vertical(
-                rrb.TimeSeriesView(name=f"{labels}'s action probabilities" + (" (the labels)" if relabel else "")
-                                   + f": {ACTION_KEY}", origin="plots/action_prob", plot_legend=NO_LEGEND),
-                *([rrb.TimeSeriesView(name=f"actor's action probabilities (it flew): {ACTION_KEY}",
+                rrb.TimeSeriesView(name=f"P(action): {ACTION_KEY} ({labels}'s" + (", the labels)" if relabel else ")"),
+                                   origin="plots/action_prob", plot_legend=NO_LEGEND),
+                *([rrb.TimeSeriesView(name=f"P(action): {ACTION_KEY} (the actor's: it flew)",
                                       origin="plots/actor_prob", plot_legend=NO_LEGEND),
                    rrb.TimeSeriesView(name="red: total variation, source against actor (0 the same, 1 nothing in "
                                            "common); green squares: 1 where the source flew the step",
@@ -97,7 +100,7 @@ def blueprint(room_size: float, agent_hz: float, relabel: bool = False, labels: 
                 rrb.TimeSeriesView(name="action taken: " + ", ".join(f"{i} {n}" for i, n in enumerate(ACTION_NAMES)),
                                    origin="plots/action", plot_legend=NO_LEGEND),
             ),
-            column_shares=[3, 1, 2],
+            column_shares=[2.4, 1, 2.6],  # the plots wide enough for their titles
         ),
         rrb.TimePanel(timeline="frame", state="expanded", fps=agent_hz, loop_mode="all"),
         collapse_panels=True,
@@ -196,9 +199,11 @@ def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str
             rec.set_time("sim_time", duration=step.timestamp.seconds + step.timestamp.nanos * 1e-9)
             rec.set_time("episode", sequence=ep.index)
             if step.step == 0:
-                _log_world(rec, ds, layout)
-                if frame:  # a hole in every plot where one episode ends and the next begins
+                if frame:  # an empty frame between episodes, where every plot has a hole
                     rec.log("plots", rr.Clear(recursive=True))
+                    frame += 1
+                    rec.set_time("frame", sequence=frame)
+                _log_world(rec, ds, layout)
             pos, quat = record["position"], record["quaternion"]
             rec.log("world/drone", rr.Transform3D(translation=pos, quaternion=rr.Quaternion(xyzw=quat)))
             trajectory.append(pos)
