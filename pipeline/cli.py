@@ -361,52 +361,95 @@ class Finetune:
               f"steps); total {s['total_seconds']:.0f} s, {s['total_timesteps']} env steps -> {out}")
 
 
-@dataclass(frozen=True)
-class Viz:
-    """Rerun recordings (.rrd) and training curves (.png), headless."""
+def _wrote(r: dict) -> None:
+    print(f"wrote {r['file']}: episodes {r['episodes']}, {r['steps']} steps, {r['bytes'] / 1e6:.1f} MB; "
+          f"open it with `rerun {r['file']}`")
 
-    what: Pos[Literal["episode", "rollout", "curves", "world"]]
+
+@dataclass(frozen=True)
+class VizEpisode:
+    """A Rerun recording (.rrd) of logged episodes of a dataset: the world, the drone, its camera and its labels."""
+
+    dataset: Pos[str]
+    """the dataset folder"""
     out: str
-    """the .rrd or .png to write"""
-    inputs: Pos[tuple[str, ...]] = ()
-    """episode: a dataset; rollout: a run or model.zip; curves: run folders; world: an env preset"""
+    """the .rrd to write"""
     episode: tuple[int, ...] = (0,)
-    """episode: dataset episode indices"""
-    episodes: int = 3
-    """rollout: episodes to fly (one recording, in sequence)"""
-    deterministic: bool = False
-    """rollout: argmax actions instead of sampling"""
-    title: str = ""
-    """curves: figure title"""
+    """the dataset's episode indices, recorded one after another"""
     recording_id: str | None = None
-    """episode, rollout: the Rerun recording id (default: a new UUID per file; one id merges files opened together)"""
+    """the Rerun recording id (default: a new UUID per file; one id merges files opened together)"""
 
     def run(self) -> None:
-        if self.what == "curves":
-            from dronekt.viz.curves import plot_curves
+        from dronekt.viz.rerun_viz import record_episodes
 
-            if not self.inputs:
-                raise ConfigError("viz curves takes one or more run folders of train or finetune")
-            plot_curves(list(self.inputs), self.out, title=self.title)
-            print(f"wrote {self.out} ({len(self.inputs)} runs)")
-            return
-        if self.what == "world":
-            from dronekt.viz.world_figure import world_figure
+        _wrote(record_episodes(self.dataset, list(self.episode), self.out, recording_id=self.recording_id))
 
-            world_figure(self.out, config=self.inputs[0] if self.inputs else "default")
-            print(f"wrote {self.out}")
-            return
-        from dronekt.viz.rerun_viz import record_episodes, record_rollouts
 
-        if len(self.inputs) != 1:
-            raise ConfigError(f"viz {self.what} takes one dataset or checkpoint, got {len(self.inputs)}")
-        if self.what == "episode":
-            r = record_episodes(self.inputs[0], list(self.episode), self.out, recording_id=self.recording_id)
-        else:
-            r = record_rollouts(self.inputs[0], self.episodes, self.out, deterministic=self.deterministic,
-                                recording_id=self.recording_id)
-        print(f"wrote {r['file']}: episodes {r['episodes']}, {r['steps']} steps, {r['bytes'] / 1e6:.1f} MB; "
-              f"open it with `rerun {r['file']}`")
+@dataclass(frozen=True)
+class VizRollout:
+    """Fly a checkpoint on fresh evaluation worlds and record its episodes (.rrd)."""
+
+    checkpoint: Pos[str]
+    """a run folder or model.zip"""
+    out: str
+    """the .rrd to write"""
+    episodes: int = 3
+    """episodes to fly (one recording, in sequence)"""
+    deterministic: bool = False
+    """argmax actions instead of sampling"""
+    recording_id: str | None = None
+    """the Rerun recording id (default: a new UUID per file)"""
+
+    def run(self) -> None:
+        from dronekt.viz.rerun_viz import record_rollouts
+
+        _wrote(record_rollouts(self.checkpoint, self.episodes, self.out, deterministic=self.deterministic,
+                               recording_id=self.recording_id))
+
+
+@dataclass(frozen=True)
+class VizCurves:
+    """Success rate per PPO iteration of train or finetune runs (.png): each iteration, its EMA, the rule met."""
+
+    runs: Pos[tuple[str, ...]]
+    """run folders of train or finetune"""
+    out: str
+    """the .png to write"""
+    title: str = ""
+    """the figure's title"""
+
+    def run(self) -> None:
+        from dronekt.viz.curves import plot_curves
+
+        if not self.runs:
+            raise ConfigError("viz curves takes one or more run folders of train or finetune")
+        plot_curves(list(self.runs), self.out, title=self.title)
+        print(f"wrote {self.out} ({len(self.runs)} runs)")
+
+
+@dataclass(frozen=True)
+class VizWorld:
+    """A picture of a world (.png): a top view of one layout and the four views of one moment."""
+
+    out: str
+    """the .png to write"""
+    world: Pos[PresetName] = "default"
+    """the env preset"""
+
+    def run(self) -> None:
+        from dronekt.viz.world_figure import world_figure
+
+        world_figure(self.out, config=self.world)
+        print(f"wrote {self.out}")
+
+
+# `dronekt viz episode|rollout|curves|world`: a subcommand each, with its own --help.
+Viz = Union[  # noqa: UP007 (tyro reads a Union of annotated dataclasses as subcommands)
+    Annotated[VizEpisode, tyro.conf.subcommand("episode", prefix_name=False)],
+    Annotated[VizRollout, tyro.conf.subcommand("rollout", prefix_name=False)],
+    Annotated[VizCurves, tyro.conf.subcommand("curves", prefix_name=False)],
+    Annotated[VizWorld, tyro.conf.subcommand("world", prefix_name=False)],
+]
 
 
 @dataclass(frozen=True)

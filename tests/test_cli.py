@@ -52,6 +52,7 @@ def test_every_flag_of_every_command_has_help_of_its_own():
     # is read, not the rendered help, which rich wraps to the terminal's width.
     import argparse
     import collections
+    import typing
     import warnings
 
     import tyro.extras
@@ -63,7 +64,15 @@ def test_every_flag_of_every_command_has_help_of_its_own():
     if get_parser is None:
         pytest.skip(f"tyro {tyro.__version__} has no tyro.extras.get_parser to read the flags' help from")
     preset = defaults("default")
-    for name, cls in COMMANDS.items():
+    commands = {}
+    for name, cls in COMMANDS.items():  # a command of subcommands (viz): each of them
+        members = typing.get_args(cls) if typing.get_origin(cls) is typing.Union else ()
+        for member in members:
+            inner, *marks = typing.get_args(member)
+            commands[f"{name} {marks[0].name}"] = inner
+        if not members:
+            commands[name] = cls
+    for name, cls in commands.items():
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", DeprecationWarning)
             parser = get_parser(cls, default=preset.get(name, tyro.MISSING))
