@@ -39,6 +39,7 @@ test-slow: install
 
 lint: install
 	$(BIN)/ruff check .
+	$(BIN)/lint-imports
 
 bench: install
 	$(DRONEKT) bench env --config $(CONFIG)

@@ -96,8 +96,8 @@ def finetune(pretrained: str | Path, out: str | Path, settings: PPOConfig | None
 def evaluate(agent: str | Path, episodes: int = 100, *, deterministic: bool = False,
              temperature: float = 1.0) -> EvaluateResult:
     """The success rate of a run folder's (or zip's) agent on fresh evaluation worlds."""
+    from dronekt.pipeline.agents import load_agent
     from dronekt.pipeline.train import evaluate as run
-    from dronekt.pipeline.train import load_agent
 
     model, meta = load_agent(agent)
     s = run(model, meta, episodes, deterministic, temperature=temperature)

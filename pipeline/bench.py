@@ -120,10 +120,10 @@ def bench_collect(source: str, episodes: int = 20, workers=(1, 2), ray: str | No
 def _step_only(source: str, steps: int, seed: int) -> None:
     import torch
 
+    from dronekt.pipeline.agents import load_agent
     from dronekt.pipeline.collect import logging_env
     from dronekt.pipeline.config import env_config
     from dronekt.pipeline.policies import policy_outputs, sample_action
-    from dronekt.pipeline.train import load_agent
 
     torch.set_num_threads(1)
     model, meta = load_agent(source)

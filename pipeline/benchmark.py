@@ -141,7 +141,7 @@ def check_source(dataset: Path, source: Path) -> str:
     """The source agent's weights' sha256, if the dataset was collected with it: a dataset of a source
     agent since trained again into other weights would mix two sources in one table (trained again
     with the same seed and code, it is the same agent)."""
-    from dronekt.pipeline.train import model_path
+    from dronekt.pipeline.agents import model_path
 
     zip_path, recorded = model_path(source), read_json(dataset / "manifest.json")["source"]
     if not same_agent(zip_path, recorded):
@@ -218,7 +218,8 @@ def train_source(runs: Path, results: Path, config: str, max_steps: int | None) 
     """The grid's source agent: navigation, seed 0, PPO until SOURCE_SUCCESS_THRESHOLD holds for the
     rule's iterations (or max_steps). Its result file says what it cost; no transfer total counts it,
     as in the paper: the old task's agent is trained once, for every target."""
-    from dronekt.pipeline.train import model_path, train
+    from dronekt.pipeline.agents import model_path
+    from dronekt.pipeline.train import train
 
     out = _fresh(source_dir(runs), resumable=True)
     env = env_config(config)
@@ -428,10 +429,11 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
     settings = dict(runs=runs, results=results, config=config, max_steps=max_steps, episodes=episodes,
                     workers=workers, source=source, phase2_epochs=phase2_epochs)
     if ray is not None:
-        from dronekt.pipeline.cluster import run_jobs
+        from dronekt.pipeline.cluster import Grid, run_jobs
 
         graph = dependencies(jobs, config, phase2_epochs)
-        return run_jobs(ray, graph, settings, {job: job_cpus(job, config, workers) for job in graph}, log)
+        return run_jobs(ray, Grid(run_job, describe, outcome, result_path), graph, settings,
+                        {job: job_cpus(job, config, workers) for job in graph}, log)
     done = []
     for job in jobs:
         log(f"run  {describe(job)}")

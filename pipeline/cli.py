@@ -79,7 +79,8 @@ class Train:
     """a progress bar (on a terminal only)"""
 
     def run(self) -> None:
-        from dronekt.pipeline.train import load_agent, train
+        from dronekt.pipeline.agents import load_agent
+        from dronekt.pipeline.train import train
 
         kind = "source" if self.task == "navigation" else "baseline"
         out = self.out or f"runs/{kind}/{self.task}-{self.config}-s{self.seed}"
@@ -123,7 +124,8 @@ class Evaluate:
     def run(self) -> None:
         import json
 
-        from dronekt.pipeline.train import evaluate, flight_summary, load_agent
+        from dronekt.pipeline.agents import load_agent
+        from dronekt.pipeline.train import evaluate, flight_summary
 
         if self.temperature != 1.0 and self.log:  # evaluate() refuses it with --deterministic
             raise ConfigError("evaluate --temperature does not go with --log, which flies the policy as collect does")

@@ -25,8 +25,8 @@ import os
 import secrets
 import socket
 import tempfile
-from collections.abc import Iterator
-from dataclasses import replace
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -50,12 +50,11 @@ def connect(address: str) -> None:
                          "or give --ray alone for a local instance") from None
 
 
-def _collect_shard_task(job, source: bytes, actor: bytes | None) -> tuple[dict, list[dict], bytes]:
-    """One shard on a Ray worker, in a folder of its own, from the agents' bytes; its entry, episodes
-    and file bytes."""
-    from dronekt.pipeline.collect import _collect_shard, _worker_init
-
-    _worker_init()
+def _collect_shard_task(fly: Callable, init: Callable, job, source: bytes, actor: bytes | None
+                        ) -> tuple[dict, list[dict], bytes]:
+    """One shard on a Ray worker (`fly(job)`, after `init()`: collect's), in a folder of its own, from the
+    agents' bytes; its entry, episodes and file bytes."""
+    init()
     with tempfile.TemporaryDirectory(prefix="dronekt-ray-") as tmp:
         source_zip = Path(tmp, "source.zip")
         source_zip.write_bytes(source)
@@ -63,8 +62,8 @@ def _collect_shard_task(job, source: bytes, actor: bytes | None) -> tuple[dict, 
         if actor is not None:
             actor_zip = Path(tmp, "actor.zip")
             actor_zip.write_bytes(actor)
-        entry, episodes = _collect_shard(replace(job, root=tmp, source_zip=str(source_zip),
-                                                 actor_zip=actor_zip and str(actor_zip)))
+        entry, episodes = fly(replace(job, root=tmp, source_zip=str(source_zip),
+                                      actor_zip=actor_zip and str(actor_zip)))
         return entry, episodes, Path(tmp, job.shard).read_bytes()
 
 
@@ -92,9 +91,10 @@ def write_shard(root: Path, entry: dict[str, Any], data: bytes) -> None:
     os.replace(tmp, path)
 
 
-def collect_shards(address: str, root: Path, jobs: list, workers: int) -> Iterator[tuple[dict, list[dict]]]:
-    """Each of collect's shard jobs as a Ray task, at most `workers` at a
-    time; yields (entry, episodes) as shards finish, each already written under its final name."""
+def collect_shards(address: str, root: Path, jobs: list, workers: int, fly: Callable, init: Callable
+                   ) -> Iterator[tuple[dict, list[dict]]]:
+    """Each of collect's shard jobs as a Ray task (`fly`, after `init`: collect hands them over), at most
+    `workers` at a time; yields (entry, episodes) as shards finish, each already written under its final name."""
     import ray
 
     connect(address)
@@ -110,7 +110,7 @@ def collect_shards(address: str, root: Path, jobs: list, workers: int) -> Iterat
     while pending or running:
         while pending and len(running) < workers:
             job = pending.pop(0)
-            running[task.remote(job, blob(job.source_zip), blob(job.actor_zip))] = job
+            running[task.remote(fly, init, job, blob(job.source_zip), blob(job.actor_zip))] = job
         (done,), _ = ray.wait(list(running), num_returns=1)
         job = running.pop(done)
         try:
@@ -128,11 +128,21 @@ def collect_shards(address: str, root: Path, jobs: list, workers: int) -> Iterat
 GRID_TOKEN = ".ray-grid"  # written in --runs by the driver, read by every task: is it the same storage?
 
 
-def _grid_task(cwd: str, token: str, job: tuple, settings: dict) -> dict | None:
+@dataclass(frozen=True)
+class Grid:
+    """What the cluster needs of a grid, handed over by it (the grid imports the cluster, not the other
+    way): how to run a job, name it and its outcome, and where its result file goes."""
+
+    run_job: Callable[..., dict | None]
+    describe: Callable[[tuple], str]
+    outcome: Callable[[dict | None], str]
+    result_path: Callable[[Path, str, str, int], Path]
+
+
+def _grid_task(run_job: Callable, cwd: str, token: str, job: tuple, settings: dict) -> dict | None:
     """One run of the grid on a Ray worker, in the driver's working directory where this node has
     it (so that relative paths, and those the run folders record, are the driver's); its result
     comes back to the driver, which writes the result file."""
-    from dronekt.pipeline.benchmark import run_job
 
     here, runs = os.getcwd(), Path(settings["runs"])
     if os.path.isdir(cwd):
@@ -151,14 +161,14 @@ def _grid_task(cwd: str, token: str, job: tuple, settings: dict) -> dict | None:
         os.chdir(here)
 
 
-def run_jobs(address: str, graph: dict[tuple, tuple[tuple, ...]], settings: dict[str, Any],
+def run_jobs(address: str, grid: Grid, graph: dict[tuple, tuple[tuple, ...]], settings: dict[str, Any],
              cpus: dict[tuple, int], log, retries: int = 1) -> list[dict]:
     """Each job of `graph` ({job: the jobs it needs}) as a Ray task with cpus[job] CPUs (at most a
     node's), started once what it needs has finished; a failed job is retried `retries` times, then
     it and the jobs that need it are reported in a GridError, after every other job has run."""
     import ray
 
-    from dronekt.pipeline.benchmark import describe, outcome, result_path
+    describe, outcome, result_path = grid.describe, grid.outcome, grid.result_path
 
     connect(address)
     node_cpus = max(int(node["Resources"].get("CPU", 1)) for node in ray.nodes() if node["Alive"])
@@ -178,7 +188,8 @@ def run_jobs(address: str, graph: dict[tuple, tuple[tuple, ...]], settings: dict
                 del pending[job]
             elif all(n in finished for n in needs):
                 log(f"run  {describe(job)}" + (f" (try {tries[job] + 1})" if tries[job] else ""))
-                ref = task.options(num_cpus=min(cpus[job], node_cpus)).remote(os.getcwd(), token, job, settings)
+                ref = task.options(num_cpus=min(cpus[job], node_cpus)).remote(grid.run_job, os.getcwd(), token, job,
+                                                                              settings)
                 running[ref] = job
                 del pending[job]
         if not running:

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 from filelock import FileLock, Timeout
 
+from dronekt.pipeline.agents import load_agent, model_path
 from dronekt.pipeline.config import (
     EPISODES_PER_SHARD,
     ROUND_SEEDS,
@@ -35,7 +36,6 @@ from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
 from dronekt.pipeline.errors import ConfigError, DatasetError, RunError
 from dronekt.pipeline.policies import policy_logits, policy_outputs, sample_action
 from dronekt.pipeline.runinfo import SEED_BASE, agent_record, cpu_seconds, git_revision, read_json, sha256
-from dronekt.pipeline.train import load_agent, model_path
 from dronekt.pipeline.views import IMAGE_VIEWS, NAV_DIM
 from dronekt.schemas.dronekt_pb2 import Step
 
@@ -301,7 +301,7 @@ def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig,
             finished = pool.imap_unordered(_collect_shard, jobs)
         else:
             from dronekt.pipeline.cluster import collect_shards
-            finished = collect_shards(ray, root, jobs, workers)
+            finished = collect_shards(ray, root, jobs, workers, _collect_shard, _worker_init)
         for entry, new in finished:
             shards.append(entry)
             eps.extend(new)

@@ -16,8 +16,10 @@ from stable_baselines3.common.callbacks import BaseCallback
 from torch import nn
 from torch.nn import functional as F
 
+from dronekt.pipeline.agents import dataset_source, load_agent, pretrained_run
 from dronekt.pipeline.config import (
     FINETUNE_OVERRIDES,
+    SENSORS,
     PPOConfig,
     check_count,
     check_number,
@@ -28,30 +30,12 @@ from dronekt.pipeline.config import (
 from dronekt.pipeline.dataset import Dataset
 from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.policies import logits_and_value
-from dronekt.pipeline.pretrain import SENSORS, dataset_source
-from dronekt.pipeline.runinfo import CHECKPOINT, read_json, sum_or_none, write_json
-from dronekt.pipeline.train import RunResult, load_agent, train
+from dronekt.pipeline.runinfo import CHECKPOINT, sum_or_none, write_json
+from dronekt.pipeline.train import RunResult, train
 
 # finetune's keyword arguments that a run's config.json records (where set), for `dronekt rerun`
 AID_SETTINGS = ("critic_warmup", "distill", "distill_iterations", "distill_gap_weight", "anneal", "actor_ramp",
                 "source_critic")
-
-
-def pretrained_run(path: str | Path, sensor: str | None = None) -> tuple[Any, dict[str, Any], dict[str, Any]]:
-    """(model, meta, pre-training summary) of a Phase 2 run folder; refuses any other kind of run."""
-    path = Path(path)
-    summary_path = path / "summary.json"
-    if not summary_path.is_file():
-        raise FileNotFoundError(f"{summary_path}: no such file (give a `dronekt pretrain` run folder)")
-    summary = read_json(summary_path)
-    if summary.get("phase") != "pretrain":
-        raise RunError(f"{path}: not a pre-training run (its summary says task {summary.get('task')!r}, "
-                         f"phase {summary.get('phase')!r}); fine-tuning starts from `dronekt pretrain` output")
-    if sensor is not None and summary["sensor"] != sensor:
-        raise RunError(f"{path}: pre-trained for sensor {summary['sensor']!r} (task {summary['task']}), "
-                         f"not {sensor!r}")
-    model, meta = load_agent(path, task=summary["task"])
-    return model, meta, summary
 
 
 def iterations_done(model) -> int:

@@ -25,6 +25,7 @@ from lightning.pytorch.loggers import CSVLogger
 from torch import nn
 from torch.nn import functional as F
 
+from dronekt.pipeline.agents import dataset_source, load_agent, pretrained_run, save_agent
 from dronekt.pipeline.collect import collect
 from dronekt.pipeline.config import (
     LR_SCHEDULES,
@@ -56,12 +57,11 @@ from dronekt.pipeline.runinfo import (
     machine,
     open_run,
     read_json,
-    same_agent,
     sum_or_none,
     utc_now,
     write_json,
 )
-from dronekt.pipeline.train import build_model, evaluate, load_agent, save_agent
+from dronekt.pipeline.train import build_model, evaluate
 from dronekt.pipeline.views import NAV_GRID, stack_index, target_in_view
 
 
@@ -637,7 +637,6 @@ def precision(fs: PretrainConfig) -> str:
 
 def load_init(model, init: str | Path, task: str, cfg: EnvConfig) -> str:
     """Copy a Phase 2 run's weights (its fit, before any --temperature) into `model`."""
-    from dronekt.pipeline.finetune import pretrained_run
 
     source, meta, summary = pretrained_run(init)
     if summary["task"] != task:
@@ -668,18 +667,6 @@ def round0_record(run: str | Path, summary: dict[str, Any]) -> dict[str, Any]:
     return {"round": 0, "from": str(run), "seconds": summary["wall_seconds"],
             "success_rate": summary.get("success_rate"), "precision": summary.get("precision"),
             **{k: summary[k] for k in fields}, **{k: v for k, v in summary.items() if k.startswith("val_")}}
-
-
-def dataset_source(dataset: Dataset) -> Path:
-    """The source agent that labelled a dataset, to label rounds or to distil from: the same file, or none."""
-    src = dataset.manifest["source"]
-    path = Path(src["path"])
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: the source agent of {dataset.root} is not there; relabel rounds and "
-                                "distillation need it")
-    if not same_agent(path, src):
-        raise DatasetError(f"{path}: not the source agent that collected {dataset.root} (other weights)")
-    return path
 
 
 def fly_round(model, temperature: float, source: Path, folder: Path, episodes: int, seed: int, k: int,

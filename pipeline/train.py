@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import csv
-import dataclasses
 import math
 import os
 import shutil
@@ -21,6 +20,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
+from dronekt.pipeline.agents import load_agent, model_path, resolve_device, save_agent  # noqa: F401 (re-exported)
 from dronekt.pipeline.config import (
     EnvConfig,
     PPOConfig,
@@ -28,7 +28,6 @@ from dronekt.pipeline.config import (
     check_seed,
     check_temperature,
     env_config,
-    recorded_world,
 )
 from dronekt.pipeline.env import TASKS, DroneEnv, check_task
 from dronekt.pipeline.errors import ConfigError, RunError
@@ -36,19 +35,16 @@ from dronekt.pipeline.policies import policy_logits, policy_spec, sample_action
 from dronekt.pipeline.runinfo import (
     CHECKPOINT,
     SEED_BASE,
-    Card,
-    card_path,
     cpu_jiffies,
     cpu_seconds,
     machine,
     open_run,
-    read_json,
     read_progress,
     steal_fraction,
     utc_now,
     write_json,
 )
-from dronekt.pipeline.views import observation_space, target_in_view
+from dronekt.pipeline.views import target_in_view
 
 PROGRESS_COLUMNS = [
     "iteration", "timesteps", "wall_seconds", "success_rate", "episodes", "collision_rate", "ep_return_mean",
@@ -255,18 +251,6 @@ def make_vec_env(task: str, cfg: EnvConfig, n_envs: int, seed: int, subprocess: 
     return VecMonitor(vec)
 
 
-def resolve_device(device: str, task: str) -> str:
-    """"auto": CUDA for the target-search CNNs where a GPU is present, else the CPU. The navigation
-    MLP stays on the CPU, where SB3 itself says an MLP policy runs best."""
-    if device == "auto":
-        return "cuda" if task != "navigation" and torch.cuda.is_available() else "cpu"
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise ConfigError(f"device {device!r}: no CUDA GPU on this machine (use auto or cpu)")
-    if not (device == "cpu" or device.startswith("cuda")):
-        raise ConfigError(f"device {device!r}: choose auto, cpu or cuda[:N]")
-    return device
-
-
 def build_model(task: str, env, ppo: PPOConfig, seed: int, arch: str | None = None,
                 tensorboard_log: str | None = None, env_cfg: EnvConfig | None = None, device: str = "cpu") -> PPO:
     policy, kwargs = policy_spec(task, arch, ppo.share_features)
@@ -361,65 +345,7 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
     return RunResult(out, summary)
 
 
-# ---- checkpoints and evaluation --------------------------------------------------------------
-def save_agent(model: PPO, zip_path: str | Path) -> None:
-    """The SB3 zip and, beside it, its card (runinfo.Card) from what the model records of itself."""
-    model.save(zip_path)
-    m = model.dronekt
-    card = Card(task=m["task"], view=m["view"], arch=m["arch"], share_features=bool(m.get("share_features")),
-                env_config=m["env_config"], trained_from=m.get("trained_from"))
-    write_json(card_path(zip_path), dataclasses.asdict(card))
-
-
-def model_path(path: str | Path) -> Path:
-    """A run folder or a model.zip -> the model.zip, with a clear error if there is none."""
-    path = Path(path)
-    zip_path = path / "model.zip" if path.is_dir() else path
-    if not zip_path.is_file():
-        raise FileNotFoundError(f"{zip_path}: no such checkpoint (give a run folder with model.zip or a .zip)")
-    return zip_path
-
-
-def load_agent(path: str | Path, task: str | None = None, device: str = "cpu") -> tuple[PPO, dict[str, Any]]:
-    """Load a checkpoint and its description; refuse one whose observation space is not the task's.
-    It loads on the CPU (a zip saved on a GPU too) and then moves to `device` ("auto": see resolve_device)."""
-    zip_path = model_path(path)
-    try:
-        model = PPO.load(zip_path, device="cpu")
-    except Exception as err:  # a zip that is not an SB3 model: say which file
-        raise RunError(f"{zip_path}: not a readable SB3 PPO checkpoint ({err})") from err
-    meta = getattr(model, "dronekt", None)
-    card = card_path(zip_path)
-    if card.is_file():  # the card beside the zip; older zips carry the same inside (model.dronekt)
-        meta = {**(meta or {}), **dataclasses.asdict(Card.read(card))}
-        model.dronekt = meta
-    elif meta is None:
-        run_cfg = zip_path.parent / "config.json"
-        if not run_cfg.is_file():
-            raise RunError(f"{zip_path}: not a dronekt checkpoint (no task recorded, no config.json beside it)")
-        cfg = read_json(run_cfg)
-        meta = {"task": cfg["task"], "view": TASKS[cfg["task"]], "arch": cfg.get("arch"), "env_config": cfg["env"]}
-        model.dronekt = meta  # callers (Phase 1, fine-tuning) read the description from the model
-    # The world it was trained in, read strictly: callers fly and train in it (Phase 1, fine-tuning).
-    meta = {**meta, "env_config": recorded_world(meta.get("env_config"), str(card if card.is_file() else zip_path))
-            .to_dict()}
-    model.dronekt = meta
-    if task is not None:
-        check_task(task)
-        expected = observation_space(TASKS[task], env_config(meta["env_config"])).shape
-        got = model.observation_space.shape
-        if got not in (expected, expected[-1:] + expected[:-1]):  # SB3 keeps images channels-first
-            raise RunError(f"{zip_path}: a {meta['task']} checkpoint with observations {got}; "
-                             f"task {task} needs {expected}")
-        if meta["task"] != task:
-            raise RunError(f"{zip_path}: a checkpoint of task {meta['task']}, not {task}")
-    device = resolve_device(device, meta["task"])
-    if device != "cpu":
-        model.policy.to(device)
-        model.device = torch.device(device)
-    return model, meta
-
-
+# ---- evaluation ------------------------------------------------------------------------------
 def check_sampling(deterministic: bool, temperature: float) -> None:
     """A temperature changes sampled actions only: with argmax it would be recorded but never used."""
     check_temperature("temperature", temperature)

@@ -147,12 +147,13 @@ def test_a_failed_grid_run_is_retried_once_then_reported_with_the_runs_that_need
 
 
 def test_a_grid_task_refuses_a_runs_folder_it_does_not_share_with_the_driver(tmp_path):
+    from dronekt.pipeline.benchmark import run_job
     from dronekt.pipeline.cluster import GRID_TOKEN, _grid_task
 
     runs = tmp_path / "runs"
     runs.mkdir()
     (runs / GRID_TOKEN).write_text("another driver's")
     with pytest.raises(ValueError, match="storage every node mounts"):
-        _grid_task(str(tmp_path), "this driver's", ("baseline", "navigation", 0), {"runs": str(runs)})
+        _grid_task(run_job, str(tmp_path), "this driver's", ("baseline", "navigation", 0), {"runs": str(runs)})
     with pytest.raises(ValueError, match="working directory is not on node"):
-        _grid_task(str(tmp_path / "gone"), "x", ("baseline", "navigation", 0), {"runs": "runs"})
+        _grid_task(run_job, str(tmp_path / "gone"), "x", ("baseline", "navigation", 0), {"runs": "runs"})

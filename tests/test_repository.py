@@ -51,3 +51,15 @@ def test_no_page_refers_to_tracker_items():
     hits = [name for name in _tracked() if name.endswith((".md", ".py")) and name != "tests/test_repository.py"
             and pattern.search((ROOT / name).read_text())]
     assert not hits, hits
+
+
+def test_the_import_layers_hold():
+    # pyproject.toml's [tool.importlinter]: no module imports from a layer above its own, so no circle.
+    import shutil
+    import sys
+
+    lint = shutil.which("lint-imports", path=str(Path(sys.executable).parent))
+    if lint is None:
+        pytest.skip("import-linter is not installed (the dev extra)")
+    out = subprocess.run([lint], cwd=ROOT, capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout[-3000:]
