@@ -19,7 +19,7 @@ PRETRAINED ?= $(RUNS)/pretrain/$(SENSOR)-$(ARCH)-$(CONFIG)-s$(SEED)
 FINETUNED ?= $(RUNS)/finetune/$(SENSOR)-$(ARCH)-$(CONFIG)-s$(SEED)
 DRONEKT := $(BIN)/dronekt
 
-.PHONY: install test test-slow lint bench bench-ppo smoke source baseline collect pretrain finetune viz figures benchmark \
+.PHONY: install test test-slow lint speed speed-ppo smoke source baseline collect pretrain finetune viz figures benchmark \
 	ladder report schemas
 
 install: $(VENV)/.installed
@@ -41,11 +41,11 @@ lint: install
 	$(BIN)/ruff check .
 	$(BIN)/lint-imports
 
-bench: install
-	$(DRONEKT) bench env --config $(CONFIG)
+speed: install
+	$(DRONEKT) speed env --config $(CONFIG)
 
-bench-ppo: install
-	$(DRONEKT) bench ppo --task search-$(SENSOR) --config $(CONFIG)
+speed-ppo: install
+	$(DRONEKT) speed ppo --task search-$(SENSOR) --config $(CONFIG)
 
 source: install
 	$(DRONEKT) train --task navigation --seed $(SEED) --config $(CONFIG) --success-threshold $(SOURCE_THRESHOLD) \

@@ -455,7 +455,7 @@ Viz = Union[  # noqa: UP007 (tyro reads a Union of annotated dataclasses as subc
 
 
 @dataclass(frozen=True)
-class Rerun:
+class Repeat:
     """A train, pretrain or finetune run again with the settings of its config.json; a dataset's collection
     again, from its manifest."""
 
@@ -469,9 +469,9 @@ class Rerun:
     """a progress bar (on a terminal only)"""
 
     def run(self) -> None:
-        from dronekt.pipeline.rerun import rerun
+        from dronekt.pipeline.repeat import repeat
 
-        s = rerun(self.run_dir, self.out, overwrite=self.overwrite, progress=_bar(self.progress))
+        s = repeat(self.run_dir, self.out, overwrite=self.overwrite, progress=_bar(self.progress))
         if "counts" in s:  # a dataset's manifest
             print(f"collected {self.run_dir} again: {s['counts']['episodes']} episodes, {s['counts']['steps']} "
                   f"steps, {s['collect_seconds']:.0f} s -> {self.out}")
@@ -544,7 +544,7 @@ class Benchmark:
 
 
 @dataclass(frozen=True)
-class Bench:
+class Speed:
     """Print speed figures."""
 
     what: Pos[Literal["env", "collect", "pretrain", "ppo", "viz"]]
@@ -570,23 +570,23 @@ class Bench:
     """print one JSON object"""
 
     def run(self) -> None:
-        from dronekt.pipeline import bench
+        from dronekt.pipeline import speed
 
         if self.what == "env":
-            results = bench.bench_env(self.config, self.steps)
+            results = speed.bench_env(self.config, self.steps)
         elif self.what == "collect":
-            results = bench.bench_collect(self.source, self.episodes, ray=self.ray)
+            results = speed.bench_collect(self.source, self.episodes, ray=self.ray)
         elif self.what == "pretrain":
-            results = bench.bench_pretrain(self.dataset, batches=self.batches, archs=self.arch or None)
+            results = speed.bench_pretrain(self.dataset, batches=self.batches, archs=self.arch or None)
         elif self.what == "ppo":
-            results = bench.bench_ppo(self.task, self.config)
+            results = speed.bench_ppo(self.task, self.config)
         else:
-            results = bench.bench_viz(self.dataset)
-        bench.print_table(results, self.json)
+            results = speed.bench_viz(self.dataset)
+        speed.print_table(results, self.json)
 
 
 COMMANDS = {"train": Train, "evaluate": Evaluate, "collect": Collect, "dataset": DatasetCmd, "pretrain": Pretrain,
-            "finetune": Finetune, "viz": Viz, "rerun": Rerun, "benchmark": Benchmark, "bench": Bench}
+            "finetune": Finetune, "viz": Viz, "repeat": Repeat, "benchmark": Benchmark, "speed": Speed}
 
 
 def _preset_name(argv: list[str]) -> str:

@@ -317,7 +317,7 @@ def _collect_locked(root: Path, resume: bool, description: dict, cfg: EnvConfig,
         bar.close()
     seconds = time.perf_counter() - t0 + before[0]
     cpu += before[1]
-    # `cwd`: where the collection ran, the folder its agents' relative paths are relative to (`dronekt rerun`)
+    # `cwd`: where the collection ran, the folder its agents' relative paths are relative to (`dronekt repeat`)
     return write_manifest(root, {**description, "collect_seconds": round(seconds, 3),
                                  "collect_cpu_seconds": round(cpu, 3), "workers": workers, "cwd": os.getcwd(),
                                  **({"ray": ray} if ray else {})},

@@ -33,7 +33,7 @@ from dronekt.pipeline.policies import logits_and_value
 from dronekt.pipeline.runinfo import CHECKPOINT, sum_or_none, write_json
 from dronekt.pipeline.train import RunResult, train
 
-# finetune's keyword arguments that a run's config.json records (where set), for `dronekt rerun`
+# finetune's keyword arguments that a run's config.json records (where set), for `dronekt repeat`
 AID_SETTINGS = ("critic_warmup", "distill", "distill_iterations", "distill_gap_weight", "anneal", "actor_ramp",
                 "source_critic")
 

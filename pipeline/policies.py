@@ -131,7 +131,7 @@ class TargetCnnPolicy(ActorCriticCnnPolicy):
     3 stacked RGB frames, SB3's two float32 copies, their divisions and the channels-last copies of
     float images took 35 % of the seconds (`torch.profiler`: aten::copy_ and aten::div). On the
     same rollout this policy's update took 18.4 and 19.2 s against SB3's 27.3 and 27.7 s, and
-    ended with the same weights (`dronekt bench ppo --task search-rgb`)."""
+    ended with the same weights (`dronekt speed ppo --task search-rgb`)."""
 
     def extract_features(self, obs: torch.Tensor, features_extractor: BaseFeaturesExtractor | None = None):
         x = preprocess(self, obs)

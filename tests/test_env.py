@@ -248,7 +248,7 @@ def test_200_envs_leave_no_client_connected():
 def test_bench_ppo_times_the_update_in_both_precisions_and_against_sb3s_policy(capsys):
     from dronekt.pipeline.cli import main
 
-    assert main(["bench", "ppo", "--task", "search-depth", "--config", "tiny", "--json"]) == 0
+    assert main(["speed", "ppo", "--task", "search-depth", "--config", "tiny", "--json"]) == 0
     results = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert results["iteration"]["env_steps"] == 128 and results["iteration"]["seconds"] > 0
     update = results["update"]
@@ -261,7 +261,7 @@ def test_bench_ppo_times_the_update_in_both_precisions_and_against_sb3s_policy(c
 def test_bench_env_json(capsys):
     from dronekt.pipeline.cli import main
 
-    assert main(["bench", "env", "--config", "tiny", "--steps", "200", "--json"]) == 0
+    assert main(["speed", "env", "--config", "tiny", "--steps", "200", "--json"]) == 0
     results = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert set(results) == {"nav", "depth", "rgb", "rgbd"}
     for row in results.values():
@@ -272,7 +272,7 @@ def test_bench_pretrain_times_the_shifted_batches_beside_the_plain_ones(tiny_dat
     from dronekt.pipeline.cli import main
     from dronekt.pipeline.config import SENSORS
 
-    assert main(["bench", "pretrain", "--dataset", str(tiny_dataset), "--arch", "nature_cnn", "--batches", "1",
+    assert main(["speed", "pretrain", "--dataset", str(tiny_dataset), "--arch", "nature_cnn", "--batches", "1",
                  "--json"]) == 0
     results = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     name = "bf16" if results["auto_precision"] == "bf16-mixed" else "float32"

@@ -1,4 +1,4 @@
-"""`dronekt rerun RUN --out NEW`: the same phase again with the settings a run folder recorded.
+"""`dronekt repeat RUN --out NEW`: the same phase again with the settings a run folder recorded.
 
 A run's config.json holds every setting its phase resolved (the world, PPO's or Phase 2's
 settings, the seed, what it started from), so it reruns the run without its command line; a
@@ -75,7 +75,7 @@ def agent_base(recorded: str, dataset: Path, cwd: str | None) -> Path | None:
     return next((c for c in candidates if (c / recorded).is_file()), None)
 
 
-def rerun(run: str | Path, out: str | Path, overwrite: bool = False, progress: bool = False) -> dict[str, Any]:
+def repeat(run: str | Path, out: str | Path, overwrite: bool = False, progress: bool = False) -> dict[str, Any]:
     """Run `run`'s phase again into `out` with its recorded settings (a dataset: its collection);
     the new run's summary (the new dataset's manifest)."""
     run = Path(run)
@@ -112,4 +112,4 @@ def rerun(run: str | Path, out: str | Path, overwrite: bool = False, progress: b
     return result if isinstance(result, dict) else result.summary
 
 
-__all__ = ["phase_of", "recollect", "rerun"]
+__all__ = ["phase_of", "recollect", "repeat"]
