@@ -155,12 +155,12 @@ def test_the_ladder_plots_each_worlds_saving_and_a_baseline_out_of_budget_as_a_b
                                         if k.startswith(("dataset", "finetune", "pretrain", "collect"))})])
     text = build_report(results, tmp_path / "REPORT.md").read_text()
     rows = [line for line in text.splitlines() if line.startswith(("| default | rgb", "| hard | rgb"))]
-    # Default: 1 - 10,500 / 55,000 in steps, 1 - 100 / 1,000 in wall seconds (no CPU seconds recorded).
-    assert rows[0] == ("| default | rgb | 1, 1 | 55,000 | proposed | 10,500 | 80.9 % | 90.0 % (wall, 1 pair) "
+    # Default: 1 - 10,500 / 55,000 in steps; no CPU seconds recorded, so no saving in seconds is drawn.
+    assert rows[0] == ("| default | rgb | 1, 1 | 55,000 | proposed | 10,500 | 80.9 % | refused: no same-machine pair "
                        "| 90.0 % |")
     # Hard: dagger is the best method run; the baseline never met the rule, so both savings are bounds.
     assert rows[1].startswith("| hard | rgb | 1, 1 | \u2265 2,000,000 | dagger | 40,000 | \u2265 98.0 % | "
-                              "\u2265 98.0 % (CPU, 1 pair) |")
+                              "\u2265 98.0 % (1 pair) |")
     assert (tmp_path / "fig5_ladder.png").stat().st_size > 10_000
     # Fig. 6: the curves of the hardest world that ran, not the default world's.
     assert "## Fig. 6: world `hard`, the top of the ladder" in text and "](fig6_ladder_curves.png)" in text
