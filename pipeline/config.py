@@ -59,9 +59,10 @@ def check_seed(name: str, value: Any) -> int:
 
 
 def check_temperature(name: str, value: Any) -> Any:
-    """`value` if it is a policy temperature from 0.01 to 100: softmax(logits / T) overflows far below it."""
-    if not (_is_number(value) and math.isfinite(value) and 0.01 <= value <= 100):
-        raise ConfigError(f"{name} must be a number from 0.01 to 100, got {value!r}")
+    """`value` if it is a policy temperature from 1e-6 to 100: sharpening divides the float32 action head by T,
+    which overflows to NaN weights far below it (1e-6 flies the argmax policy already)."""
+    if not (_is_number(value) and math.isfinite(value) and 1e-6 <= value <= 100):
+        raise ConfigError(f"{name} must be a number from 1e-06 to 100, got {value!r}")
     return value
 
 

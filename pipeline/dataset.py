@@ -550,7 +550,8 @@ class Dataset:
                 raise DatasetError(f"{path}: no dronekt metadata of format version {FORMAT_VERSION}")
             self._check_world(path, meta)
             described = json.loads(meta["description"])
-            differ = sorted(k for k, v in described.items() if self.manifest.get(k) != v)
+            # (code_revision may differ: a collection resumed by newer code goes on with its shards)
+            differ = sorted(k for k, v in described.items() if self.manifest.get(k) != v and k != "code_revision")
             if differ:  # the shard's description is what it was flown with; the manifest copies it
                 raise DatasetError(f"{self.manifest_path}: {', '.join(differ)} differ from shard {name}'s "
                                    "description of its collection")

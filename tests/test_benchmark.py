@@ -441,7 +441,7 @@ def test_the_grid_resumes_a_half_finished_ppo_run_from_its_checkpoint(tmp_path):
     # `benchmark status` reads how far it got from its folder; the cells after it wait.
     status = grid_status(1, ("navigation", "search-depth"), ("baseline", "proposed"), runs, results)
     assert status[0].startswith("begun    baseline navigation seed 0: iteration 1, 128 steps, success")
-    assert status[1:] == ["waiting  proposed search-depth seed 0", "waiting  baseline search-depth seed 0"]
+    assert status[1:] == ["waiting  baseline search-depth seed 0", "waiting  proposed search-depth seed 0"]
     [done] = run_grid(1, ("navigation",), runs=runs, results=results, config="tiny", max_steps=6 * 128,
                       log=lambda _: None)
     assert grid_status(1, ("navigation",), ("baseline",), runs, results) == [

@@ -144,7 +144,7 @@ def test_manifest_that_disagrees_with_the_shards(tiny_dataset, tmp_path):
     m["episodes"][0]["length"] += 1
     m["counts"]["steps"] += 1  # the manifest agrees with itself, not with the shard
     (ds / MANIFEST).write_text(json.dumps(m))
-    with pytest.raises(DatasetError, match="shard-00000.mcap.*steps"):
+    with pytest.raises(DatasetError, match="episode 0's length differ from its shard shard-00000.mcap's record"):
         Dataset(ds).validate()
     with pytest.raises(DatasetError, match="manifest says"):
         Dataset(ds).load()

@@ -174,7 +174,7 @@ def test_a_collection_into_a_run_folder_is_refused(tiny_source, tmp_path, capsys
     (["--learning-rate", "-1"], "got -1"),
     (["--min-delta", "nan"], "pretrain min_delta must be a non-negative number, got nan"),
     (["--min-delta", "-1"], "got -1"),
-    (["--temperature", "1e-300"], "temperature must be a number from 0.01 to 100"),
+    (["--temperature", "1e-300"], "temperature must be a number from 1e-06 to 100"),
 ])
 def test_phase2_settings_that_would_train_nan_weights_are_refused(tiny_dataset, tmp_path, capsys, flags, match):
     _error(["pretrain", "--dataset", str(tiny_dataset), "--sensor", "rgb", "--out", str(tmp_path / "r"), *flags],
@@ -188,7 +188,7 @@ def test_phase2_settings_that_would_train_nan_weights_are_refused(tiny_dataset, 
     (["pretrain", "--sensor", "rgb", "--seed", "-1"], "pretrain seed must be an integer"),
     (["pretrain", "--sensor", "rgb", "--frame-stack", "10000"], "pretrain frame_stack must be at most 16"),
     (["evaluate", "SOURCE", "--seed-base", "-1"], "evaluate seed_base must be an integer"),
-    (["evaluate", "SOURCE", "--temperature", "1e-300"], "temperature must be a number from 0.01 to 100"),
+    (["evaluate", "SOURCE", "--temperature", "1e-300"], "temperature must be a number from 1e-06 to 100"),
     (["viz", "episode", "DATASET", "--episode", "99", "--out", "OUT/x.rrd"], "no episode 99"),
     (["viz", "episode", "DATASET", "--episode", "-1", "--out", "OUT/x.rrd"], "no episode -1"),
 ])
@@ -290,3 +290,31 @@ def test_a_step_with_the_wrong_number_of_logits_fails_validate_not_pretrain(tmp_
     ds = _synthetic(tmp_path, 2, n_logits=4)
     _error(["dataset", "validate", str(ds)], capsys, "episode 0, step 0: 4 logits where the dataset has 5 actions")
     _error(["pretrain", "--dataset", str(ds), "--sensor", "rgb", "--out", str(tmp_path / "p")], capsys, "4 logits")
+
+
+def test_a_file_size_limit_is_one_line_and_leaves_no_half_shard(tiny_source, tmp_path):
+    import resource
+
+    out = tmp_path / "limited"
+
+    def limit():  # 60 KiB per file: the first shard outgrows it
+        resource.setrlimit(resource.RLIMIT_FSIZE, (60 * 1024, 60 * 1024))
+
+    p = subprocess.run([sys.executable, "-m", "dronekt.pipeline.cli", "collect", "--source", str(tiny_source),
+                        "--episodes", "20", "--workers", "1", "--out", str(out), "--no-progress"],
+                       preexec_fn=limit, capture_output=True, text=True, timeout=300)
+    lines = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and "Traceback" not in p.stderr and "File too large" in lines[-1], p.stderr[-2000:]
+    assert not list(out.glob("*.tmp")) and not list(out.glob("*.mcap"))
+
+
+def test_a_collection_interrupted_says_what_it_kept_and_resumes_with_its_seconds(tiny_source, tmp_path):
+    out = tmp_path / "c"
+    argv = ["collect", "--source", str(tiny_source), "--episodes", "200", "--episodes-per-shard", "2", "--workers",
+            "1", "--out", str(out), "--no-progress"]
+    code, line = _interrupted(argv, tmp_path, out / MANIFEST)
+    assert code == 130 and "kept: the shards it finished" in line
+    kept = json.loads((out / MANIFEST).read_text())
+    assert kept["collect_seconds"] > 0  # the part done before the interrupt is counted once, on resume
+    done = collect(tiny_source, episodes=200, out=out, workers=1, episodes_per_shard=2, resume=True)
+    assert done["complete"] and done["collect_seconds"] >= kept["collect_seconds"]

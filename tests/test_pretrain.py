@@ -61,7 +61,7 @@ def test_a_temperature_sharpens_the_saved_policy_only(tiny_dataset, tmp_path):
         fit_logits, fit_value = module(obs)
     torch.testing.assert_close(logits, fit_logits / 0.5)  # the saved policy: the fit at T = 0.5
     assert torch.equal(value, fit_value) and torch.equal(logits.argmax(-1), fit_logits.argmax(-1))
-    with pytest.raises(ValueError, match="temperature must be a positive number, got -1"):
+    with pytest.raises(ValueError, match="temperature must be a number from 1e-06 to 100, got -1"):
         pretrain(tiny_dataset, "depth", tmp_path / "bad", temperature=-1)
     assert not (tmp_path / "bad").exists()  # refused before the run folder is made
 
@@ -211,7 +211,7 @@ def test_view_the_dataset_lacks(tiny_dataset, tmp_path):
 
 def test_action_count_and_env_config_that_do_not_fit(tiny_dataset, tmp_path):
     ds = _edit_manifest(tiny_dataset, tmp_path, n_actions=7)
-    with pytest.raises(DatasetError, match="7 actions"):
+    with pytest.raises(DatasetError, match="n_actions is 7, not the 5 actions"):
         pretrain(ds, "rgb", tmp_path / "r")
     with pytest.raises(DatasetError, match="room_size"):
         pretrain(tiny_dataset, "rgb", tmp_path / "r2", env_cfg=env_config("default"))

@@ -178,7 +178,7 @@ def test_a_temperature_near_zero_flies_the_argmax_policy(tiny_run, tmp_path):
     assert [act(agent, o, rng, temperature=1e-6) for o in observations] == [act(agent, o, rng, deterministic=True)
                                                                            for o in observations]
     assert evaluate(agent, meta, episodes=1, temperature=0.5)["temperature"] == 0.5
-    with pytest.raises(ValueError, match="temperature must be a positive number, got 0"):
+    with pytest.raises(ValueError, match="temperature must be a number from 1e-06 to 100, got 0"):
         evaluate(agent, meta, episodes=1, temperature=0)
     with pytest.raises(ValueError, match="temperature 0.5: .* does not go with deterministic"):
         evaluate(agent, meta, episodes=1, deterministic=True, temperature=0.5)
