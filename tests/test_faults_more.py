@@ -6,7 +6,6 @@ nothing written before is lost (real datasets, real processes)."""
 import copy
 import json
 import os
-import re
 import shutil
 import signal
 import subprocess
@@ -14,24 +13,12 @@ import sys
 import time
 
 import pytest
+from test_faults import _error  # the CLI's one line, as the first round of faults checks it
 
 from dronekt.pipeline.cli import main
 from dronekt.pipeline.collect import collect
 from dronekt.pipeline.dataset import MANIFEST, Dataset, DatasetError
 from dronekt.pipeline.errors import ConfigError
-
-
-def _error(argv, capsys, match, parsing=False):
-    """The CLI exits 2 with one line that matches (tyro's error box where the parser refused it)."""
-    assert main(argv) == 2
-    err = capsys.readouterr().err.strip()
-    assert "Traceback" not in err
-    if parsing:
-        err = " ".join(re.sub("[│╭╮╰╯─]", " ", err).split())
-    else:
-        assert len(err.splitlines()) == 1, err
-    assert match in err, err
-
 
 BAD_VALUES = [None, "x", -1, 1e30, [], {}, True, 1.5]
 
@@ -284,7 +271,6 @@ def test_a_ppo_resume_refuses_a_state_naming_another_zip_or_a_damaged_one(tiny_s
 
 
 def test_a_step_with_the_wrong_number_of_logits_fails_validate_not_pretrain(tmp_path, capsys):
-    sys.path.insert(0, os.path.dirname(__file__))
     from test_pretrain import _synthetic
 
     ds = _synthetic(tmp_path, 2, n_logits=4)
