@@ -161,7 +161,7 @@ CARD_FIELDS = ("task", "view", "arch", "share_features", "env_config", "trained_
 @dataclass(frozen=True)
 class Card:
     """What a checkpoint is, written as `NAME.card.json` beside `NAME.zip` and read by every phase
-    (train.load_agent): the task and its view, the network, the world, and what it was trained from
+    (agents.load_agent): the task and its view, the network, the world, and what it was trained from
     (a dataset or a run; None from scratch). Checkpoints older than the card carry the same inside
     the zip (`model.dronekt`), which is what load_agent reads where there is no card."""
 

@@ -20,7 +20,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
-from dronekt.pipeline.agents import load_agent, model_path, resolve_device, save_agent  # noqa: F401 (re-exported)
+from dronekt.pipeline.agents import resolve_device, save_agent
 from dronekt.pipeline.config import (
     EnvConfig,
     PPOConfig,

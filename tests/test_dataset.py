@@ -14,12 +14,12 @@ import torch
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
+from dronekt.pipeline.agents import load_agent
 from dronekt.pipeline.cli import main
 from dronekt.pipeline.collect import collect
 from dronekt.pipeline.dataset import MANIFEST, Dataset, DatasetError
 from dronekt.pipeline.env import DroneEnv
 from dronekt.pipeline.policies import logits_and_value
-from dronekt.pipeline.train import load_agent
 
 
 def test_views_rebuilt_from_the_dataset_equal_the_env_bit_for_bit(tiny_dataset):

@@ -13,6 +13,7 @@ import pytest
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
+from dronekt.pipeline.agents import load_agent
 from dronekt.pipeline.config import ppo_config
 from dronekt.pipeline.dataset import Dataset
 from dronekt.pipeline.env import DroneEnv
@@ -20,7 +21,7 @@ from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.finetune import ActorRamp, Distillation, actor_parameters, finetune, pretrained_run
 from dronekt.pipeline.policies import logits_and_value
 from dronekt.pipeline.pretrain import TransferDataModule, pretrain
-from dronekt.pipeline.train import SourceView, load_agent
+from dronekt.pipeline.train import SourceView
 from dronekt.pipeline.views import NAV_DIM, target_in_view
 
 ROOT = Path(__file__).resolve().parent.parent

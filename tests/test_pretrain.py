@@ -10,12 +10,12 @@ import pytest
 import torch
 from stable_baselines3 import PPO
 
+from dronekt.pipeline.agents import load_agent
 from dronekt.pipeline.config import env_config
 from dronekt.pipeline.dataset import MANIFEST, Dataset, DatasetError, ShardWriter, write_manifest
 from dronekt.pipeline.env import DroneEnv
 from dronekt.pipeline.policies import ARCHS, features_logits_and_value, logits_and_value
 from dronekt.pipeline.pretrain import DepthHead, PretrainModule, TransferDataModule, build_policy, native_bf16, pretrain
-from dronekt.pipeline.train import load_agent
 from dronekt.pipeline.views import NAV_GRID
 from dronekt.schemas.dronekt_pb2 import Step
 
@@ -267,10 +267,10 @@ def test_damaged_shard_is_refused_before_training(tiny_dataset, tmp_path):
 
 def test_relabel_round_flies_the_target_agent_and_keeps_source_labels(rgbd_run, tiny_source, tmp_path):
     """A DAgger round: the pre-trained target agent flies, the source labels each state it reaches."""
+    from dronekt.pipeline.agents import load_agent
     from dronekt.pipeline.collect import collect
     from dronekt.pipeline.dataset import Dataset
     from dronekt.pipeline.policies import policy_logits, policy_outputs
-    from dronekt.pipeline.train import load_agent
 
     out = tmp_path / "relabel"
     m = collect(tiny_source, episodes=2, out=out, workers=1, actor=rgbd_run[0])

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 
+from dronekt.pipeline.agents import load_agent
 from dronekt.pipeline.cli import main
 from dronekt.pipeline.dataset import Dataset
 from dronekt.pipeline.finetune import pretrained_run
@@ -34,7 +35,6 @@ from dronekt.pipeline.pretrain import (
     val_losses,
 )
 from dronekt.pipeline.runinfo import SEED_BASE
-from dronekt.pipeline.train import load_agent
 from dronekt.pipeline.views import imitation_gap, target_in_view
 
 

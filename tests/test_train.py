@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 from stable_baselines3 import PPO
 
+from dronekt.pipeline.agents import load_agent, resolve_device
 from dronekt.pipeline.cli import main
 from dronekt.pipeline.config import env_config, ppo_config
 from dronekt.pipeline.env import DroneEnv
 from dronekt.pipeline.runinfo import cpu_seconds, steal_fraction
-from dronekt.pipeline.train import PROGRESS_COLUMNS, StoppingRule, act, evaluate, load_agent, resolve_device, train
+from dronekt.pipeline.train import PROGRESS_COLUMNS, StoppingRule, act, evaluate, train
 
 
 @pytest.mark.parametrize("rates, met_at", [
