@@ -21,18 +21,22 @@ __version__ = "0.1.0"
 
 for _task, _env_id in ENV_IDS.items():
     if _env_id not in gym.registry:
-        gym.register(id=_env_id, entry_point="dronekt.pipeline.env:DroneEnv", kwargs={"task": _task})
+        gym.register(id=_env_id, entry_point="dronekt.pipeline.sim.env:DroneEnv", kwargs={"task": _task})
 
 
 class _OldNames(importlib.abc.MetaPathFinder, importlib.abc.Loader):
-    """Checkpoints written before the dronekt.* namespace pickle their classes as `pipeline.*`:
-    those names resolve to the dronekt modules themselves (never to a second copy of the same
+    """Checkpoints pickle their policy classes by module name: those written before the dronekt.*
+    namespace as `pipeline.*`, those written before the sub-packages as `dronekt.pipeline.policies`.
+    Those names resolve to the dronekt modules themselves (never to a second copy of the same
     files), unless another installed package owns the name."""
 
     NAMES = ("pipeline", "viz", "schemas")
+    MOVED = {"pipeline.policies": "pipeline.agents.policies"}  # the module an SB3 zip's classes come from
     HOME = Path(__file__).resolve().parent
 
     def find_spec(self, name, path=None, target=None):
+        if name.startswith("dronekt."):
+            return importlib.util.spec_from_loader(name, self) if name[8:] in self.MOVED else None
         top = name.partition(".")[0]
         if top not in self.NAMES:
             return None
@@ -44,7 +48,8 @@ class _OldNames(importlib.abc.MetaPathFinder, importlib.abc.Loader):
         return importlib.util.spec_from_loader(name, self) if ours else None
 
     def create_module(self, spec):
-        module = importlib.import_module(f"dronekt.{spec.name}")
+        name = spec.name.removeprefix("dronekt.")
+        module = importlib.import_module(f"dronekt.{self.MOVED.get(name, name)}")
         self._own_spec = module.__spec__  # importlib sets the alias spec on it: exec_module puts it back
         return module
 
@@ -58,7 +63,7 @@ if not any(isinstance(f, _OldNames) for f in sys.meta_path):
 
 # The Python API (dronekt.pipeline.api), the settings it takes and the architecture registry, loaded on
 # first use so that `import dronekt` stays light (no torch, no simulator).
-_LAZY = {"DroneEnv": "dronekt.pipeline.env", "register_architecture": "dronekt.pipeline.policies",
+_LAZY = {"DroneEnv": "dronekt.pipeline.sim.env", "register_architecture": "dronekt.pipeline.agents.policies",
          **{name: "dronekt.pipeline.api" for name in ("collect", "pretrain", "finetune", "evaluate", "CollectResult",
                                                       "PretrainResult", "FinetuneResult", "EvaluateResult")},
          **{name: "dronekt.pipeline.config" for name in ("CollectConfig", "PretrainConfig", "PPOConfig", "EnvConfig")}}

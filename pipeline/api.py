@@ -66,7 +66,7 @@ class EvaluateResult:
 def collect(source: str | Path, out: str | Path, settings: CollectConfig | None = None, *, workers: int = WORKERS,
             resume: bool = False) -> CollectResult:
     """Phase 1: the source agent (a navigation run folder or zip) flies `settings.episodes` episodes into `out`."""
-    from dronekt.pipeline.collect import collect as run
+    from dronekt.pipeline.data.collect import collect as run
 
     m = run(source, out, settings or CollectConfig(), workers=workers, resume=resume)
     return CollectResult(Path(out), m["counts"]["episodes"], m["counts"]["steps"], m["success_rate"],
@@ -76,7 +76,7 @@ def collect(source: str | Path, out: str | Path, settings: CollectConfig | None 
 def pretrain(dataset: str | Path | list[str | Path], sensor: str, out: str | Path,
              settings: PretrainConfig | None = None, *, seed: int = 0, resume: bool = False) -> PretrainResult:
     """Phase 2: fit the target network `settings.arch` for `sensor` (depth, rgbd, rgb) to the dataset(s)."""
-    from dronekt.pipeline.pretrain import pretrain as run
+    from dronekt.pipeline.phases.pretrain import pretrain as run
 
     s = run(dataset, sensor, out, settings or PretrainConfig(), seed=seed, resume=resume)
     return PretrainResult(Path(out), s["epochs"], s["best_epoch"], s["val_policy_loss"], s["val_value_loss"],
@@ -87,7 +87,7 @@ def finetune(pretrained: str | Path, out: str | Path, settings: PPOConfig | None
              resume: bool = False) -> FinetuneResult:
     """Phase 3: PPO from a Phase 2 run folder until the stopping rule (settings: the fine-tuning's PPOConfig,
     by default the paper's PPO with FINETUNE_OVERRIDES)."""
-    from dronekt.pipeline.finetune import finetune as run
+    from dronekt.pipeline.phases.finetune import finetune as run
 
     s = run(pretrained, seed, out, settings or ppo_config(**FINETUNE_OVERRIDES), resume=resume).summary
     return FinetuneResult(Path(out), s["converged"], s["iterations"], s["total_timesteps"], s["total_seconds"], s)
@@ -96,8 +96,8 @@ def finetune(pretrained: str | Path, out: str | Path, settings: PPOConfig | None
 def evaluate(agent: str | Path, episodes: int = 100, *, deterministic: bool = False,
              temperature: float = 1.0) -> EvaluateResult:
     """The success rate of a run folder's (or zip's) agent on fresh evaluation worlds."""
-    from dronekt.pipeline.agents import load_agent
-    from dronekt.pipeline.train import evaluate as run
+    from dronekt.pipeline.agents.checkpoints import load_agent
+    from dronekt.pipeline.phases.ppo import evaluate as run
 
     model, meta = load_agent(agent)
     s = run(model, meta, episodes, deterministic, temperature=temperature)

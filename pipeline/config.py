@@ -320,21 +320,22 @@ class PPOConfig:
         return dataclasses.asdict(self)
 
 
-# Phase 2: the least fall of the summed validation MSE that resets the patience. Replayed on the six
+# Phase 2 beyond the paper (the dagger method's): the least fall of the summed validation MSE that
+# resets the patience, where the paper's rule counts any fall (0). Replayed on the six
 # benchmark pre-trainings of 2026-12-13 (reports/lab/calibration.md), 0.02 leaves five stopping at the same
 # epoch with the same checkpoint and stops RGB seed 1 at 75 epochs instead of 246 (gains under 1 %
 # each kept resetting the paper's rule, which counts any fall), zero-shot 68 % against 66 %.
 MIN_DELTA = 0.02
 
-# Phase 2's learning rate (pretrain.PretrainModule): "cosine" warms up to LEARNING_RATE (the paper's
-# alpha) over WARMUP_EPOCHS and anneals it to 0 at SCHEDULE_EPOCHS, where the fit ends (nothing can
-# change at rate 0); "constant" is the paper's Adam at 5e-4 under patience 30. A peak of 2e-3 over
+# Phase 2's learning rate (fit.PretrainModule): "constant" is the paper's Adam at 5e-4 under patience 30;
+# "cosine" (the dagger method's) warms up to LEARNING_RATE (the paper's alpha) over WARMUP_EPOCHS and
+# anneals it to 0 at SCHEDULE_EPOCHS, where the fit ends (nothing can change at rate 0). A peak of 2e-3 over
 # 30 epochs under-fitted RGB-D seed 2 (57 % zero-shot); measured in reports/lab/phase2.md.
-LR_SCHEDULES = ("cosine", "constant")
+LR_SCHEDULES = ("constant", "cosine")
 # A target network: a registered name (policies.ARCHITECTURES: "nature_cnn", "impala") or the import path
 # "package.module:Class" of any SB3 BaseFeaturesExtractor (policies.architecture resolves it).
 Arch = str
-LR_SCHEDULE, LEARNING_RATE, WARMUP_EPOCHS, SCHEDULE_EPOCHS = "cosine", 5e-4, 1, 60
+LEARNING_RATE, WARMUP_EPOCHS, SCHEDULE_EPOCHS = 5e-4, 1, 60
 
 
 @dataclass(frozen=True)
@@ -347,7 +348,7 @@ class PretrainConfig:
     arch: Arch = "nature_cnn"
     max_epochs: int = 1000  # upper bound on the fit's epochs (early stopping ends it first)
     patience: int = 30  # the paper's early stopping on the validation loss
-    min_delta: float = MIN_DELTA  # the least fall of the validation loss that resets the patience
+    min_delta: float = 0.0  # the least fall of the validation loss that resets the patience (0: any, the paper's)
     learning_rate: float = LEARNING_RATE  # Adam's peak rate (the paper's alpha)
     batch_size: int = 256  # samples per minibatch
     # "auto": bfloat16 autocast where the device computes in it natively (a CUDA GPU that supports it, a CPU
@@ -355,13 +356,13 @@ class PretrainConfig:
     # 9-15x slower than float32 (reports/lab/phase2.md, "Precision"). Or either by name.
     precision: Literal["auto", "bf16-mixed", "32-true"] = "auto"
     temperature: float = 1.0  # the saved policy samples from softmax(logits / T)
-    lr_schedule: Literal["cosine", "constant"] = LR_SCHEDULE  # cosine: warm up, anneal to 0; constant: the paper's
+    lr_schedule: Literal["constant", "cosine"] = "constant"  # constant: the paper's Adam; cosine: warm up, anneal to 0
     warmup_epochs: int = WARMUP_EPOCHS  # cosine: epochs of linear warm-up to the peak rate
     schedule_epochs: int = SCHEDULE_EPOCHS  # cosine: the epoch where the rate reaches 0 and the fit ends
     accelerator: Literal["auto", "cpu", "gpu", "cuda"] = "auto"  # Lightning's: a GPU where there is one
     rounds: int = 0  # relabel rounds (DAgger) after the fit
     round_episodes: int = 100  # episodes the target agent flies in each relabel round
-    round_epochs: int = 10  # each round's cosine schedule
+    round_epochs: int = 10  # each round's cosine schedule (lr_schedule cosine; constant: early stopping per round)
     round_beta: float = 0.0  # the chance that a round's step is flown by the source (CollectConfig.beta)
     # Round k's chance is round_beta x round_beta_decay^(k-1): both at p give Ross et al.'s beta_i = p^(i-1),
     # round 0 being their first, expert-only iteration; 1 keeps one beta for every round
@@ -492,58 +493,20 @@ FINETUNE_OVERRIDES: dict[str, Any] = dict(learning_rate=1e-4, ent_coef=0.001, ta
 SOURCE_SUCCESS_THRESHOLD = 0.96
 
 
-# The `dagger` method of the grid (beyond the paper): the proposed method's dataset and Phase 2 fit
-# (round 0), then relabel rounds in Phase 2 (pretrain's keyword arguments) and fine-tuning aids in
-# Phase 3 (finetune's). Chosen in reports/lab/dagger.md, "Measurements": the agent, sharpened to T = 0.5,
-# flies one round of 50 episodes, the labels of its states that hide the target are left out of the
-# policy loss, and the critic warms up for 2 iterations. T = 0.25 lifted zero-shot success more but
-# stalled Phase 3 on half the cells; distillation (weight 1 over 10 updates) made it worse, so it is off.
-# The round's fit runs 3 epochs over all the data: 10 cost more seconds than the round saved where the
-# paper's agent already met the rule in 5-7 iterations, and flew depth's agents worse (reports/lab/dagger.md,
-# "A cheaper round").
-DAGGER: dict[str, Any] = {"pretrain": dict(temperature=0.5, rounds=1, round_episodes=50, round_epochs=3,
-                                           gap_weight=0.0),
-                          "finetune": dict(critic_warmup=2, distill=0.0, distill_iterations=10)}
-# Phase 2's settings per sensor, over DAGGER's: shifting RGB's training images by up to 4 pixels lifted
-# its agent from 85 to 90 % before any round (seed 0, the same dataset and evaluation worlds; reports/lab/dagger.md,
-# "Shifted images for RGB"). Its round 0 is then its own fit, not the paper's. RGB-D flies no round: its paper's
-# fit already succeeds 92-93 %, and the round's flight and fit cost more seconds than Phase 3 saved
-# (world 3, 3 seeds: reports/lab/dagger.md, "RGB-D without the round"; the ladder's RGB-D cells flew it).
-# RGB's states that hide the target take search labels, its round's too (gap weight 1): its agent of seed 1
-# then met the rule in 5 iterations with 3 of 3 fine-tuning seeds, against 8-11 in every fine-tuning with the
-# source's labels (reports/lab/dagger.md, "Search labels for the hidden target").
-DAGGER_PRETRAIN: dict[str, dict[str, Any]] = {"rgb": dict(shift=4, gap_labels="search", gap_weight=1.0),
-                                              "rgbd": dict(rounds=0)}
-# Phase 3's aids per sensor, over DAGGER's: none. Annealing T back to 1 halved RGB's Phase 3 when its agents
-# started at 64-80 %; from the better teacher (86-90 %) it took 10.75 iterations against 9.75 without (4 seeds).
-DAGGER_FINETUNE: dict[str, dict[str, Any]] = {}
-
-
-def dagger_pretrain(sensor: str) -> dict[str, Any]:
-    """The `dagger` method's Phase 2 settings for one sensor (PretrainConfig's fields)."""
-    return {**DAGGER["pretrain"], **DAGGER_PRETRAIN.get(sensor, {})}
-
-
-def dagger_finetune(sensor: str) -> dict[str, Any]:
-    """The `dagger` method's Phase 3 aids for one sensor (finetune's keyword arguments)."""
-    return {**DAGGER["finetune"], **DAGGER_FINETUNE.get(sensor, {})}
-
-
 def ppo_config(name: str = "default", **overrides: Any) -> PPOConfig:
     """PPO's settings under a preset, then `overrides` (None: the preset's)."""
     return PPOConfig(**{**preset(name).ppo, **{k: v for k, v in overrides.items() if v is not None}})
 
 
 def pretrain_config(name: str = "default", **method: Any) -> PretrainConfig:
-    """Phase 2's settings under a preset, over a method's (`method`, e.g. DAGGER's rounds): the preset
+    """Phase 2's settings under a preset, over a method's (`method`, e.g. methods.DAGGER's rounds): the preset
     wins, so that the tiny world's grid keeps its rounds tiny."""
     return PretrainConfig(**{**method, **preset(name).pretrain})
 
 
-__all__ = ["CollectConfig", "EPISODES_PER_SHARD", "ROUND_SEEDS", "DAGGER", "DAGGER_PRETRAIN", "DAGGER_FINETUNE",
-           "dagger_pretrain", "dagger_finetune",
+__all__ = ["CollectConfig", "EPISODES_PER_SHARD", "ROUND_SEEDS",
            "ENV_IDS", "LADDER", "SOURCE_SUCCESS_THRESHOLD", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig",
-           "PretrainConfig", "MIN_DELTA", "LR_SCHEDULES", "LR_SCHEDULE", "LEARNING_RATE", "WARMUP_EPOCHS",
+           "PretrainConfig", "MIN_DELTA", "LR_SCHEDULES", "LEARNING_RATE", "WARMUP_EPOCHS",
            "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_fraction", "check_gap_labels", "check_number",
            "check_shift", "env_config",
            "with_changes", "ppo_config", "preset", "pretrain_config", "recorded_world"]

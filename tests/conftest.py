@@ -3,7 +3,7 @@ import os
 import numpy as np
 import pytest
 
-from dronekt.pipeline.world import Layout
+from dronekt.pipeline.sim.world import Layout
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")  # tests never phone home
 
@@ -24,7 +24,7 @@ def tiny_source(tmp_path_factory):
     """A navigation source agent on the tiny world (barely trained: labels need not be good here), under
     the grid's source settings, so that a grid reuses it as its own."""
     from dronekt.pipeline.config import SOURCE_SUCCESS_THRESHOLD, env_config, ppo_config
-    from dronekt.pipeline.train import train
+    from dronekt.pipeline.phases.ppo import train
 
     out = tmp_path_factory.mktemp("source") / "navigation"
     ppo = ppo_config("tiny", max_steps=256, success_threshold=SOURCE_SUCCESS_THRESHOLD)
@@ -33,7 +33,7 @@ def tiny_source(tmp_path_factory):
 
 @pytest.fixture(scope="session")
 def tiny_dataset(tiny_source, tmp_path_factory):
-    from dronekt.pipeline.collect import collect
+    from dronekt.pipeline.data.collect import collect
 
     out = tmp_path_factory.mktemp("datasets") / "tiny"
     collect(tiny_source, episodes=6, out=out, workers=1, episodes_per_shard=3)

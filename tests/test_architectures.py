@@ -8,8 +8,8 @@ from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
 from torch import nn
 
 import dronekt
+from dronekt.pipeline.agents.policies import architecture
 from dronekt.pipeline.errors import ConfigError
-from dronekt.pipeline.policies import architecture
 
 
 class TinyCNN(BaseFeaturesExtractor):
@@ -35,7 +35,7 @@ def test_a_network_defined_in_a_test_pretrains_and_finetunes_by_its_import_path(
     fine = dronekt.finetune(pre.run_dir, tmp_path / "fine",
                             dronekt.PPOConfig(n_envs=1, n_steps=64, batch_size=32, n_epochs=1, max_steps=128))
     assert isinstance(fine, dronekt.FinetuneResult) and fine.total_timesteps > pre.summary["dataset_steps"]
-    from dronekt.pipeline.agents import load_agent
+    from dronekt.pipeline.agents.checkpoints import load_agent
 
     model, meta = load_agent(fine.run_dir)
     assert isinstance(model.policy.pi_features_extractor, TinyCNN) and meta["arch"] == arch

@@ -7,29 +7,30 @@ from pathlib import Path
 
 import pytest
 
-from dronekt.pipeline.benchmark import (
-    METHODS,
-    SOURCE_JOB,
-    check_settings,
-    check_source,
-    dependencies,
-    grid_status,
-    plan,
-    pretrain_settings,
-    run_grid,
-    shares_round0,
-)
 from dronekt.pipeline.config import (
-    DAGGER,
     PRESETS,
     SOURCE_SUCCESS_THRESHOLD,
-    dagger_finetune,
     env_config,
     ppo_config,
     pretrain_config,
 )
 from dronekt.pipeline.errors import ConfigError, GridError
-from dronekt.viz.report import build_report, load_results, mean_seconds, summary_table
+from dronekt.pipeline.experiments.benchmark import (
+    METHODS,
+    SOURCE_JOB,
+    check_settings,
+    check_source,
+    dependencies,
+    plan,
+    pretrain_settings,
+    run_grid,
+    shares_round0,
+)
+from dronekt.pipeline.experiments.status import grid_status
+from dronekt.pipeline.methods import DAGGER, PROPOSED, method
+from dronekt.pipeline.methods import METHODS as METHODS_BY_NAME
+from dronekt.viz.report import build_report, summary_table
+from dronekt.viz.results import load_results, mean_seconds
 
 
 def _result(method, task, seed, converged=True, seconds=100.0, steps=1000, **extra):
@@ -248,14 +249,30 @@ def test_a_dagger_cell_counts_its_rounds_and_warms_up_the_critic(tiny_dataset, t
     manifest = json.loads((tiny_dataset / "manifest.json").read_text())
     relabel = json.loads((runs / "dagger" / "pretrain" / "depth" / "s0" / "round-1" / "dataset" /
                           "manifest.json").read_text())
-    assert r["method"] == "dagger" and all(r[k] == v for k, v in dagger_finetune("depth").items())
-    assert [x["round"] for x in r["rounds"]] == list(range(1, DAGGER["pretrain"]["rounds"] + 1))
+    assert r["method"] == "dagger" and all(r[k] == v for k, v in DAGGER.aids("depth").items())
+    assert [x["round"] for x in r["rounds"]] == list(range(1, DAGGER.pretrain["rounds"] + 1))
     # Every env step counts: the source's dataset, the agent's own flights, and Phase 3.
     assert r["relabel_steps"] == relabel["counts"]["steps"] > 0
     assert r["dataset_steps"] == manifest["counts"]["steps"] + r["relabel_steps"]
     assert r["timesteps"] == r["dataset_steps"] + r["finetune_timesteps"]
     assert (results / "dagger-search-depth-s0.json").is_file()
     assert not (results / "proposed-search-depth-s0.json").exists()
+    # Its round 0 is its own cosine fit, not the paper's: no proposed fit is made for it.
+    dagger = json.loads((runs / "dagger" / "pretrain" / "depth" / "s0" / "summary.json").read_text())
+    assert "from" not in dagger["rounds"][0] and not (runs / "pretrain").exists()
+    assert r["pretrain_seconds"] == dagger["wall_seconds"] and r["pretrain_lr_schedule"] == "cosine"
+
+
+def test_a_method_that_changes_only_the_rounds_takes_the_papers_fit_as_round_0(tiny_dataset, tiny_source, tmp_path,
+                                                                                 monkeypatch):
+    rounds = {k: v for k, v in DAGGER.pretrain.items() if k not in ("lr_schedule", "min_delta")}
+    monkeypatch.setitem(METHODS_BY_NAME, "dagger", dataclasses.replace(DAGGER, pretrain=rounds))
+    assert shares_round0("tiny", "dagger", "depth")
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    shutil.copytree(tiny_source, runs / "source" / "navigation-s0")
+    shutil.copytree(tiny_dataset, runs / "datasets" / "s0")
+    [_, r] = run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("dagger",),
+                      workers=1, log=lambda _: None)
     # Round 0 is the proposed cell's Phase 2, fitted once: its seconds count in dagger's.
     paper = json.loads((runs / "pretrain" / "depth" / "s0" / "summary.json").read_text())
     dagger = json.loads((runs / "dagger" / "pretrain" / "depth" / "s0" / "summary.json").read_text())
@@ -331,10 +348,10 @@ def test_on_a_cluster_datasets_wait_for_the_source_where_the_grid_trains_it():
     assert graph[SOURCE_JOB] == () and graph[dataset] == (SOURCE_JOB,) and graph[cell] == (dataset,)
     graph = dependencies([cell], "default")  # a source given, or trained and recorded already
     assert SOURCE_JOB not in graph and graph[dataset] == ()
-    # dagger waits for the proposed cell whose Phase 2 is its round 0; RGB's dagger fits its own
+    # dagger fits its own round 0 (a cosine fit): it waits for the dataset alone, beside the proposed cell
     rgb = ("proposed", "search-rgb", 0)
     graph = dependencies([cell, rgb, ("dagger", "search-depth", 0), ("dagger", "search-rgb", 0)], "default")
-    assert graph[("dagger", "search-depth", 0)] == (cell,) and graph[("dagger", "search-rgb", 0)] == (dataset,)
+    assert graph[("dagger", "search-depth", 0)] == (dataset,) and graph[("dagger", "search-rgb", 0)] == (dataset,)
 
 
 def test_status_reads_phase_2s_epoch_from_lightnings_metrics(tmp_path):
@@ -365,8 +382,17 @@ def test_a_finished_folder_from_before_a_setting_existed_is_reused_at_its_old_be
         check_settings(tmp_path, {"sensor": "depth", "rounds": 2})
 
 
-def test_dagger_shifts_rgbs_images_and_fits_its_round_0_itself_there():
-    # Shifted images lifted RGB's agent (reports/lab/dagger.md); depth and RGB-D keep the paper's fit as round 0.
+def test_proposed_is_the_papers_phase_2_and_dagger_goes_beyond_it():
+    # `proposed` changes nothing of the paper's settings: Adam at a constant rate, any fall resets the patience.
+    paper = pretrain_settings("default", "proposed", "depth")
+    assert (paper.lr_schedule, paper.min_delta, paper.patience, paper.rounds) == ("constant", 0.0, 30, 0)
+    assert PROPOSED.pretrain_changes("rgb") == {} and PROPOSED.aids("rgb") == {"critic_warmup": 0}
+    assert pretrain_settings("default", "dagger", "depth").lr_schedule == "cosine"  # dagger's own fit
+    with pytest.raises(ValueError, match="unknown method 'ours'"):
+        method("ours")
+    with pytest.raises(ValueError, match=r"method x: unknown setting\(s\) \['round'\]"):
+        dataclasses.replace(DAGGER, name="x", pretrain={"round": 1})
+    # Shifted images lifted RGB's agent (reports/lab/dagger.md).
     rgb = pretrain_settings("default", "dagger", "rgb")
     assert rgb.shift == 4
     assert (rgb.gap_labels, rgb.gap_weight) == ("search", 1.0)  # RGB's round keeps its hidden states
@@ -374,12 +400,12 @@ def test_dagger_shifts_rgbs_images_and_fits_its_round_0_itself_there():
     assert pretrain_settings("default", "proposed", "rgb").gap_labels == "source"
     # RGB-D's paper's fit flies 92-93 %: its round cost more seconds than it saved, so it flies none.
     assert pretrain_settings("default", "dagger", "rgbd").rounds == 0
-    assert pretrain_settings("default", "dagger", "depth").rounds == DAGGER["pretrain"]["rounds"] >= 1
+    assert pretrain_settings("default", "dagger", "depth").rounds == DAGGER.pretrain["rounds"] >= 1
     for sensor in ("depth", "rgbd", "rgb"):
         assert pretrain_settings("default", "proposed", sensor).shift == 0  # the paper's fit, unchanged
-        assert shares_round0("default", "dagger", sensor) == (sensor != "rgb")
-        assert "anneal" not in dagger_finetune(sensor)  # no per-sensor Phase 3 aid measured better
-        assert dagger_finetune(sensor)["critic_warmup"] == DAGGER["finetune"]["critic_warmup"]
+        assert not shares_round0("default", "dagger", sensor)  # a cosine fit is not the paper's
+        assert "anneal" not in DAGGER.aids(sensor)  # no per-sensor Phase 3 aid measured better
+        assert DAGGER.aids(sensor)["critic_warmup"] == DAGGER.finetune["critic_warmup"]
     assert shares_round0("default", "proposed", "rgb")
 
 
@@ -420,7 +446,7 @@ def test_the_grid_resumes_a_half_finished_ppo_run_from_its_checkpoint(tmp_path):
     from stable_baselines3.common.callbacks import BaseCallback
 
     from dronekt.pipeline.config import ppo_config
-    from dronekt.pipeline.train import train
+    from dronekt.pipeline.phases.ppo import train
 
     class Crash(BaseCallback):  # the process dies as iteration 3 starts: iteration 1 is checkpointed
         starts = 0
@@ -461,8 +487,8 @@ def test_every_preset_sets_the_world_ppo_and_phase_2():
     with pytest.raises(dataclasses.FrozenInstanceError):  # a caller cannot change it for the next run
         settings.max_epochs = 10**6
     # The preset wins over a method's settings: the tiny world's grid keeps dagger's rounds tiny.
-    assert pretrain_config("tiny", **DAGGER["pretrain"]).round_episodes == PRESETS["tiny"].pretrain["round_episodes"]
-    assert pretrain_config("default", **DAGGER["pretrain"]).temperature == DAGGER["pretrain"]["temperature"]
+    assert pretrain_config("tiny", **DAGGER.pretrain).round_episodes == PRESETS["tiny"].pretrain["round_episodes"]
+    assert pretrain_config("default", **DAGGER.pretrain).temperature == DAGGER.pretrain["temperature"]
     for make in (env_config, ppo_config, pretrain_config):
         with pytest.raises(ValueError, match="preset 'huge'"):
             make("huge")
@@ -470,8 +496,8 @@ def test_every_preset_sets_the_world_ppo_and_phase_2():
 
 def test_a_dataset_of_another_source_agent_is_refused_and_the_same_one_trained_again_is_not(
         tiny_dataset, tiny_source, tmp_path):
+    from dronekt.pipeline.phases.ppo import train
     from dronekt.pipeline.runinfo import sha256
-    from dronekt.pipeline.train import train
 
     recorded = json.loads((tiny_dataset / "manifest.json").read_text())["source"]
     assert check_source(tiny_dataset, tiny_source) == recorded["weights_sha256"]
@@ -500,16 +526,16 @@ def test_a_proposed_run_records_every_phase_and_is_skipped_after(tiny_dataset, t
     # CPU seconds per phase: the fixture's dataset predates nothing, so every phase has them.
     assert r["cpu_seconds"] == pytest.approx(r["collect_cpu_seconds"] + r["pretrain_cpu_seconds"]
                                              + r["finetune_cpu_seconds"], rel=1e-6)
-    assert r["finetune_cpu_seconds"] > 0 and r["pretrain_lr_schedule"] == "cosine"
+    assert r["finetune_cpu_seconds"] > 0 and r["pretrain_lr_schedule"] == "constant"
     assert json.loads((results / "proposed-search-depth-s0.json").read_text()) == r
     lines = []
     assert run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),
                     log=lines.append) == [] and lines[0].startswith("skip proposed")
-    # Phase 2 run under another rule than the grid's (here the paper's min_delta 0) is not reused.
+    # Phase 2 run under another rule than the grid's (here dagger's min_delta, not the paper's 0) is not reused.
     (results / "proposed-search-depth-s0.json").unlink()
     config = runs / "pretrain" / "depth" / "s0" / "config.json"
-    config.write_text(json.dumps({**json.loads(config.read_text()), "min_delta": 0.0}))
-    with pytest.raises(ValueError, match=r"depth/s0: finished under other settings.*min_delta 0.0 \(grid: 0.02\)"):
+    config.write_text(json.dumps({**json.loads(config.read_text()), "min_delta": 0.02}))
+    with pytest.raises(ValueError, match=r"depth/s0: finished under other settings.*min_delta 0.02 \(grid: 0.0\)"):
         run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("proposed",),
                  log=lambda _: None)
 
@@ -530,7 +556,7 @@ def test_the_readmes_results_table_is_the_one_the_result_files_give():
 
 
 def test_the_phase2_trade_study_fits_each_budget_and_draws_its_seconds(tiny_dataset, tiny_source, tmp_path):
-    from dronekt.viz.report import budget_figure
+    from dronekt.viz.figures import budget_figure
 
     runs, results = tmp_path / "runs", tmp_path / "budget"
     shutil.copytree(tiny_dataset, runs / "datasets" / "s0")

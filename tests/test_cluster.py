@@ -15,10 +15,11 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from dronekt.pipeline.benchmark import run_grid  # noqa: E402
-from dronekt.pipeline.collect import collect  # noqa: E402
-from dronekt.pipeline.dataset import MANIFEST, Dataset  # noqa: E402
+from dronekt.pipeline.data.collect import collect  # noqa: E402
+from dronekt.pipeline.data.dataset import Dataset  # noqa: E402
+from dronekt.pipeline.data.format import MANIFEST  # noqa: E402
 from dronekt.pipeline.errors import GridError  # noqa: E402
+from dronekt.pipeline.experiments.benchmark import run_grid  # noqa: E402
 
 RAY_ENV = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
 
@@ -128,12 +129,12 @@ def test_a_failed_grid_run_is_retried_once_then_reported_with_the_runs_that_need
     shutil.copytree(tiny_source, runs / "source" / "navigation-s0")
     shutil.copytree(tiny_dataset, runs / "datasets" / "s0")
     manifest = json.loads((runs / "datasets" / "s0" / MANIFEST).read_text())
-    manifest["source"]["weights_sha256"] = "0" * 64  # collected by another source: the proposed cell refuses it
+    manifest["source"]["weights_sha256"] = "0" * 64  # collected by another source: both transfer cells refuse it
     (runs / "datasets" / "s0" / MANIFEST).write_text(json.dumps(manifest))
     lines = []
     try:
         with pytest.raises(GridError, match=r"2 run\(s\).*proposed search-depth seed 0: GridError: .*another "
-                                            r"source agent.*dagger search-depth seed 0: not run"):
+                                            r"source agent.*dagger search-depth seed 0: GridError: .*another "):
             run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", workers=1,
                      methods=("baseline", "proposed", "dagger"), ray="local", log=lines.append)
     finally:
@@ -147,8 +148,8 @@ def test_a_failed_grid_run_is_retried_once_then_reported_with_the_runs_that_need
 
 
 def test_a_grid_task_refuses_a_runs_folder_it_does_not_share_with_the_driver(tmp_path):
-    from dronekt.pipeline.benchmark import run_job
     from dronekt.pipeline.cluster import GRID_TOKEN, _grid_task
+    from dronekt.pipeline.experiments.benchmark import run_job
 
     runs = tmp_path / "runs"
     runs.mkdir()

@@ -5,11 +5,11 @@ import json
 import numpy as np
 import pytest
 
-from dronekt.pipeline.collect import collect
+from dronekt.pipeline.agents.policies import sample_action
 from dronekt.pipeline.config import ROUND_SEEDS, CollectConfig
-from dronekt.pipeline.dataset import MANIFEST
+from dronekt.pipeline.data.collect import collect
+from dronekt.pipeline.data.format import MANIFEST
 from dronekt.pipeline.errors import ConfigError
-from dronekt.pipeline.policies import sample_action
 from dronekt.pipeline.runinfo import SEED_BASE
 
 

@@ -14,12 +14,14 @@ import torch
 from mcap.reader import make_reader
 from rerun.chunk import RrdReader
 
-from dronekt.pipeline.agents import load_agent
+from dronekt.pipeline.agents.checkpoints import load_agent
+from dronekt.pipeline.agents.policies import logits_and_value
 from dronekt.pipeline.cli import main
-from dronekt.pipeline.collect import collect
-from dronekt.pipeline.dataset import MANIFEST, Dataset, DatasetError
-from dronekt.pipeline.env import DroneEnv
-from dronekt.pipeline.policies import logits_and_value
+from dronekt.pipeline.data.collect import collect
+from dronekt.pipeline.data.dataset import Dataset
+from dronekt.pipeline.data.format import MANIFEST
+from dronekt.pipeline.errors import DatasetError
+from dronekt.pipeline.sim.env import DroneEnv
 
 
 def test_views_rebuilt_from_the_dataset_equal_the_env_bit_for_bit(tiny_dataset):
@@ -198,7 +200,7 @@ def test_evaluate_log_writes_a_dataset(tiny_source, tmp_path, capsys):
 
 
 def test_writer_refuses_frames_of_the_wrong_shape(tiny_dataset, tmp_path):
-    from dronekt.pipeline.dataset import ShardWriter
+    from dronekt.pipeline.data.writer import ShardWriter
     from dronekt.schemas.dronekt_pb2 import Step
 
     cfg = Dataset(tiny_dataset).env_config
@@ -213,7 +215,7 @@ def test_writer_refuses_frames_of_the_wrong_shape(tiny_dataset, tmp_path):
 def test_each_step_places_the_camera_on_the_drone_for_foxglove_and_rerun(tiny_dataset):
     from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 
-    from dronekt.pipeline.env import CAMERA_OFFSET
+    from dronekt.pipeline.sim.env import CAMERA_OFFSET
 
     shard = tiny_dataset / "shard-00000.mcap"
     with open(shard, "rb") as f:

@@ -14,8 +14,8 @@ from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import dronekt
 from dronekt.pipeline.config import EnvConfig, env_config
-from dronekt.pipeline.env import DroneEnv
-from dronekt.pipeline.views import depth_u8
+from dronekt.pipeline.sim.env import DroneEnv
+from dronekt.pipeline.sim.views import depth_u8
 
 EMPTY = env_config("default", n_pillars=0, n_distractors=0, room_size=8.0)  # the layouts below fit 8 m
 
@@ -38,12 +38,15 @@ def test_the_package_and_its_config_load_without_the_simulator_or_torch():
     assert out.split() == ["[]", "True"]
 
 
-def test_checkpoints_of_the_old_top_level_names_still_load():
-    # Zips written before the dronekt.* namespace pickle their policy classes as pipeline.policies.*.
-    code = ("import dronekt, importlib; old = importlib.import_module('pipeline.policies'); "
-            "from dronekt.pipeline import policies; print(old is policies)")
+def test_checkpoints_of_the_old_module_names_still_load():
+    # Zips pickle their policy classes by module: pipeline.policies.* before the dronekt.* namespace,
+    # dronekt.pipeline.policies.* before the sub-packages.
+    code = ("import dronekt, importlib; from dronekt.pipeline.agents import policies; "
+            "old = ('pipeline.policies', 'dronekt.pipeline.policies'); "
+            "print(*(importlib.import_module(n) is policies for n in old), "
+            "importlib.import_module('pipeline.config') is importlib.import_module('dronekt.pipeline.config'))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd="/").stdout
-    assert out.split() == ["True"]
+    assert out.split() == ["True", "True", "True"]
 
 
 def _rollout(seed, actions, view="rgbd"):

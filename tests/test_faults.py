@@ -12,11 +12,13 @@ import time
 import pytest
 
 from dronekt.pipeline.cli import main
-from dronekt.pipeline.collect import collect
 from dronekt.pipeline.config import env_config, ppo_config
-from dronekt.pipeline.dataset import LOCK, MANIFEST, Dataset, DatasetError
-from dronekt.pipeline.pretrain import pretrain
-from dronekt.pipeline.train import train
+from dronekt.pipeline.data.collect import collect
+from dronekt.pipeline.data.dataset import Dataset
+from dronekt.pipeline.data.format import LOCK, MANIFEST
+from dronekt.pipeline.errors import DatasetError
+from dronekt.pipeline.phases.ppo import train
+from dronekt.pipeline.phases.pretrain import pretrain
 
 
 def _copy(src, tmp_path, name="ds"):

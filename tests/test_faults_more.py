@@ -16,9 +16,10 @@ import pytest
 from test_faults import _error  # the CLI's one line, as the first round of faults checks it
 
 from dronekt.pipeline.cli import main
-from dronekt.pipeline.collect import collect
-from dronekt.pipeline.dataset import MANIFEST, Dataset, DatasetError
-from dronekt.pipeline.errors import ConfigError
+from dronekt.pipeline.data.collect import collect
+from dronekt.pipeline.data.dataset import Dataset
+from dronekt.pipeline.data.format import MANIFEST
+from dronekt.pipeline.errors import ConfigError, DatasetError
 
 BAD_VALUES = [None, "x", -1, 1e30, [], {}, True, 1.5]
 
@@ -211,7 +212,7 @@ def test_a_gpu_asked_for_where_there_is_none_is_one_line(tiny_dataset, tmp_path,
 def test_workers_are_tied_to_their_parent_on_linux():
     if not sys.platform.startswith("linux"):
         pytest.skip("PR_SET_PDEATHSIG is Linux's")
-    code = ("import ctypes; from dronekt.pipeline.collect import _die_with_parent; _die_with_parent(); "
+    code = ("import ctypes; from dronekt.pipeline.data.collect import _die_with_parent; _die_with_parent(); "
             "sig = ctypes.c_int(); ctypes.CDLL(None).prctl(2, ctypes.byref(sig)); print(sig.value)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env={**os.environ}, check=True)
     assert out.stdout.strip() == str(int(signal.SIGKILL))

@@ -13,16 +13,17 @@ import pytest
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-from dronekt.pipeline.agents import load_agent
+from dronekt.pipeline.agents.checkpoints import load_agent, pretrained_run
+from dronekt.pipeline.agents.policies import logits_and_value
 from dronekt.pipeline.config import ppo_config
-from dronekt.pipeline.dataset import Dataset
-from dronekt.pipeline.env import DroneEnv
+from dronekt.pipeline.data.dataset import Dataset
 from dronekt.pipeline.errors import ConfigError, RunError
-from dronekt.pipeline.finetune import ActorRamp, Distillation, actor_parameters, finetune, pretrained_run
-from dronekt.pipeline.policies import logits_and_value
-from dronekt.pipeline.pretrain import TransferDataModule, pretrain
-from dronekt.pipeline.train import SourceView
-from dronekt.pipeline.views import NAV_DIM, target_in_view
+from dronekt.pipeline.phases.datamodule import TransferDataModule
+from dronekt.pipeline.phases.finetune import ActorRamp, Distillation, actor_parameters, finetune
+from dronekt.pipeline.phases.ppo import SourceView
+from dronekt.pipeline.phases.pretrain import pretrain
+from dronekt.pipeline.sim.env import DroneEnv
+from dronekt.pipeline.sim.views import NAV_DIM, target_in_view
 
 ROOT = Path(__file__).resolve().parent.parent
 

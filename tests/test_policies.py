@@ -1,13 +1,11 @@
-"""The networks (dronekt.pipeline.policies): which policy each task gets, the shared preprocessing,
+"""The networks (dronekt.pipeline.agents.policies): which policy each task gets, the shared preprocessing,
 and the temperature that sharpens a saved policy, on real SB3 policies."""
 
 import pytest
 import torch
 from stable_baselines3.common.preprocessing import preprocess_obs
 
-from dronekt.pipeline.config import env_config
-from dronekt.pipeline.errors import ConfigError
-from dronekt.pipeline.policies import (
+from dronekt.pipeline.agents.policies import (
     ImpalaCNN,
     NatureCNNChannelsLast,
     TargetCnnPolicy,
@@ -16,7 +14,9 @@ from dronekt.pipeline.policies import (
     preprocess,
     sharpen,
 )
-from dronekt.pipeline.pretrain import build_policy
+from dronekt.pipeline.config import env_config
+from dronekt.pipeline.errors import ConfigError
+from dronekt.pipeline.phases.fit import build_policy
 
 
 def _obs(policy, n=6):

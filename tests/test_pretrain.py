@@ -10,13 +10,18 @@ import pytest
 import torch
 from stable_baselines3 import PPO
 
-from dronekt.pipeline.agents import load_agent
+from dronekt.pipeline.agents.checkpoints import load_agent
+from dronekt.pipeline.agents.policies import ARCHS, features_logits_and_value, logits_and_value
 from dronekt.pipeline.config import env_config
-from dronekt.pipeline.dataset import MANIFEST, Dataset, DatasetError, ShardWriter, write_manifest
-from dronekt.pipeline.env import DroneEnv
-from dronekt.pipeline.policies import ARCHS, features_logits_and_value, logits_and_value
-from dronekt.pipeline.pretrain import DepthHead, PretrainModule, TransferDataModule, build_policy, native_bf16, pretrain
-from dronekt.pipeline.views import NAV_GRID
+from dronekt.pipeline.data.dataset import Dataset
+from dronekt.pipeline.data.format import MANIFEST, write_manifest
+from dronekt.pipeline.data.writer import ShardWriter
+from dronekt.pipeline.errors import DatasetError
+from dronekt.pipeline.phases.datamodule import TransferDataModule
+from dronekt.pipeline.phases.fit import DepthHead, PretrainModule, build_policy, native_bf16
+from dronekt.pipeline.phases.pretrain import pretrain
+from dronekt.pipeline.sim.env import DroneEnv
+from dronekt.pipeline.sim.views import NAV_GRID
 from dronekt.schemas.dronekt_pb2 import Step
 
 
@@ -69,7 +74,10 @@ def test_a_temperature_sharpens_the_saved_policy_only(tiny_dataset, tmp_path):
 @pytest.mark.parametrize("arch", ARCHS)
 @pytest.mark.parametrize("sensor", ["depth", "rgbd", "rgb"])
 def test_short_pretraining_lowers_the_validation_loss(tiny_dataset, tmp_path, sensor, arch):
-    s = pretrain(tiny_dataset, sensor, tmp_path / "r", arch=arch, max_epochs=8, eval_episodes=0, batch_size=32)
+    # A warm-up keeps the first steps small: at the paper's constant 5e-4 from the first step, RGB-D's value
+    # loss on the tiny dataset's 2 validation episodes rose above the untrained network's.
+    s = pretrain(tiny_dataset, sensor, tmp_path / "r", arch=arch, max_epochs=8, eval_episodes=0, batch_size=32,
+                 lr_schedule="cosine", schedule_epochs=8)
     before = s["untrained_val_policy_loss"] + s["untrained_val_value_loss"]
     assert s["val_policy_loss"] + s["val_value_loss"] < before
     channels = {"depth": 1, "rgb": 3, "rgbd": 4}[sensor] * s["frame_stack"]
@@ -89,7 +97,7 @@ def test_one_dataset_serves_another_stack_depth(tiny_dataset, tiny_source, tmp_p
     model = PPO.load(tmp_path / "k1" / "model.zip")
     assert s["frame_stack"] == 1 and model.observation_space.shape == (3, 84, 84)
     assert model.dronekt["env_config"]["frame_stack"] == 1  # evaluation and fine-tuning build this env
-    from dronekt.pipeline.collect import collect
+    from dronekt.pipeline.data.collect import collect
 
     m = collect(tiny_source, episodes=1, out=tmp_path / "relabel", actor=tmp_path / "k1")  # flies single frames
     assert m["env_config"]["frame_stack"] == 1 and m["counts"]["episodes"] == 1
@@ -267,10 +275,10 @@ def test_damaged_shard_is_refused_before_training(tiny_dataset, tmp_path):
 
 def test_relabel_round_flies_the_target_agent_and_keeps_source_labels(rgbd_run, tiny_source, tmp_path):
     """A DAgger round: the pre-trained target agent flies, the source labels each state it reaches."""
-    from dronekt.pipeline.agents import load_agent
-    from dronekt.pipeline.collect import collect
-    from dronekt.pipeline.dataset import Dataset
-    from dronekt.pipeline.policies import policy_logits, policy_outputs
+    from dronekt.pipeline.agents.checkpoints import load_agent
+    from dronekt.pipeline.agents.policies import policy_logits, policy_outputs
+    from dronekt.pipeline.data.collect import collect
+    from dronekt.pipeline.data.dataset import Dataset
 
     out = tmp_path / "relabel"
     m = collect(tiny_source, episodes=2, out=out, workers=1, actor=rgbd_run[0])
@@ -294,7 +302,7 @@ def test_relabel_round_flies_the_target_agent_and_keeps_source_labels(rgbd_run, 
     env.close()
 
     from dronekt.pipeline.config import env_config, ppo_config
-    from dronekt.pipeline.train import train
+    from dronekt.pipeline.phases.ppo import train
 
     other = train("navigation", 0, tmp_path / "other", env_config("tiny", room_size=5.0),
                   ppo_config("tiny", max_steps=128)).run_dir
@@ -305,8 +313,8 @@ def test_relabel_round_flies_the_target_agent_and_keeps_source_labels(rgbd_run, 
 
 def test_a_collection_and_its_relabel_round_train_together(rgbd_run, tiny_dataset, tiny_source, tmp_path):
     """DAgger's aggregation: two datasets pooled, each sample's frame stack from its own episode."""
-    from dronekt.pipeline.collect import collect
-    from dronekt.pipeline.dataset import Dataset
+    from dronekt.pipeline.data.collect import collect
+    from dronekt.pipeline.data.dataset import Dataset
 
     relabel = tmp_path / "relabel"
     collect(tiny_source, episodes=3, out=relabel, actor=rgbd_run[0])
@@ -349,7 +357,7 @@ def test_logits_and_value_are_sb3s_and_bf16_stays_close_to_float32():
 
 
 def test_lr_factor_warms_up_then_anneals_to_zero():
-    from dronekt.pipeline.pretrain import lr_factor
+    from dronekt.pipeline.phases.fit import lr_factor
 
     f = [lr_factor(step, warmup_steps=4, schedule_steps=20) for step in range(30)]
     assert f[:4] == [0.25, 0.5, 0.75, 1.0]
@@ -360,7 +368,7 @@ def test_lr_factor_warms_up_then_anneals_to_zero():
 
 @pytest.mark.parametrize("schedule", ["cosine", "constant"])
 def test_the_schedule_sets_adams_rate_at_every_step(tiny_dataset, tmp_path, schedule):
-    from dronekt.pipeline.pretrain import lr_factor
+    from dronekt.pipeline.phases.fit import lr_factor
 
     s = pretrain(tiny_dataset, "depth", tmp_path / "r", max_epochs=4, eval_episodes=0, batch_size=32,
                  learning_rate=2e-3, lr_schedule=schedule, warmup_epochs=1, schedule_epochs=3, patience=10)

@@ -7,9 +7,9 @@ import pytest
 
 from dronekt.pipeline.cli import main
 from dronekt.pipeline.errors import RunError
-from dronekt.pipeline.finetune import finetune
-from dronekt.pipeline.pretrain import pretrain
-from dronekt.pipeline.repeat import repeat
+from dronekt.pipeline.experiments.repeat import repeat
+from dronekt.pipeline.phases.finetune import finetune
+from dronekt.pipeline.phases.pretrain import pretrain
 from dronekt.pipeline.runinfo import read_progress
 
 SUCCESS = ("iteration", "timesteps", "success_rate", "episodes", "collision_rate")
@@ -85,7 +85,7 @@ def test_a_folder_that_is_no_run_is_refused_by_name(tmp_path):
 
 def test_a_dataset_of_a_relative_source_path_is_collected_again_from_another_folder(tiny_source, tmp_path,
                                                                                       monkeypatch):
-    from dronekt.pipeline.collect import collect
+    from dronekt.pipeline.data.collect import collect
 
     monkeypatch.chdir(tiny_source.parent)
     first = collect(tiny_source.name, tmp_path / "rel", episodes=2, workers=1)

@@ -16,33 +16,22 @@ import numpy as np
 import pytest
 import torch
 
-from dronekt.pipeline.agents import load_agent
+from dronekt.pipeline.agents.checkpoints import load_agent, pretrained_run
+from dronekt.pipeline.agents.policies import logits_and_value
 from dronekt.pipeline.cli import main
-from dronekt.pipeline.dataset import Dataset
-from dronekt.pipeline.finetune import pretrained_run
-from dronekt.pipeline.policies import logits_and_value
-from dronekt.pipeline.pretrain import (
-    EARLIER,
-    METRICS,
-    SEARCH_BEARING,
-    PretrainModule,
-    RunState,
-    TransferDataModule,
-    keep_metrics,
-    marginal_logits,
-    pretrain,
-    search_logits,
-    val_losses,
-)
+from dronekt.pipeline.data.dataset import Dataset
+from dronekt.pipeline.phases.datamodule import SEARCH_BEARING, TransferDataModule, marginal_logits, search_logits
+from dronekt.pipeline.phases.fit import EARLIER, METRICS, PretrainModule, RunState, keep_metrics, val_losses
+from dronekt.pipeline.phases.pretrain import pretrain
 from dronekt.pipeline.runinfo import SEED_BASE
-from dronekt.pipeline.views import imitation_gap, target_in_view
+from dronekt.pipeline.sim.views import imitation_gap, target_in_view
 
 
 @pytest.fixture(scope="module")
 def round_run(tiny_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("rounds") / "depth"
     return out, pretrain(tiny_dataset, "depth", out, max_epochs=2, eval_episodes=0, rounds=1, round_episodes=3,
-                         round_epochs=2, warmup_epochs=0, workers=1)
+                         round_epochs=2, warmup_epochs=0, workers=1, lr_schedule="cosine")  # as dagger's rounds
 
 
 def test_a_round_is_a_dataset_of_the_actors_states_with_the_sources_labels(round_run, tiny_source):
@@ -121,7 +110,7 @@ def test_rounds_can_start_from_a_finished_phase_2_and_count_its_seconds(round_ru
 def test_a_mixed_round_lets_the_source_fly_some_steps_and_labels_them_all(round_run, tiny_dataset, tiny_source,
                                                                          tmp_path, capsys):
     """beta-DAgger's mixture: each step is the source's with chance beta, every state the source's label."""
-    from dronekt.pipeline.collect import collect
+    from dronekt.pipeline.data.collect import collect
     from dronekt.pipeline.errors import ConfigError, DatasetError
 
     actor_zip = round_run[0] / "round-1" / "actor.zip"
@@ -297,11 +286,11 @@ def test_dataset_gap_reports_the_hidden_steps_phase_2_splits_by(tiny_dataset, ca
 
 def test_a_cosine_fit_ends_at_the_schedules_end(tiny_dataset, tmp_path):
     """At rate 0 nothing changes: the fit stops there, not `patience` epochs later."""
-    s = pretrain(tiny_dataset, "depth", tmp_path / "c", max_epochs=10, patience=10, schedule_epochs=3,
-                 eval_episodes=0, batch_size=32)
+    s = pretrain(tiny_dataset, "depth", tmp_path / "c", max_epochs=10, patience=10, lr_schedule="cosine",
+                 schedule_epochs=3, eval_episodes=0, batch_size=32)
     assert (s["epochs"], s["stopped_by"]) == (3, "schedule end")
-    s = pretrain(tiny_dataset, "depth", tmp_path / "k", max_epochs=4, patience=10, lr_schedule="constant",
-                 eval_episodes=0, batch_size=32)
+    s = pretrain(tiny_dataset, "depth", tmp_path / "k", max_epochs=4, patience=10, eval_episodes=0,
+                 batch_size=32)  # the paper's constant rate
     assert (s["epochs"], s["stopped_by"]) == (4, "max_epochs")
 
 

@@ -13,12 +13,12 @@ import numpy as np
 import pytest
 from stable_baselines3 import PPO
 
-from dronekt.pipeline.agents import load_agent, resolve_device
+from dronekt.pipeline.agents.checkpoints import load_agent, resolve_device
 from dronekt.pipeline.cli import main
 from dronekt.pipeline.config import env_config, ppo_config
-from dronekt.pipeline.env import DroneEnv
+from dronekt.pipeline.phases.ppo import PROGRESS_COLUMNS, StoppingRule, act, evaluate, train
 from dronekt.pipeline.runinfo import cpu_seconds, steal_fraction
-from dronekt.pipeline.train import PROGRESS_COLUMNS, StoppingRule, act, evaluate, train
+from dronekt.pipeline.sim.env import DroneEnv
 
 
 @pytest.mark.parametrize("rates, met_at", [
@@ -274,8 +274,8 @@ def test_target_policy_computes_what_sb3s_cnn_policy_does_bit_for_bit(task, arch
     import torch
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from dronekt.pipeline.policies import TargetCnnPolicy, policy_spec
-    from dronekt.pipeline.train import build_model
+    from dronekt.pipeline.agents.policies import TargetCnnPolicy, policy_spec
+    from dronekt.pipeline.phases.ppo import build_model
 
     cfg, ppo = env_config("tiny"), ppo_config("tiny")
     env = DummyVecEnv([lambda: DroneEnv(task=task, config=cfg)])

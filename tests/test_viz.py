@@ -10,7 +10,8 @@ import pytest
 from rerun.chunk import RrdReader
 
 from dronekt.pipeline.cli import main
-from dronekt.pipeline.dataset import Dataset, DatasetError
+from dronekt.pipeline.data.dataset import Dataset
+from dronekt.pipeline.errors import DatasetError
 from dronekt.viz.curves import plot_curves
 from dronekt.viz.rerun_viz import layout_of, record_episodes, record_rollouts
 
@@ -161,8 +162,8 @@ def test_the_blueprint_opens_on_frame_above_the_room_and_ids_are_unique(tiny_dat
 
 
 def test_a_relabel_round_shows_the_actors_and_the_sources_probabilities(tiny_dataset, tiny_source, tmp_path):
-    from dronekt.pipeline.collect import collect
-    from dronekt.pipeline.pretrain import pretrain
+    from dronekt.pipeline.data.collect import collect
+    from dronekt.pipeline.phases.pretrain import pretrain
     from dronekt.viz.rerun_viz import softmax
 
     pretrain(tiny_dataset, "depth", tmp_path / "agent", max_epochs=1, eval_episodes=0)

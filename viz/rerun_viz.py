@@ -21,10 +21,10 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from dronekt.pipeline.dataset import Dataset
-from dronekt.pipeline.env import ACTION_NAMES, CAMERA_OFFSET, DroneEnv
-from dronekt.pipeline.views import camera_pose
-from dronekt.pipeline.world import (
+from dronekt.pipeline.data.dataset import Dataset
+from dronekt.pipeline.sim.env import ACTION_NAMES, CAMERA_OFFSET, DroneEnv
+from dronekt.pipeline.sim.views import camera_pose
+from dronekt.pipeline.sim.world import (
     DISTRACTOR_RGBA,
     FLOOR_RGBA,
     PARTITION_RGBA,
@@ -238,7 +238,7 @@ def record_episodes(dataset: str | Path | Dataset, episodes: list[int], out: str
 def record_rollouts(checkpoint: str | Path, episodes: int, out: str | Path, deterministic: bool = False,
                     recording_id: str | None = None) -> dict:
     """Fly a checkpoint (logged as a dataset first, the same format as Phase 1) and record every episode."""
-    from dronekt.pipeline.collect import collect
+    from dronekt.pipeline.data.collect import collect
 
     with tempfile.TemporaryDirectory(prefix="dronekt-rollout-") as tmp:
         collect(checkpoint, Path(tmp) / "log", episodes=episodes, deterministic=deterministic, workers=1,

@@ -11,9 +11,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib import patches  # noqa: E402
 
-from dronekt.pipeline.env import DroneEnv  # noqa: E402
-from dronekt.pipeline.views import depth_u8  # noqa: E402
-from dronekt.pipeline.world import DISTRACTOR_RGBA, PARTITION_RGBA, PILLAR_RGBA, TARGET_RGBA  # noqa: E402
+from dronekt.pipeline.sim.env import DroneEnv  # noqa: E402
+from dronekt.pipeline.sim.views import depth_u8  # noqa: E402
+from dronekt.pipeline.sim.world import DISTRACTOR_RGBA, PARTITION_RGBA, PILLAR_RGBA, TARGET_RGBA  # noqa: E402
 
 
 def world_figure(out: str | Path, config="default", seed: int = 13, steps: int = 3):

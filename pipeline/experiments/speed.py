@@ -10,7 +10,7 @@ import time
 import numpy as np
 import pybullet as p
 
-from dronekt.pipeline.views import NAV_GRID, VIEWS
+from dronekt.pipeline.sim.views import NAV_GRID, VIEWS
 
 
 def _step_rate(env, steps: int, rng: np.random.Generator) -> tuple[float, float]:
@@ -40,7 +40,7 @@ def _step_rate(env, steps: int, rng: np.random.Generator) -> tuple[float, float]
 def bench_env(config: str = "default", steps: int = 2000, views=VIEWS) -> dict:
     from stable_baselines3.common.vec_env import SubprocVecEnv
 
-    from dronekt.pipeline.env import DroneEnv
+    from dronekt.pipeline.sim.env import DroneEnv
 
     results = {}
     rng = np.random.default_rng(0)
@@ -81,7 +81,7 @@ def bench_collect(source: str, episodes: int = 20, workers=(1, 2), ray: str | No
     import tempfile
     from multiprocessing import get_context
 
-    from dronekt.pipeline.collect import collect
+    from dronekt.pipeline.data.collect import collect
 
     results = {}
     with tempfile.TemporaryDirectory(prefix="dronekt-bench-") as tmp:
@@ -120,10 +120,10 @@ def bench_collect(source: str, episodes: int = 20, workers=(1, 2), ray: str | No
 def _step_only(source: str, steps: int, seed: int) -> None:
     import torch
 
-    from dronekt.pipeline.agents import load_agent
-    from dronekt.pipeline.collect import logging_env
+    from dronekt.pipeline.agents.checkpoints import load_agent
+    from dronekt.pipeline.agents.policies import policy_outputs, sample_action
     from dronekt.pipeline.config import env_config
-    from dronekt.pipeline.policies import policy_outputs, sample_action
+    from dronekt.pipeline.data.collect import logging_env
 
     torch.set_num_threads(1)
     model, meta = load_agent(source)
@@ -151,22 +151,24 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs
     """Seconds to load a dataset, then per sensor and architecture the training samples/s of whole
     Phase 2 steps (batch gather, forward, backward, Adam), alternated, in the precision Phase 2's
     "auto" picks on this CPU: "old" (the 4-D gather), "new" (TransferDataModule.batch) and "shift"
-    (the same, each sample moved by up to config.DAGGER_PRETRAIN's RGB shift, as dagger's RGB fit
+    (the same, each sample moved by up to methods.DAGGER's RGB shift, as dagger's RGB fit
     trains); where that precision is bfloat16, the new gather in float32 too (a CPU without native
     bfloat16 emulates it an order of magnitude slower: reports/lab/phase2.md, "Precision"). Then the
     seconds of one epoch at the new gather's and the shift's rates. What an epoch costs, times the
     epochs early stopping runs, is Phase 2's seconds."""
     import torch
 
-    from dronekt.pipeline.config import DAGGER_PRETRAIN, SENSORS, PretrainConfig
-    from dronekt.pipeline.policies import ARCHS
-    from dronekt.pipeline.pretrain import PretrainModule, TransferDataModule, build_policy, precision
+    from dronekt.pipeline.agents.policies import ARCHS
+    from dronekt.pipeline.config import SENSORS, PretrainConfig
+    from dronekt.pipeline.methods import DAGGER
+    from dronekt.pipeline.phases.datamodule import TransferDataModule
+    from dronekt.pipeline.phases.fit import PretrainModule, build_policy, precision
 
     torch.set_num_threads(max(1, __import__("os").cpu_count() or 1))
     auto = precision(PretrainConfig(accelerator="cpu"))  # what Phase 2 picks on this CPU
     bf16 = auto == "bf16-mixed"
     name = "bf16" if bf16 else "float32"
-    pad = DAGGER_PRETRAIN["rgb"]["shift"]
+    pad = DAGGER.pretrain_changes("rgb")["shift"]
     results: dict = {}
     for sensor in SENSORS:
         dm = TransferDataModule(dataset, sensor, batch_size=batch_size)
@@ -217,9 +219,9 @@ def bench_ppo(task: str = "search-rgb", config: str = "default", repeats: int = 
     import torch
     from stable_baselines3.common.policies import ActorCriticCnnPolicy
 
+    from dronekt.pipeline.agents.policies import TargetCnnPolicy
     from dronekt.pipeline.config import env_config, ppo_config
-    from dronekt.pipeline.policies import TargetCnnPolicy
-    from dronekt.pipeline.train import build_model, make_vec_env
+    from dronekt.pipeline.phases.ppo import build_model, make_vec_env
 
     cfg, ppo = env_config(config), ppo_config(config)
     env = make_vec_env(task, cfg, ppo.n_envs, seed=0)
@@ -264,7 +266,7 @@ def bench_viz(dataset: str, episode: int = 0) -> dict:
     """Recording speed for a dataset episode against its collection speed, and .rrd size per 100 steps."""
     import tempfile
 
-    from dronekt.pipeline.dataset import Dataset
+    from dronekt.pipeline.data.dataset import Dataset
     from dronekt.viz.rerun_viz import record_episodes
 
     ds = Dataset(dataset)

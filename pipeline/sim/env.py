@@ -11,8 +11,8 @@ import pybullet as p
 
 from dronekt.pipeline.config import TASKS, EnvConfig, env_config
 from dronekt.pipeline.errors import ConfigError
-from dronekt.pipeline.quadrotor import Quadrotor, QuadrotorParams
-from dronekt.pipeline.views import (
+from dronekt.pipeline.sim.quadrotor import Quadrotor, QuadrotorParams
+from dronekt.pipeline.sim.views import (
     NAV_GRID,
     camera_pose,
     check_view,
@@ -21,7 +21,7 @@ from dronekt.pipeline.views import (
     observation_space,
     quaternion_of,
 )
-from dronekt.pipeline.world import Camera, Layout, World
+from dronekt.pipeline.sim.world import Camera, Layout, World
 
 # Discrete actions: (forward speed, yaw rate) as fractions of the config's forward_speed and yaw_rate.
 ACTIONS = (

@@ -16,7 +16,8 @@ from stable_baselines3.common.callbacks import BaseCallback
 from torch import nn
 from torch.nn import functional as F
 
-from dronekt.pipeline.agents import dataset_source, load_agent, pretrained_run
+from dronekt.pipeline.agents.checkpoints import load_agent, pretrained_run
+from dronekt.pipeline.agents.policies import logits_and_value
 from dronekt.pipeline.config import (
     FINETUNE_OVERRIDES,
     SENSORS,
@@ -27,11 +28,10 @@ from dronekt.pipeline.config import (
     env_config,
     ppo_config,
 )
-from dronekt.pipeline.dataset import Dataset
+from dronekt.pipeline.data.dataset import Dataset, dataset_source
 from dronekt.pipeline.errors import ConfigError, RunError
-from dronekt.pipeline.policies import logits_and_value
+from dronekt.pipeline.phases.ppo import RunResult, train
 from dronekt.pipeline.runinfo import CHECKPOINT, sum_or_none, write_json
-from dronekt.pipeline.train import RunResult, train
 
 # finetune's keyword arguments that a run's config.json records (where set), for `dronekt repeat`
 AID_SETTINGS = ("critic_warmup", "distill", "distill_iterations", "distill_gap_weight", "anneal", "actor_ramp",

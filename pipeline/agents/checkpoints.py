@@ -1,6 +1,6 @@
 """The agents: a checkpoint's zip and card, loading it for a task and a device, and the run folders
-and datasets that name one (a Phase 2 run, a dataset's source). Every phase and the data layer load
-agents through here; nothing here trains one."""
+that name one (a Phase 2 run). Every phase and the data layer load agents through here;
+nothing here trains one."""
 
 from __future__ import annotations
 
@@ -12,11 +12,10 @@ import torch
 from stable_baselines3 import PPO
 
 from dronekt.pipeline.config import TASKS, env_config, recorded_world
-from dronekt.pipeline.dataset import Dataset
-from dronekt.pipeline.env import check_task
-from dronekt.pipeline.errors import ConfigError, DatasetError, RunError
-from dronekt.pipeline.runinfo import Card, card_path, read_json, same_agent, write_json
-from dronekt.pipeline.views import observation_space
+from dronekt.pipeline.errors import ConfigError, RunError
+from dronekt.pipeline.runinfo import Card, card_path, read_json, write_json
+from dronekt.pipeline.sim.env import check_task
+from dronekt.pipeline.sim.views import observation_space
 
 
 def resolve_device(device: str, task: str) -> str:
@@ -104,15 +103,3 @@ def pretrained_run(path: str | Path, sensor: str | None = None) -> tuple[Any, di
                          f"not {sensor!r}")
     model, meta = load_agent(path, task=summary["task"])
     return model, meta, summary
-
-
-def dataset_source(dataset: Dataset) -> Path:
-    """The source agent that labelled a dataset, to label rounds or to distil from: the same file, or none."""
-    src = dataset.manifest["source"]
-    path = Path(src["path"])
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: the source agent of {dataset.root} is not there; relabel rounds and "
-                                "distillation need it")
-    if not same_agent(path, src):
-        raise DatasetError(f"{path}: not the source agent that collected {dataset.root} (other weights)")
-    return path

@@ -19,7 +19,8 @@ import numpy as np
 import torch
 from filelock import FileLock, Timeout
 
-from dronekt.pipeline.agents import load_agent, model_path
+from dronekt.pipeline.agents.checkpoints import load_agent, model_path
+from dronekt.pipeline.agents.policies import policy_logits, policy_outputs, sample_action
 from dronekt.pipeline.config import (
     EPISODES_PER_SHARD,
     ROUND_SEEDS,
@@ -31,12 +32,12 @@ from dronekt.pipeline.config import (
     with_changes,
     world_diff,
 )
-from dronekt.pipeline.dataset import FORMAT_VERSION, LOCK, MANIFEST, ShardWriter, write_manifest
-from dronekt.pipeline.env import ACTION_NAMES, DroneEnv
+from dronekt.pipeline.data.format import FORMAT_VERSION, LOCK, MANIFEST, write_manifest
+from dronekt.pipeline.data.writer import ShardWriter
 from dronekt.pipeline.errors import ConfigError, DatasetError, RunError
-from dronekt.pipeline.policies import policy_logits, policy_outputs, sample_action
 from dronekt.pipeline.runinfo import SEED_BASE, agent_record, cpu_seconds, git_revision, read_json, sha256
-from dronekt.pipeline.views import IMAGE_VIEWS, NAV_DIM
+from dronekt.pipeline.sim.env import ACTION_NAMES, DroneEnv
+from dronekt.pipeline.sim.views import IMAGE_VIEWS, NAV_DIM
 from dronekt.schemas.dronekt_pb2 import Step
 
 # What a run folder (train, pretrain, finetune) holds and a dataset folder never does.

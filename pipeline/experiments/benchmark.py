@@ -10,7 +10,6 @@ run folder (or phase) is reused only if its config.json has the settings the gri
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import shutil
@@ -27,18 +26,17 @@ from dronekt.pipeline.config import (
     CollectConfig,
     PretrainConfig,
     check_count,
-    dagger_finetune,
-    dagger_pretrain,
     env_config,
     ppo_config,
     preset,
     pretrain_config,
 )
 from dronekt.pipeline.errors import ConfigError, GridError
+from dronekt.pipeline.methods import METHODS as TRANSFER_METHODS
 from dronekt.pipeline.runinfo import CHECKPOINT, read_json, read_progress, same_agent, weights_sha256, write_json
 
 BASELINE_TASKS = tuple(TASKS)
-METHODS = ("baseline", "proposed", "dagger")
+METHODS = ("baseline", *TRANSFER_METHODS)  # the grid's: PPO from scratch, then each transfer method
 PAPER_METHODS = ("baseline", "proposed")  # the grid by default: "dagger" goes beyond the paper
 RESULTS = Path("reports/results")
 
@@ -118,10 +116,10 @@ def pretrain_settings(config: str, method: str, sensor: str, phase2_epochs: int 
     """A method's Phase 2 settings under a preset: dagger's for the sensor (its fit's budget of epochs
     `phase2_epochs` where given: the cosine schedule's length), then the preset's (tiny keeps its rounds tiny).
     The paper's `proposed` keeps its own rule whatever `phase2_epochs` says."""
-    if method != "dagger":
+    if method == "proposed":
         return pretrain_config(config)
     budget = {} if phase2_epochs is None else {"schedule_epochs": phase2_epochs}
-    return pretrain_config(config, **{**dagger_pretrain(sensor), **budget})
+    return pretrain_config(config, **{**TRANSFER_METHODS[method].pretrain_changes(sensor), **budget})
 
 
 # Phase 2's settings that only relabel rounds (and the saved policy's temperature) use.
@@ -141,7 +139,7 @@ def check_source(dataset: Path, source: Path) -> str:
     """The source agent's weights' sha256, if the dataset was collected with it: a dataset of a source
     agent since trained again into other weights would mix two sources in one table (trained again
     with the same seed and code, it is the same agent)."""
-    from dronekt.pipeline.agents import model_path
+    from dronekt.pipeline.agents.checkpoints import model_path
 
     zip_path, recorded = model_path(source), read_json(dataset / "manifest.json")["source"]
     if not same_agent(zip_path, recorded):
@@ -164,7 +162,7 @@ def check_one_source(results: Path, weights: str, source: Path) -> None:
 
 
 def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, max_steps: int | None) -> dict:
-    from dronekt.pipeline.train import train
+    from dronekt.pipeline.phases.ppo import train
 
     out = _fresh(baseline_dir(runs, task, seed), resumable=True)
     env, ppo = env_config(config), ppo_config(config, max_steps=max_steps)
@@ -185,7 +183,7 @@ def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, m
 def pretrain_cell(folders: Path, method: str, dataset: Path, sensor: str, seed: int, config: str, workers: int,
                   phase2_epochs: int | None = None, **extra: Any) -> Path:
     """A method's Phase 2 folder for (sensor, seed): reused if finished under the same settings."""
-    from dronekt.pipeline.pretrain import pretrain
+    from dronekt.pipeline.phases.pretrain import pretrain
 
     pre = _fresh(folders / "pretrain" / sensor / f"s{seed}", resumable=True)
     settings = pretrain_settings(config, method, sensor, phase2_epochs)
@@ -218,8 +216,8 @@ def train_source(runs: Path, results: Path, config: str, max_steps: int | None) 
     """The grid's source agent: navigation, seed 0, PPO until SOURCE_SUCCESS_THRESHOLD holds for the
     rule's iterations (or max_steps). Its result file says what it cost; no transfer total counts it,
     as in the paper: the old task's agent is trained once, for every target."""
-    from dronekt.pipeline.agents import model_path
-    from dronekt.pipeline.train import train
+    from dronekt.pipeline.agents.checkpoints import model_path
+    from dronekt.pipeline.phases.ppo import train
 
     out = _fresh(source_dir(runs), resumable=True)
     env = env_config(config)
@@ -261,8 +259,8 @@ def dataset_cell(seed: int, runs: Path, results: Path, config: str, max_steps: i
                  workers: int, source: str | None = None) -> Path:
     """Seed's dataset, flown by the source (the grid's, trained first if it is not, or `source`),
     serving all three sensors."""
-    from dronekt.pipeline.collect import collect
-    from dronekt.pipeline.dataset import collected
+    from dronekt.pipeline.data.collect import collect
+    from dronekt.pipeline.data.format import collected
 
     if source is None and not (source_dir(runs) / "summary.json").exists():  # a dataset job run alone
         train_source(runs, results, config, max_steps)
@@ -277,11 +275,11 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
                  max_steps: int | None, episodes: int, workers: int, source: str | None = None,
                  phase2_epochs: int | None = None) -> dict:
     """One cell of a transfer method: "proposed" (the paper's three phases) or "dagger" (the same
-    dataset, then Phase 2's relabel rounds and Phase 3's aids: dagger_pretrain, dagger_finetune), each in its
+    dataset, then Phase 2's relabel rounds and Phase 3's aids: methods.DAGGER), each in its
     own run folders. `phase2_epochs`: dagger's Phase 2 budget, where it is not the method's own."""
     if method != "dagger":
         phase2_epochs = None
-    from dronekt.pipeline.finetune import finetune
+    from dronekt.pipeline.phases.finetune import finetune
 
     dataset = dataset_cell(seed, runs, results, config, max_steps, episodes, workers, source)
     source = source_dir(runs, source)
@@ -296,7 +294,7 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
     pre_summary, pre_config = read_json(pre / "summary.json"), read_json(pre / "config.json")
     fine = _fresh(folders / "finetune" / sensor / f"s{seed}", resumable=True)
     ppo = ppo_config(config, **FINETUNE_OVERRIDES, max_steps=max_steps)
-    aids = dagger_finetune(sensor) if method == "dagger" else {"critic_warmup": 0}  # the paper's: none
+    aids = TRANSFER_METHODS[method].aids(sensor)
     if (fine / "summary.json").exists():
         check_settings(fine, {"pretrained": str(pre), "seed": seed, "ppo": ppo.to_dict(), **aids})
         s = read_json(fine / "summary.json")
@@ -454,66 +452,3 @@ def outcome(result: dict | None) -> str:
     return f"converged={result['converged']} steps={result['timesteps']} seconds={result['wall_seconds']:.0f}"
 
 
-def _ppo_progress(run: Path) -> str:
-    rows = read_progress(run / "progress.csv") if (run / "progress.csv").is_file() else []
-    if not rows:
-        return "started"
-    last = rows[-1]
-    return f"iteration {last['iteration']:.0f}, {last['timesteps']:,.0f} steps, success {last['success_rate']:.2f}"
-
-
-def _phase2_progress(run: Path) -> str:
-    """Phase 2's epoch, or the relabel round in flight (its agent flying, or its fit's epoch)."""
-    rounds = sorted(run.glob("round-*"), key=lambda r: int(r.name.split("-")[1]))
-    where, metrics = ("Phase 2", run / "logs" / "metrics.csv")
-    if rounds:
-        where, metrics = (f"Phase 2, round {rounds[-1].name.split('-')[1]}", rounds[-1] / "logs" / "metrics.csv")
-    epochs = []
-    if metrics.is_file():  # Lightning's CSVLogger; rows of the learning rate alone have no epoch
-        with open(metrics, newline="") as f:
-            epochs = [row["epoch"] for row in csv.DictReader(f) if row.get("epoch")]
-    if epochs:
-        return f"{where}, epoch {int(epochs[-1]) + 1}"
-    return f"{where}, its agent flying" if rounds else f"{where}, started"
-
-
-def _transfer_progress(runs: Path, method: str, sensor: str, seed: int) -> str | None:
-    """How far a transfer cell got, from its folders: its latest phase (None: not begun)."""
-    folders = method_dir(runs, method)
-    fine, pre = folders / "finetune" / sensor / f"s{seed}", folders / "pretrain" / sensor / f"s{seed}"
-    if fine.is_dir():
-        return f"Phase 3, {_ppo_progress(fine)}"
-    for run in (pre, runs / "pretrain" / sensor / f"s{seed}"):  # dagger's round 0 is proposed's Phase 2
-        if run.is_dir():
-            return "Phase 2 done" if (run / "summary.json").is_file() else _phase2_progress(run)
-    manifest = runs / "datasets" / f"s{seed}" / "manifest.json"
-    if manifest.is_file():
-        m = read_json(manifest)
-        return f"Phase 1, {m['counts']['episodes']} of {m.get('target_episodes')} episodes"
-    return None
-
-
-def grid_status(seeds: int, tasks: tuple[str, ...], methods: tuple[str, ...], runs: str | Path,
-                results: str | Path, first_seed: int = 0) -> list[str]:
-    """A line per run of the grid: its result, how far a half-finished run got (from its folders),
-    or that it waits; for a grid running in the background, or killed, before resuming it."""
-    runs, results, lines = Path(runs), Path(results), []
-    jobs = plan(seeds, tasks, methods, first_seed)
-    if any(job[0] != "baseline" for job in jobs):  # the grid's source (none where --source gave one)
-        path, run = result_path(results, *SOURCE_JOB), source_dir(runs)
-        if path.is_file():
-            lines.append(f"done     {describe(SOURCE_JOB)}: {outcome(read_json(path))}")
-        elif run.is_dir():
-            lines.append(f"begun    {describe(SOURCE_JOB)}: {_ppo_progress(run)}")
-    for method, task, seed in jobs:
-        name, path = describe((method, task, seed)), result_path(results, method, task, seed)
-        if path.is_file():
-            lines.append(f"done     {name}: {outcome(read_json(path))}")
-            continue
-        if method == "baseline":
-            run = baseline_dir(runs, task, seed)
-            where = _ppo_progress(run) if run.is_dir() else None
-        else:
-            where = _transfer_progress(runs, method, sensor_of(task), seed)
-        lines.append(f"begun    {name}: {where}" if where else f"waiting  {name}")
-    return lines

@@ -32,8 +32,8 @@ def phase_of(config: dict[str, Any], run: Path) -> str:
 
 def recollect(dataset: Path, out: str | Path, progress: bool = False) -> dict[str, Any]:
     """A dataset's collection again, from its manifest: the same agents, world, seeds and shards."""
-    from dronekt.pipeline.collect import collect
-    from dronekt.pipeline.dataset import MANIFEST
+    from dronekt.pipeline.data.collect import collect
+    from dronekt.pipeline.data.format import MANIFEST
 
     m = read_json(dataset / MANIFEST)
     try:
@@ -85,7 +85,7 @@ def repeat(run: str | Path, out: str | Path, overwrite: bool = False, progress: 
     phase = phase_of(config, run)
     try:  # the call, from the config: a key missing here is the config's fault, not a bug
         if phase == "pretrain":
-            from dronekt.pipeline.pretrain import pretrain
+            from dronekt.pipeline.phases.pretrain import pretrain
 
             fields = [f.name for f in dataclasses.fields(PretrainConfig)]
             settings = PretrainConfig(**{k: config[k] for k in fields if k in config})  # older runs: defaults
@@ -93,13 +93,13 @@ def repeat(run: str | Path, out: str | Path, overwrite: bool = False, progress: 
                     dict(seed=config["seed"], env_cfg=EnvConfig.from_dict(config["env"]), progress=progress,
                          **{k: config[k] for k in ("init", "round0", "frame_stack") if k in config}))
         elif phase == "finetune":
-            from dronekt.pipeline.finetune import AID_SETTINGS, finetune
+            from dronekt.pipeline.phases.finetune import AID_SETTINGS, finetune
 
             aids = {k: config[k] for k in AID_SETTINGS if k in config}
             call = (finetune, (config["pretrained"], config["seed"], out, PPOConfig(**config["ppo"])),
                     dict(device=config.get("device", "auto"), progress_bar=progress, **aids))
         else:
-            from dronekt.pipeline.train import train
+            from dronekt.pipeline.phases.ppo import train
 
             call = (train, (config["task"], config["seed"], out, EnvConfig.from_dict(config["env"]),
                             PPOConfig(**config["ppo"])),

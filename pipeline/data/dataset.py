@@ -16,275 +16,30 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap.reader import make_reader
-from mcap_protobuf.writer import Writer
 
 from dronekt.pipeline.config import EnvConfig, recorded_world
+from dronekt.pipeline.data.format import (
+    ACTIONS,
+    EPISODE_KEYS,
+    FORMAT_VERSION,
+    FRAME_DRONE,
+    MANIFEST,
+    METADATA_NAME,
+    SHARD_KEYS,
+    TOPIC_DEPTH,
+    TOPIC_RGB,
+    TOPIC_STEP,
+    TOPIC_TF,
+    check_manifest,
+)
 from dronekt.pipeline.errors import ConfigError, DatasetError
-from dronekt.pipeline.runinfo import read_json, sha256, write_json
-from dronekt.pipeline.views import IMAGE_VIEWS, image_view
+from dronekt.pipeline.runinfo import read_json, same_agent, sha256
+from dronekt.pipeline.sim.views import IMAGE_VIEWS, image_view
 from dronekt.schemas.dronekt_pb2 import Step
 
-ACTIONS = 5  # the discrete actions (env.ACTION_NAMES; not imported: env imports the simulator)
-
-FORMAT_VERSION = 1
-MANIFEST = "manifest.json"
-LOCK = ".lock"  # held (an OS file lock) while a collection writes the folder
-SHARD_KEYS = ("file", "sha256", "bytes", "messages", "episodes")
-EPISODE_KEYS = ("index", "shard", "seed", "length", "return", "success", "start_ns", "end_ns")
-# Topics (one place for every name).
-TOPIC_STEP = "/step"
-TOPIC_RGB = "/camera/rgb"
-TOPIC_DEPTH = "/camera/depth"
-TOPIC_CALIBRATION = "/camera/calibration"
-TOPIC_TF = "/tf"
-FRAME_WORLD = "world"
-FRAME_DRONE = "drone"
-FRAME_CAMERA = "camera"
-METADATA_NAME = "dronekt"
-
-
-def _ns(seconds: float) -> int:
-    return int(round(seconds * 1e9))
-
-
-def _stamp(msg, ns: int) -> None:
-    msg.timestamp.seconds, msg.timestamp.nanos = divmod(ns, 1_000_000_000)
-
-
-# ---- writing --------------------------------------------------------------------------------
-def _transform(child: str, position: np.ndarray, quaternion: np.ndarray, ns: int) -> FrameTransform:
-    tf = FrameTransform(parent_frame_id=FRAME_WORLD, child_frame_id=child)
-    _stamp(tf, ns)
-    tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in position)
-    tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = (float(v) for v in quaternion)
-    return tf
-
-
-class ShardWriter:
-    """Writes one shard under `<name>.tmp`; `close()` renames it and returns its manifest entry."""
-
-    def __init__(self, path: Path, description: dict[str, Any], cfg: EnvConfig) -> None:
-        self.path = Path(path)
-        self.tmp = self.path.with_name(self.path.name + ".tmp")
-        self.file = open(self.tmp, "wb")
-        self.writer = Writer(self.file, chunk_size=4 * 1024 * 1024)
-        self.description = description
-        self.cfg = cfg
-        self.counts: dict[str, int] = {}
-        self.episodes: list[dict[str, Any]] = []
-        self.last_ns = -1
-
-    def _write(self, topic: str, msg, ns: int) -> None:
-        self.writer.write_message(topic, msg, log_time=ns, publish_time=ns)
-        self.counts[topic] = self.counts.get(topic, 0) + 1
-
-    def next_episode_ns(self) -> int:
-        """An episode starts one agent step after the one before it ended."""
-        return 0 if self.last_ns < 0 else self.last_ns + _ns(1.0 / self.cfg.agent_hz)
-
-    def write_step(self, ns: int, step: Step, rgb: np.ndarray, depth_mm: np.ndarray,
-                   position: np.ndarray, quaternion: np.ndarray,
-                   camera: tuple[np.ndarray, np.ndarray] | None = None) -> None:
-        """One step: the Step message, the two frames, the world->camera transform (where `camera`,
-        its position and quaternion, is given) and last the world->drone transform."""
-        if ns <= self.last_ns:
-            raise ValueError(f"{self.tmp}: log time {ns} ns is not after {self.last_ns} ns")
-        n = self.cfg.image_size
-        if rgb.shape != (n, n, 3) or rgb.dtype != np.uint8 or depth_mm.shape != (n, n) or depth_mm.dtype != np.uint16:
-            raise ValueError(f"{self.tmp}: a step needs one rgb8 frame ({n}, {n}, 3) uint8 and one depth frame "
-                             f"({n}, {n}) uint16 in mm, got {rgb.shape} {rgb.dtype} and {depth_mm.shape} "
-                             f"{depth_mm.dtype}")
-        if not self.counts.get(TOPIC_CALIBRATION):
-            self._write(TOPIC_CALIBRATION, self._calibration(ns), ns)
-        _stamp(step, ns)
-        self._write(TOPIC_STEP, step, ns)
-        h, w = depth_mm.shape
-        for topic, data, encoding, step_bytes in ((TOPIC_RGB, rgb, "rgb8", w * 3),
-                                                  (TOPIC_DEPTH, depth_mm, "16UC1", w * 2)):
-            msg = RawImage(frame_id=FRAME_CAMERA, width=w, height=h, encoding=encoding, step=step_bytes,
-                           data=np.ascontiguousarray(data).astype(data.dtype.newbyteorder("<")).tobytes())
-            _stamp(msg, ns)
-            self._write(topic, msg, ns)
-        if camera is not None:  # so that the images sit on the drone in Foxglove and Rerun
-            self._write(TOPIC_TF, _transform(FRAME_CAMERA, *camera, ns), ns)
-        self._write(TOPIC_TF, _transform(FRAME_DRONE, position, quaternion, ns), ns)  # a step's last message
-        self.last_ns = ns
-
-    def _calibration(self, ns: int) -> CameraCalibration:
-        """Pinhole intrinsics of the 84x84 frames (4:3 field of view squeezed into a square image)."""
-        n = self.cfg.image_size
-        fy = (n / 2) / math.tan(math.radians(self.cfg.fov_deg) / 2)
-        fx = fy * 3 / 4  # the horizontal field of view is 4/3 wider on the same pixel count
-        msg = CameraCalibration(frame_id=FRAME_CAMERA, width=n, height=n, distortion_model="plumb_bob",
-                                D=[0.0] * 5, K=[fx, 0, n / 2, 0, fy, n / 2, 0, 0, 1],
-                                R=[1, 0, 0, 0, 1, 0, 0, 0, 1], P=[fx, 0, n / 2, 0, 0, fy, n / 2, 0, 0, 0, 1, 0])
-        _stamp(msg, ns)
-        return msg
-
-    def end_episode(self, entry: dict[str, Any]) -> None:
-        self.episodes.append(entry)
-
-    def close(self) -> dict[str, Any]:
-        self.writer.add_metadata(METADATA_NAME, {
-            "format_version": str(FORMAT_VERSION),
-            "description": json.dumps(self.description),
-            "episodes": json.dumps(self.episodes),
-        })
-        self.writer.finish()
-        self.file.flush()
-        os.fsync(self.file.fileno())
-        self.file.close()
-        os.replace(self.tmp, self.path)
-        return {"file": self.path.name, "sha256": sha256(self.path), "bytes": self.path.stat().st_size,
-                "messages": dict(sorted(self.counts.items())), "episodes": [e["index"] for e in self.episodes]}
-
-    def abort(self) -> None:
-        self.file.close()
-        self.tmp.unlink(missing_ok=True)
-
-
-def collected(root: str | Path) -> bool:
-    """Whether `root` holds a dataset whose collection finished (its manifest says "complete")."""
-    path = Path(root) / MANIFEST
-    return path.is_file() and bool(read_json(path).get("complete"))
-
-
-def write_manifest(root: Path, description: dict[str, Any], shards: list[dict], episodes: list[dict],
-                   complete: bool) -> dict[str, Any]:
-    episodes = sorted(episodes, key=lambda e: e["index"])
-    steps = sum(e["length"] for e in episodes)
-    manifest = {
-        "format_version": FORMAT_VERSION, **description, "complete": complete,
-        "counts": {"episodes": len(episodes), "steps": steps, "shards": len(shards),
-                   "successes": sum(bool(e["success"]) for e in episodes)},
-        "success_rate": (sum(bool(e["success"]) for e in episodes) / len(episodes)) if episodes else None,
-        "bytes": sum(s["bytes"] for s in shards),
-        "shards": sorted(shards, key=lambda s: s["file"]),
-        "episodes": episodes,
-    }
-    write_json(root / MANIFEST, manifest)
-    return manifest
-
-
-# ---- reading --------------------------------------------------------------------------------
-KINDS = ("collect", "relabel", "eval")  # who flew: the source, a target agent the source labels, an evaluation
-MAX_COUNT = 2**31 - 1  # beyond any real dataset: a count above it is a damaged or hand-edited manifest
-
-
-def _is_int(v: Any, low: int = 0, high: int = MAX_COUNT) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and low <= v <= high
-
-
-def _is_num(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-
-
-def check_manifest(m: dict[str, Any], path: Path) -> None:
-    """Every field of a manifest that dronekt reads, of the type and range datasets/README.md gives, and
-    its counts those of its lists: a DatasetError naming the first field that is not."""
-    def bad(field: str, what: str) -> DatasetError:
-        return DatasetError(f"{path}: {field} is {_short(m_get(field))}, {what}")
-
-    def m_get(field: str) -> Any:
-        value: Any = m
-        for part in field.split("."):
-            value = value.get(part) if isinstance(value, dict) else None
-        return value
-
-    version = m.get("format_version")
-    if not _is_int(version) or version != FORMAT_VERSION:
-        raise DatasetError(f"{path}: format_version {version!r} is not supported (this dronekt reads the integer "
-                           f"{FORMAT_VERSION})")
-    if m.get("kind", "collect") not in KINDS:
-        raise bad("kind", f"not one of {list(KINDS)}")
-    if not isinstance(m.get("complete", False), bool):
-        raise bad("complete", "not true or false")
-    for field in ("shards", "episodes"):
-        if not isinstance(m.get(field), list):
-            raise bad(field, "not a list")
-    for k, e in enumerate(m["shards"]):
-        if not isinstance(e, dict):
-            raise DatasetError(f"{path}: shards entry {k} is not an object")
-        for key, ok, what in (("file", lambda v: isinstance(v, str) and v.endswith(".mcap") and "/" not in v,
-                               "a shard's file name in the folder"),
-                              ("sha256", lambda v: isinstance(v, str) and len(v) == 64, "a sha256 in hex"),
-                              ("bytes", _is_int, "a size in bytes"),
-                              ("messages", lambda v: isinstance(v, dict) and all(_is_int(n) for n in v.values()),
-                               "message counts per topic"),
-                              ("episodes", lambda v: isinstance(v, list) and all(_is_int(i) for i in v),
-                               "a list of episode indices")):
-            if key in e and not ok(e[key]):
-                raise DatasetError(f"{path}: shards entry {k}: {key} is {_short(e[key])}, not {what}")
-    files = [e.get("file") for e in m["shards"]]
-    if len(set(files)) != len(files):
-        raise DatasetError(f"{path}: a shard is listed twice")
-    for k, e in enumerate(m["episodes"]):
-        if not isinstance(e, dict):
-            raise DatasetError(f"{path}: episodes entry {k} is not an object")
-        for key, ok, what in (("index", _is_int, "an index"), ("shard", lambda v: isinstance(v, str), "a file name"),
-                              ("seed", _is_int, "a world seed"), ("length", lambda v: _is_int(v, 1), "a step count"),
-                              ("return", _is_num, "a finite number"), ("success", lambda v: isinstance(v, bool),
-                                                                       "true or false"),
-                              ("start_ns", lambda v: _is_int(v, 0, 2**63 - 1), "a log time in ns"),
-                              ("end_ns", lambda v: _is_int(v, 0, 2**63 - 1), "a log time in ns"),
-                              ("outcome", lambda v: isinstance(v, str), "an outcome's name")):
-            if key in e and not ok(e[key]):
-                raise DatasetError(f"{path}: episodes entry {k}: {key} is {_short(e[key])}, not {what}")
-    eps = m["episodes"]
-    for k, e in enumerate(m["shards"]):
-        held = sorted(x.get("index") for x in eps if x.get("shard") == e.get("file"))
-        if "episodes" in e and sorted(e["episodes"]) != held:
-            raise DatasetError(f"{path}: shards entry {k} lists episodes {_short(e['episodes'])} where the episodes "
-                               f"say it holds {_short(held)}")
-    counts = m.get("counts")
-    if not isinstance(counts, dict):
-        raise bad("counts", "not an object of counts (episodes, steps, shards, successes)")
-    actual = {"episodes": len(eps), "shards": len(m["shards"]), "steps": sum(e.get("length", 0) for e in eps),
-              "successes": sum(bool(e.get("success")) for e in eps)}
-    for key, n in actual.items():
-        if not _is_int(counts.get(key)) or counts[key] != n:
-            raise bad(f"counts.{key}", f"where its lists hold {n}")
-    rate = actual["successes"] / len(eps) if eps else None
-    if m.get("success_rate") != rate and not (rate is not None and _is_num(m.get("success_rate"))
-                                               and abs(m["success_rate"] - rate) < 1e-9):
-        raise bad("success_rate", f"where its episodes give {rate!r}")
-    for field, ok, what in (("seed_base", _is_int, "a world seed"),
-                            ("n_actions", lambda v: v == ACTIONS, f"the {ACTIONS} actions"),
-                            ("source_obs_dim", lambda v: _is_int(v, 1), "a vector's length"),
-                            ("agent_hz", lambda v: _is_int(v, 1), "a rate in Hz"),
-                            ("deterministic", lambda v: isinstance(v, bool), "true or false"),
-                            ("workers", lambda v: _is_int(v, 1), "a count of processes")):
-        if field in m and not ok(m[field]):
-            raise bad(field, f"not {what}")
-    if "target_episodes" in m and not _is_int(m["target_episodes"], 1):
-        raise bad("target_episodes", "not a positive episode count")
-    if m.get("success_rate") is not None and not (_is_num(m["success_rate"]) and 0 <= m["success_rate"] <= 1):
-        raise bad("success_rate", "not a fraction from 0 to 1")
-    if "bytes" in m and not _is_int(m["bytes"], 0, 2**62):
-        raise bad("bytes", "not a size in bytes")
-    for field in ("collect_seconds", "collect_cpu_seconds"):  # None: written before they were recorded
-        if m.get(field) is not None and not (_is_num(m[field]) and 0 <= m[field] < 1e9):
-            raise bad(field, "not a number of seconds")
-    if "views" in m and not (isinstance(m["views"], list) and m["views"] and set(m["views"]) <= set(IMAGE_VIEWS)):
-        raise bad("views", f"not a list of the views {list(IMAGE_VIEWS)}")
-    if "cwd" in m and not (isinstance(m["cwd"], str) and os.path.isabs(m["cwd"])):
-        raise bad("cwd", "not the absolute path of the folder the collection ran in")
-    for agent in ("source", "actor"):
-        a = m.get(agent)
-        if agent == "actor" and a is None:
-            continue
-        if not (isinstance(a, dict) and isinstance(a.get("path"), str) and isinstance(a.get("task"), str)
-                and isinstance(a.get("sha256"), str)):
-            raise bad(agent, "not the record of an agent (its path, task and sha256)")
-
-
-def _short(value: Any) -> str:
-    text = repr(value)
-    return text if len(text) <= 60 else text[:57] + "..."
 
 @dataclass
 class Episode:
@@ -609,3 +364,15 @@ def export_npz(dataset: Dataset, out: str | Path) -> dict[str, tuple]:
     finally:
         tmp.unlink(missing_ok=True)  # after a failure: no half file is left
     return {k: (v.shape, str(v.dtype)) for k, v in arrays.items()}
+
+
+def dataset_source(dataset: Dataset) -> Path:
+    """The source agent that labelled a dataset, to label rounds or to distil from: the same file, or none."""
+    src = dataset.manifest["source"]
+    path = Path(src["path"])
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: the source agent of {dataset.root} is not there; relabel rounds and "
+                                "distillation need it")
+    if not same_agent(path, src):
+        raise DatasetError(f"{path}: not the source agent that collected {dataset.root} (other weights)")
+    return path

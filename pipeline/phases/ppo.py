@@ -20,7 +20,8 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 
-from dronekt.pipeline.agents import resolve_device, save_agent
+from dronekt.pipeline.agents.checkpoints import resolve_device, save_agent
+from dronekt.pipeline.agents.policies import policy_logits, policy_spec, sample_action
 from dronekt.pipeline.config import (
     EnvConfig,
     PPOConfig,
@@ -29,9 +30,7 @@ from dronekt.pipeline.config import (
     check_temperature,
     env_config,
 )
-from dronekt.pipeline.env import TASKS, DroneEnv, check_task
 from dronekt.pipeline.errors import ConfigError, RunError
-from dronekt.pipeline.policies import policy_logits, policy_spec, sample_action
 from dronekt.pipeline.runinfo import (
     CHECKPOINT,
     SEED_BASE,
@@ -44,7 +43,8 @@ from dronekt.pipeline.runinfo import (
     utc_now,
     write_json,
 )
-from dronekt.pipeline.views import target_in_view
+from dronekt.pipeline.sim.env import TASKS, DroneEnv, check_task
+from dronekt.pipeline.sim.views import target_in_view
 
 PROGRESS_COLUMNS = [
     "iteration", "timesteps", "wall_seconds", "success_rate", "episodes", "collision_rate", "ep_return_mean",

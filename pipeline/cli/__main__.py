@@ -1,0 +1,5 @@
+import sys
+
+from dronekt.pipeline.cli import main
+
+sys.exit(main())

@@ -1,0 +1,1 @@
+"""The simulator: the quadrotor, the world it flies in, what its sensors see, and the gymnasium env."""
