@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from dronekt.pipeline.config import FINETUNE_OVERRIDES, WORKERS, CollectConfig, PPOConfig, PretrainConfig, ppo_config
+from dronekt.pipeline.methods import Aids
 
 
 @dataclass(frozen=True)
@@ -84,12 +85,12 @@ def pretrain(dataset: str | Path | list[str | Path], sensor: str, out: str | Pat
 
 
 def finetune(pretrained: str | Path, out: str | Path, settings: PPOConfig | None = None, *, seed: int = 0,
-             resume: bool = False) -> FinetuneResult:
+             aids: Aids | None = None, resume: bool = False) -> FinetuneResult:
     """Phase 3: PPO from a Phase 2 run folder until the stopping rule (settings: the fine-tuning's PPOConfig,
-    by default the paper's PPO with FINETUNE_OVERRIDES)."""
+    by default the paper's PPO with FINETUNE_OVERRIDES; aids: methods.Aids, by default none, the paper's)."""
     from dronekt.pipeline.phases.finetune import finetune as run
 
-    s = run(pretrained, seed, out, settings or ppo_config(**FINETUNE_OVERRIDES), resume=resume).summary
+    s = run(pretrained, seed, out, settings or ppo_config(**FINETUNE_OVERRIDES), aids=aids, resume=resume).summary
     return FinetuneResult(Path(out), s["converged"], s["iterations"], s["total_timesteps"], s["total_seconds"], s)
 
 

@@ -8,6 +8,15 @@ import os
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from dronekt.pipeline.checks import (
+    check_count,
+    check_fraction,
+    check_gap_labels,
+    check_number,
+    check_rate,
+    check_shift,
+    check_temperature,
+)
 from dronekt.pipeline.errors import ConfigError
 
 # The paper's tasks and the view each observes: target navigation (the source) and target search
@@ -27,85 +36,7 @@ ENV_IDS = {
 WORKERS = os.cpu_count() or 1
 
 
-def _is_number(value: Any) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)  # `true` in a JSON config is no 1
-
-
-def check_number(name: str, value: Any, zero: bool = False) -> Any:
-    """`value` if it is a finite number above 0 (at least 0 with `zero`), else a ConfigError naming it."""
-    if not (_is_number(value) and math.isfinite(value) and (value >= 0 if zero else value > 0)):
-        raise ConfigError(f"{name} must be a {'non-negative' if zero else 'positive'} number, got {value!r}")
-    return value
-
-
-def check_rate(name: str, value: Any) -> Any:
-    """`value` if it is a learning rate: a finite number above 0 and at most 1 (Adam diverges far below it)."""
-    if not (_is_number(value) and math.isfinite(value) and 0 < value <= 1):
-        raise ConfigError(f"{name} must be a number above 0 and at most 1, got {value!r}")
-    return value
-
-
 MAX_FRAME_STACK = 16  # the most frames an observation stacks (84 x 84 x 4 x 16 bytes a sample)
-
-# Seeds pick blocks of world seeds (runinfo.SEED_BASE) and seed numpy's generators (below 2**32).
-MAX_SEED = 2**31 - 1
-
-
-def check_seed(name: str, value: Any) -> int:
-    """`value` if it is a seed: an integer from 0 to MAX_SEED, else a ConfigError naming it."""
-    if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= MAX_SEED:
-        raise ConfigError(f"{name} must be an integer from 0 to {MAX_SEED:,}, got {value!r}")
-    return value
-
-
-def check_temperature(name: str, value: Any) -> Any:
-    """`value` if it is a policy temperature from 1e-6 to 100: sharpening divides the float32 action head by T,
-    which overflows to NaN weights far below it (1e-6 flies the argmax policy already)."""
-    if not (_is_number(value) and math.isfinite(value) and 1e-6 <= value <= 100):
-        raise ConfigError(f"{name} must be a number from 1e-06 to 100, got {value!r}")
-    return value
-
-
-def check_fraction(name: str, value: Any) -> Any:
-    """`value` if it is a number from 0 to 1, else a ConfigError naming it."""
-    if not (_is_number(value) and 0 <= value <= 1):
-        raise ConfigError(f"{name} must be a number from 0 to 1, got {value!r}")
-    return value
-
-
-def with_changes(settings: Any, changes: dict[str, Any], what: str) -> Any:
-    """`settings` (a frozen settings dataclass) with `changes` to its fields, which it checks itself;
-    a name it does not have is refused, naming `what` was asked and the fields there are."""
-    names = [f.name for f in dataclasses.fields(settings)]
-    unknown = sorted(set(changes) - set(names))
-    if unknown:
-        raise ConfigError(f"{what}: unknown setting(s) {unknown}; {type(settings).__name__} has {names}")
-    return dataclasses.replace(settings, **changes)
-
-
-GAP_LABELS = ("source", "marginal", "search")  # PretrainConfig.gap_labels
-
-
-def check_shift(value: Any) -> int:
-    """`value` if it is a shift of Phase 2's images that fits them (0 to 16 pixels), else a ValueError naming it."""
-    if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= 16:
-        raise ConfigError(f"pretrain shift must be an integer from 0 to 16 pixels, got {value!r}")
-    return value
-
-
-def check_gap_labels(value: Any) -> str:
-    """`value` if it is one of GAP_LABELS, else a ValueError naming it."""
-    if value not in GAP_LABELS:
-        raise ConfigError(f"pretrain gap_labels must be one of {list(GAP_LABELS)}, got {value!r}")
-    return value
-
-
-def check_count(name: str, value: Any, zero: bool = False) -> int:
-    """`value` if it is an integer of at least 1 (at least 0 with `zero`; not a bool), else a
-    ConfigError naming it."""
-    if not isinstance(value, int) or isinstance(value, bool) or value < (0 if zero else 1):
-        raise ConfigError(f"{name} must be a {'non-negative' if zero else 'positive'} integer, got {value!r}")
-    return value
 
 
 @dataclass(frozen=True)
@@ -360,6 +291,9 @@ class PretrainConfig:
     warmup_epochs: int = WARMUP_EPOCHS  # cosine: epochs of linear warm-up to the peak rate
     schedule_epochs: int = SCHEDULE_EPOCHS  # cosine: the epoch where the rate reaches 0 and the fit ends
     accelerator: Literal["auto", "cpu", "gpu", "cuda"] = "auto"  # Lightning's: a GPU where there is one
+    # The frames in memory if they take at most this many GB, else read from disk per batch (the same batches):
+    # Phase 2's memory then no longer grows with the dataset's frames (data.cache). None: always in memory
+    max_memory_gb: float | None = None
     rounds: int = 0  # relabel rounds (DAgger) after the fit
     round_episodes: int = 100  # episodes the target agent flies in each relabel round
     round_epochs: int = 10  # each round's cosine schedule (lr_schedule cosine; constant: early stopping per round)
@@ -392,6 +326,8 @@ class PretrainConfig:
         check_fraction("pretrain round_beta", self.round_beta)
         check_fraction("pretrain round_beta_decay", self.round_beta_decay)
         check_number("pretrain depth_aux", self.depth_aux, zero=True)
+        if self.max_memory_gb is not None:
+            check_number("pretrain max_memory_gb", self.max_memory_gb)
         for name in ("max_epochs", "batch_size", "patience", "schedule_epochs", "round_episodes", "round_epochs"):
             check_count(f"pretrain {name}", getattr(self, name))
         if not isinstance(self.rounds, int) or isinstance(self.rounds, bool) or not 0 <= self.rounds <= 9:
@@ -504,9 +440,7 @@ def pretrain_config(name: str = "default", **method: Any) -> PretrainConfig:
     return PretrainConfig(**{**method, **preset(name).pretrain})
 
 
-__all__ = ["CollectConfig", "EPISODES_PER_SHARD", "ROUND_SEEDS",
-           "ENV_IDS", "LADDER", "SOURCE_SUCCESS_THRESHOLD", "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig",
-           "PretrainConfig", "MIN_DELTA", "LR_SCHEDULES", "LEARNING_RATE", "WARMUP_EPOCHS",
-           "SCHEDULE_EPOCHS", "PRESETS", "Preset", "check_count", "check_fraction", "check_gap_labels", "check_number",
-           "check_shift", "env_config",
-           "with_changes", "ppo_config", "preset", "pretrain_config", "recorded_world"]
+__all__ = ["CollectConfig", "EPISODES_PER_SHARD", "ROUND_SEEDS", "ENV_IDS", "LADDER", "SOURCE_SUCCESS_THRESHOLD",
+           "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "PretrainConfig", "MIN_DELTA", "LR_SCHEDULES",
+           "LEARNING_RATE", "WARMUP_EPOCHS", "SCHEDULE_EPOCHS", "PRESETS", "Preset", "env_config", "ppo_config",
+           "preset", "pretrain_config", "recorded_world"]

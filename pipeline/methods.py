@@ -9,11 +9,54 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+from dronekt.pipeline.checks import check_count, check_number
 from dronekt.pipeline.config import MIN_DELTA, SENSORS, PretrainConfig
 from dronekt.pipeline.errors import ConfigError
 
-FINETUNE_AIDS = ("critic_warmup", "distill", "distill_iterations", "distill_gap_weight", "anneal", "source_critic",
-                 "actor_ramp")  # finetune's keyword arguments beyond the paper's PPO: none of them is on by default
+
+@dataclass(frozen=True)
+class Aids:
+    """Phase 3's aids beyond the paper's PPO (`finetune --aids.NAME`), defined once for the command line,
+    `finetune` and the methods. Each is off by default: all off is the paper's fine-tuning."""
+
+    critic_warmup: int = 0
+    """freeze the actor for the first N iterations while the critic learns (CriticWarmup)"""
+    distill: float = 0.0
+    """weight of the KL to the source's actions inside PPO's loss at the first update (Distillation)"""
+    distill_iterations: int = 10
+    """updates over which the distillation weight falls linearly to 0"""
+    distill_gap_weight: float = 1.0
+    """weight in the distillation term of the states whose frames never show the target (0: left out)"""
+    anneal: int = 0
+    """take a policy pre-trained at temperature T < 1 back to 1 over the first N iterations (Anneal)"""
+    actor_ramp: int = 0
+    """damp the actor's first N updates after the warm-up to 1/(N+1), 2/(N+1), ... of their step (ActorRamp)"""
+    source_critic: bool = False
+    """PPO's advantages from a critic on the source's view (distance and bearing to the target), started from
+    the source's value network (SourceCritic; False: the paper's camera critic)"""
+
+    def __post_init__(self) -> None:
+        check_count("finetune critic_warmup", self.critic_warmup, zero=True)
+        check_number("finetune distill", self.distill, zero=True)
+        check_count("finetune distill_iterations", self.distill_iterations)
+        check_number("finetune distill_gap_weight", self.distill_gap_weight, zero=True)
+        if self.distill_gap_weight != 1 and not self.distill:
+            raise ConfigError(f"finetune distill_gap_weight {self.distill_gap_weight} weighs the distillation "
+                              "term, which is off (distill 0): give distill > 0 too")
+        check_count("finetune anneal", self.anneal, zero=True)
+        check_count("finetune actor_ramp", self.actor_ramp, zero=True)
+        if not isinstance(self.source_critic, bool):
+            raise ConfigError(f"finetune source_critic must be true or false, got {self.source_critic!r}")
+
+    def recorded(self) -> dict[str, Any]:
+        """The aids as a run's config.json records them: the warm-up and the distillation always, the others
+        where they are on (so that runs recorded before them still resume and are reused)."""
+        return {"critic_warmup": self.critic_warmup, "distill": self.distill,
+                "distill_iterations": self.distill_iterations,
+                **({"distill_gap_weight": self.distill_gap_weight} if self.distill_gap_weight != 1 else {}),
+                **({"anneal": self.anneal} if self.anneal else {}),
+                **({"actor_ramp": self.actor_ramp} if self.actor_ramp else {}),
+                **({"source_critic": True} if self.source_critic else {})}
 
 
 @dataclass(frozen=True)
@@ -33,7 +76,7 @@ class Method:
             if sensor is not None and sensor not in SENSORS:
                 raise ConfigError(f"method {self.name}: unknown sensor {sensor!r}; choose from {list(SENSORS)}")
             unknown = set(self.pretrain_changes(sensor)) - fields
-            unknown |= set(self.aids(sensor)) - set(FINETUNE_AIDS)
+            unknown |= set(self.aids(sensor)) - {f.name for f in dataclasses.fields(Aids)}
             if unknown:
                 raise ConfigError(f"method {self.name}: unknown setting(s) {sorted(unknown)}")
 
@@ -42,7 +85,7 @@ class Method:
         return {**self.pretrain, **self.by_sensor.get(sensor, {}).get("pretrain", {})}
 
     def aids(self, sensor: str | None) -> dict[str, Any]:
-        """Phase 3's aids for `sensor` (finetune's keyword arguments)."""
+        """Phase 3's aids for `sensor` that differ from the paper's (Aids' fields)."""
         return {**self.finetune, **self.by_sensor.get(sensor, {}).get("finetune", {})}
 
 

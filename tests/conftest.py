@@ -1,4 +1,5 @@
 import os
+import tempfile
 
 import numpy as np
 import pytest
@@ -6,6 +7,8 @@ import pytest
 from dronekt.pipeline.sim.world import Layout
 
 os.environ.setdefault("RERUN_ANALYTICS", "0")  # tests never phone home
+# Phase 2's decoded shards (data.cache) go to a folder of the test session, not the user's ~/.cache.
+os.environ["DRONEKT_CACHE"] = tempfile.mkdtemp(prefix="dronekt-test-cache-")
 
 
 def make_layout(start=(0.0, 0.0), yaw=0.0, target=(1.5, 1.5), pillars=(), distractors=()) -> Layout:

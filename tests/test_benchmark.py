@@ -18,7 +18,6 @@ from dronekt.pipeline.errors import ConfigError, GridError
 from dronekt.pipeline.experiments.benchmark import (
     METHODS,
     SOURCE_JOB,
-    check_settings,
     check_source,
     dependencies,
     plan,
@@ -26,6 +25,7 @@ from dronekt.pipeline.experiments.benchmark import (
     run_grid,
     shares_round0,
 )
+from dronekt.pipeline.experiments.records import check_settings
 from dronekt.pipeline.experiments.status import grid_status
 from dronekt.pipeline.methods import DAGGER, PROPOSED, method
 from dronekt.pipeline.methods import METHODS as METHODS_BY_NAME

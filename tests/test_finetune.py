@@ -1,6 +1,5 @@
 """Phase 3 and the whole chain: real PPO from real pre-trained weights; `make smoke`."""
 
-import inspect
 import json
 import os
 import shutil
@@ -18,6 +17,7 @@ from dronekt.pipeline.agents.policies import logits_and_value
 from dronekt.pipeline.config import ppo_config
 from dronekt.pipeline.data.dataset import Dataset
 from dronekt.pipeline.errors import ConfigError, RunError
+from dronekt.pipeline.methods import Aids
 from dronekt.pipeline.phases.datamodule import TransferDataModule
 from dronekt.pipeline.phases.finetune import ActorRamp, Distillation, actor_parameters, finetune
 from dronekt.pipeline.phases.ppo import SourceView
@@ -353,7 +353,7 @@ def test_the_source_critic_values_the_states_from_the_sources_view_and_is_off_by
     critic = torch.load(run.run_dir / "source-critic.pt", weights_only=True)["critic"]
     assert not torch.equal(critic["1.weight"], source.policy.value_net.weight)  # it learnt
 
-    assert inspect.signature(finetune).parameters["source_critic"].default is False  # the paper's critic
+    assert Aids().source_critic is False  # the paper's critic
 
     out, lost = tmp_path / "crashed", tmp_path / "lost"
     with pytest.raises(RuntimeError, match="crash"):

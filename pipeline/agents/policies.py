@@ -17,7 +17,8 @@ from stable_baselines3.common.preprocessing import is_image_space, preprocess_ob
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor, NatureCNN
 from torch import nn
 
-from dronekt.pipeline.config import Arch, check_number
+from dronekt.pipeline.checks import check_number
+from dronekt.pipeline.config import Arch
 from dronekt.pipeline.errors import ConfigError
 
 

@@ -9,6 +9,7 @@ defaults that the other flags then change.
 from __future__ import annotations
 
 import errno
+import os
 import sys
 from typing import Annotated, Union
 
@@ -69,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
         command.run()
     except SystemExit as exit_:  # --help, or a flag the parser refused (it printed why)
         return exit_.code if isinstance(exit_.code, int) else 2
+    except BrokenPipeError:  # the reader went away (`dronekt ... --help | head`): no traceback for that
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # so that exit does not flush into it
+        return 1
     except (DronektError, FileNotFoundError, PermissionError, IsADirectoryError, NotADirectoryError) as err:
         # bad input (a setting, a file, a folder that cannot be written): one clear line; anything
         # else is a bug and shows its traceback

@@ -23,6 +23,7 @@ from dronekt.pipeline.config import (
     env_config,
 )
 from dronekt.pipeline.errors import ConfigError
+from dronekt.pipeline.methods import Aids
 from dronekt.pipeline.runinfo import SEED_BASE
 
 Task = Literal[tuple(TASKS)]  # type: ignore[valid-type]
@@ -242,21 +243,8 @@ class Finetune:
     config: PresetName = "default"
     """the PPO preset, with config.FINETUNE_OVERRIDES over it; the PPO flags change it"""
     ppo: Flat[PPOConfig] = PPOConfig()
-    critic_warmup: int = 0
-    """freeze the actor for the first N iterations while the critic learns (0: the paper's)"""
-    distill: float = 0.0
-    """weight of the KL to the source's actions inside PPO's loss at the first update (0: the paper's)"""
-    distill_iterations: int = 10
-    """updates over which the distillation weight falls linearly to 0"""
-    distill_gap_weight: float = 1.0
-    """weight in the distillation term of the states whose frames never show the target (0: left out)"""
-    anneal: int = 0
-    """take a policy pre-trained at temperature T < 1 back to 1 over the first N iterations (0: it stays sharp)"""
-    actor_ramp: int = 0
-    """damp the actor's first N updates after the warm-up to 1/(N+1), 2/(N+1), ... of their step (0: none)"""
-    source_critic: bool = False
-    """PPO's advantages from a critic on the source's view (distance and bearing to the target), started from
-    the source's value network (False: the paper's camera critic)"""
+    aids: Aids = Aids()
+    """Phase 3's aids beyond the paper (all off: the paper's fine-tuning)"""
     device: str = "auto"
     """auto (a CUDA GPU for the CNNs where there is one, else the CPU), cpu or cuda[:N]"""
     overwrite: bool = False
@@ -272,10 +260,7 @@ class Finetune:
         out = self.out or f"runs/finetune/{Path(self.pretrained).name}"
         s = finetune(self.pretrained, self.seed, out, self.ppo, sensor=self.sensor,
                      progress_bar=show_bar(self.progress),
-                     device=self.device, overwrite=self.overwrite, critic_warmup=self.critic_warmup,
-                     distill=self.distill, distill_iterations=self.distill_iterations,
-                     distill_gap_weight=self.distill_gap_weight, anneal=self.anneal,
-                     actor_ramp=self.actor_ramp, source_critic=self.source_critic, resume=self.resume).summary
+                     device=self.device, overwrite=self.overwrite, aids=self.aids, resume=self.resume).summary
         print(f"{s['task']}: {'converged' if s['converged'] else 'NOT converged'}; "
               f"phase 1 {s['collect_seconds']:.0f} s ({s['dataset_steps']} steps), phase 2 {s['pretrain_seconds']:.0f} "
               f"s ({s['pretrain_epochs']} epochs), phase 3 {s['finetune_seconds']:.0f} s ({s['finetune_timesteps']} "

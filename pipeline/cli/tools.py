@@ -6,13 +6,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+from dronekt.pipeline.checks import check_count
 from dronekt.pipeline.cli.phases import Pos, PresetName, Task, show_bar
-from dronekt.pipeline.config import (
-    WORKERS,
-    Arch,
-    CollectConfig,
-    check_count,
-)
+from dronekt.pipeline.config import WORKERS, Arch, CollectConfig
 from dronekt.pipeline.errors import ConfigError
 from dronekt.pipeline.experiments.benchmark import BASELINE_TASKS, METHODS, PAPER_METHODS
 
@@ -65,10 +61,11 @@ def _gap(ds, frame_stack: int | None) -> list[str]:
 
 @dataclass(frozen=True)
 class DatasetCmd:
-    """Inspect, check or export a dataset, or measure its imitation gap (gap: how many of its steps
-    hide the target from the target agent, and how many of those a memory could recover)."""
+    """Inspect, check or export a dataset, measure its imitation gap (gap: how many of its steps hide
+    the target from the target agent, and how many of those a memory could recover), or remove the
+    decoded copy of its shards that Phase 2 made (clean; $DRONEKT_CACHE, default ~/.cache/dronekt)."""
 
-    action: Pos[Literal["info", "validate", "export", "gap"]]
+    action: Pos[Literal["info", "validate", "export", "gap", "clean"]]
     path: Pos[str]
     """dataset folder"""
     out: Pos[str | None] = None
@@ -84,6 +81,11 @@ class DatasetCmd:
             print("\n".join(_info(ds)))
         elif self.action == "gap":
             print("\n".join(_gap(ds, self.frame_stack)))
+        elif self.action == "clean":
+            from dronekt.pipeline.data.cache import clean
+
+            removed = clean(ds)
+            print(f"{ds.root}: removed {len(removed)} decoded shard(s)" + "".join(f"\n  {p}" for p in removed))
         elif self.action == "validate":
             for line in ds.validate():
                 print(f"  {line}")
@@ -280,6 +282,10 @@ class Speed:
     """pretrain: the networks timed (default: every one)"""
     batches: int = 20
     """pretrain: timed training steps per network and side"""
+    batch_size: int = 256
+    """pretrain: samples per step (Phase 2's batch size)"""
+    compile: bool = False
+    """pretrain: the same steps with torch.compile'd networks too (a side of their own)"""
     episodes: int = 20
     """collect: episodes per measurement"""
     ray: str | None = None
@@ -301,7 +307,8 @@ class Speed:
         elif self.what == "collect":
             results = speed.bench_collect(self.source, self.episodes, ray=self.ray)
         elif self.what == "pretrain":
-            results = speed.bench_pretrain(self.dataset, batches=self.batches, archs=self.arch or None)
+            results = speed.bench_pretrain(self.dataset, self.batch_size, self.batches, self.arch or None,
+                                           compiled=self.compile)
         elif self.what == "ppo":
             results = speed.bench_ppo(self.task, self.config)
         else:

@@ -21,15 +21,14 @@ from filelock import FileLock, Timeout
 
 from dronekt.pipeline.agents.checkpoints import load_agent, model_path
 from dronekt.pipeline.agents.policies import policy_logits, policy_outputs, sample_action
+from dronekt.pipeline.checks import check_count, with_changes
 from dronekt.pipeline.config import (
     EPISODES_PER_SHARD,
     ROUND_SEEDS,
     WORKERS,
     CollectConfig,
     EnvConfig,
-    check_count,
     env_config,
-    with_changes,
     world_diff,
 )
 from dronekt.pipeline.data.format import FORMAT_VERSION, LOCK, MANIFEST, write_manifest

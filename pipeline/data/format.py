@@ -8,6 +8,7 @@ import os
 from pathlib import Path
 from typing import Any
 
+from dronekt.pipeline.checks import is_number
 from dronekt.pipeline.errors import DatasetError
 from dronekt.pipeline.runinfo import read_json, write_json
 from dronekt.pipeline.sim.views import IMAGE_VIEWS
@@ -88,11 +89,11 @@ MAX_COUNT = 2**31 - 1  # beyond any real dataset: a count above it is a damaged 
 
 
 def _is_int(v: Any, low: int = 0, high: int = MAX_COUNT) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool) and low <= v <= high
+    return is_number(v) and isinstance(v, int) and low <= v <= high
 
 
 def _is_num(v: Any) -> bool:
-    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+    return is_number(v) and math.isfinite(v)
 
 
 def check_manifest(m: dict[str, Any], path: Path) -> None:

@@ -11,12 +11,11 @@ run folder (or phase) is reused only if its config.json has the settings the gri
 from __future__ import annotations
 
 import dataclasses
-import json
 import shutil
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
+from dronekt.pipeline.checks import check_count
 from dronekt.pipeline.config import (
     FINETUNE_OVERRIDES,
     SENSORS,
@@ -25,26 +24,20 @@ from dronekt.pipeline.config import (
     WORKERS,
     CollectConfig,
     PretrainConfig,
-    check_count,
     env_config,
     ppo_config,
     preset,
     pretrain_config,
 )
 from dronekt.pipeline.errors import ConfigError, GridError
+from dronekt.pipeline.experiments.records import check_settings, curve_of, finished_utc, revision_of, world_of
 from dronekt.pipeline.methods import METHODS as TRANSFER_METHODS
-from dronekt.pipeline.runinfo import CHECKPOINT, read_json, read_progress, same_agent, weights_sha256, write_json
+from dronekt.pipeline.runinfo import CHECKPOINT, read_json, same_agent, weights_sha256, write_json
 
 BASELINE_TASKS = tuple(TASKS)
 METHODS = ("baseline", *TRANSFER_METHODS)  # the grid's: PPO from scratch, then each transfer method
 PAPER_METHODS = ("baseline", "proposed")  # the grid by default: "dagger" goes beyond the paper
 RESULTS = Path("reports/results")
-
-
-def finished_utc(run_dir: Path) -> str:
-    """When a run finished (its summary's time): the report says which runs were timed back to back."""
-    mtime = (run_dir / "summary.json").stat().st_mtime
-    return datetime.fromtimestamp(mtime, timezone.utc).isoformat(timespec="seconds")
 
 
 _SENSOR_OF = {task: sensor for sensor, task in SENSORS.items()}
@@ -59,20 +52,6 @@ def result_path(results: Path, method: str, task: str, seed: int) -> Path:
     return results / f"{method}-{task}-s{seed}.json"
 
 
-def _curve(run_dir: Path) -> list[list[float]]:
-    return [[r["iteration"], r["timesteps"], r["success_rate"]] for r in read_progress(run_dir / "progress.csv")]
-
-
-def _world(run_dir: Path) -> dict:
-    """The resolved world a run flew in (config.json's env), so that a result file says it itself."""
-    return read_json(run_dir / "config.json")["env"]
-
-
-def _revision(run_dir: Path) -> str:
-    """The code a run ran, as its folder recorded it (a resumed grid mixes revisions)."""
-    return (run_dir / "git_revision.txt").read_text().strip()
-
-
 def _fresh(path: Path, resumable: bool = False) -> Path:
     """A run folder without a summary is a half-finished run: a PPO or Phase 2 run (`resumable`) with
     a checkpoint goes on from it, anything else starts again from nothing."""
@@ -82,34 +61,11 @@ def _fresh(path: Path, resumable: bool = False) -> Path:
     return path
 
 
-def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    """{"ppo": {"max_steps": 5}} -> {"ppo.max_steps": 5}."""
-    out = {}
-    for k, v in d.items():
-        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
-    return out
-
-
-# Settings added after runs were recorded, with the value that behaves as the code before them did.
-ADDED_LATER: dict[str, Any] = {"gap_labels": "source", "shift": 0, "depth_aux": 0.0, "round_beta": 0.0,
-                               "round_beta_decay": 1.0}
-
-
-def check_settings(run_dir: Path, expected: dict[str, Any]) -> None:
-    """A finished run folder is reused only if its config.json has the settings this grid asks for:
-    a default changed since (e.g. Phase 2's min_delta) would otherwise mix two settings in one table."""
-    recorded = {**ADDED_LATER, **_flat(read_json(run_dir / "config.json"))}
-    expected = json.loads(json.dumps(expected))  # as config.json holds it: tuples become lists
-    diff = [f"{k} {recorded.get(k, 'not recorded')!r} (grid: {v!r})" for k, v in _flat(expected).items()
-            if k not in recorded or recorded[k] != v]
-    if diff:
-        raise GridError(f"{run_dir}: finished under other settings than this grid's: {', '.join(diff)}; "
-                         "move the folder away to run it again")
-
-
 # The Phase 2 settings a finished pre-training folder must share to be reused: PretrainConfig's but
-# the accelerator (the machine's) and the evaluation's episodes (not recorded before 163cf77).
-CHECKED = tuple(f.name for f in dataclasses.fields(PretrainConfig) if f.name not in ("accelerator", "eval_episodes"))
+# the accelerator and the memory budget (the machine's; the same fit) and the evaluation's episodes (not
+# recorded before 163cf77).
+CHECKED = tuple(f.name for f in dataclasses.fields(PretrainConfig)
+                if f.name not in ("accelerator", "max_memory_gb", "eval_episodes"))
 
 
 def pretrain_settings(config: str, method: str, sensor: str, phase2_epochs: int | None = None) -> PretrainConfig:
@@ -174,8 +130,8 @@ def run_baseline(task: str, seed: int, runs: Path, results: Path, config: str, m
     result = {"task": task, "method": "baseline", "seed": seed, "converged": s["converged"],
               "timesteps": s["timesteps"], "wall_seconds": s["wall_seconds"], "cpu_seconds": s.get("cpu_seconds"),
               "iterations": s["iterations"], "resumed": s.get("resumed", []),
-              "config": config, "env": _world(out), "curve": _curve(out), "cpu_steal": s.get("cpu_steal"),
-              "machine": s["machine"], "git_revision": _revision(out), "finished_utc": finished_utc(out)}
+              "config": config, "env": world_of(out), "curve": curve_of(out), "cpu_steal": s.get("cpu_steal"),
+              "machine": s["machine"], "git_revision": revision_of(out), "finished_utc": finished_utc(out)}
     write_json(result_path(results, "baseline", task, seed), result)
     return result
 
@@ -232,8 +188,8 @@ def train_source(runs: Path, results: Path, config: str, max_steps: int | None) 
               "success_threshold": SOURCE_SUCCESS_THRESHOLD, "weights_sha256": weights_sha256(model_path(out)),
               "timesteps": s["timesteps"],
               "wall_seconds": s["wall_seconds"], "cpu_seconds": s.get("cpu_seconds"), "iterations": s["iterations"],
-              "resumed": s.get("resumed", []), "config": config, "env": _world(out), "curve": _curve(out),
-              "machine": s["machine"], "git_revision": _revision(out), "finished_utc": finished_utc(out)}
+              "resumed": s.get("resumed", []), "config": config, "env": world_of(out), "curve": curve_of(out),
+              "machine": s["machine"], "git_revision": revision_of(out), "finished_utc": finished_utc(out)}
     path = result_path(results, "source", "navigation", 0)
     recorded = read_json(path).get("weights_sha256") if path.exists() else None
     if recorded not in (None, result["weights_sha256"]):  # the folder's cells learned from the recorded one
@@ -316,8 +272,8 @@ def run_transfer(method: str, sensor: str, seed: int, runs: Path, results: Path,
               "pretrain_temperature": pre_config.get("temperature", 1.0),
               "pretrain_shift": pre_config.get("shift", 0),
               "pretrain_schedule_epochs": pre_config.get("schedule_epochs"), "config": config,
-              "env": _world(fine), "curve": _curve(fine), "cpu_steal": s.get("cpu_steal"), "machine": s["machine"],
-              "git_revision": _revision(fine), "pretrain_git_revision": _revision(pre),
+              "env": world_of(fine), "curve": curve_of(fine), "cpu_steal": s.get("cpu_steal"), "machine": s["machine"],
+              "git_revision": revision_of(fine), "pretrain_git_revision": revision_of(pre),
               "source_weights_sha256": source_weights, "source_run": str(source),
               "source_success_threshold": read_json(source / "config.json").get("ppo", {}).get("success_threshold"),
               "finished_utc": finished_utc(fine)}

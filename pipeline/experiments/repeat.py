@@ -20,6 +20,7 @@ from dronekt.pipeline.config import (
     PretrainConfig,
 )
 from dronekt.pipeline.errors import RunError
+from dronekt.pipeline.methods import Aids
 from dronekt.pipeline.runinfo import SEED_BASE, read_json, same_agent
 
 
@@ -93,9 +94,9 @@ def repeat(run: str | Path, out: str | Path, overwrite: bool = False, progress: 
                     dict(seed=config["seed"], env_cfg=EnvConfig.from_dict(config["env"]), progress=progress,
                          **{k: config[k] for k in ("init", "round0", "frame_stack") if k in config}))
         elif phase == "finetune":
-            from dronekt.pipeline.phases.finetune import AID_SETTINGS, finetune
+            from dronekt.pipeline.phases.finetune import finetune
 
-            aids = {k: config[k] for k in AID_SETTINGS if k in config}
+            aids = {k: config[k] for k in (f.name for f in dataclasses.fields(Aids)) if k in config}
             call = (finetune, (config["pretrained"], config["seed"], out, PPOConfig(**config["ppo"])),
                     dict(device=config.get("device", "auto"), progress_bar=progress, **aids))
         else:

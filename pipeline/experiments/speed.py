@@ -147,15 +147,16 @@ def _gather_4d(dm, rows):
     return obs.contiguous(memory_format=torch.channels_last), dm.logits[rows], dm.value[rows], dm.weight[rows], None
 
 
-def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs=None) -> dict:
+def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs=None, compiled: bool = False) -> dict:
     """Seconds to load a dataset, then per sensor and architecture the training samples/s of whole
     Phase 2 steps (batch gather, forward, backward, Adam), alternated, in the precision Phase 2's
     "auto" picks on this CPU: "old" (the 4-D gather), "new" (TransferDataModule.batch) and "shift"
     (the same, each sample moved by up to methods.DAGGER's RGB shift, as dagger's RGB fit
     trains); where that precision is bfloat16, the new gather in float32 too (a CPU without native
     bfloat16 emulates it an order of magnitude slower: reports/lab/phase2.md, "Precision"). Then the
-    seconds of one epoch at the new gather's and the shift's rates. What an epoch costs, times the
-    epochs early stopping runs, is Phase 2's seconds."""
+    seconds of one epoch at the new gather's and the shift's rates. With `compiled`, the new gather's steps
+    through networks that torch.compile made too (from the same weights; compiling is not timed). What an
+    epoch costs, times the epochs early stopping runs, is Phase 2's seconds."""
     import torch
 
     from dronekt.pipeline.agents.policies import ARCHS
@@ -189,18 +190,27 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs
         for arch in archs or ARCHS:
             module = PretrainModule(build_policy(SENSORS[sensor], dm.env_config, arch, 0).policy)
             opt = module.configure_optimizers()
-            timings: dict[str, list[float]] = {k: [] for k in sides}
+            fits = {side: (module, opt) for side in sides}  # one fit, stepped by every side in turn
+            steps = dict(sides)
+            if compiled:
+                twin = PretrainModule(build_policy(SENSORS[sensor], dm.env_config, arch, 0).policy)
+                for extractor in (twin.policy.pi_features_extractor, twin.policy.vf_features_extractor):
+                    extractor.compile()
+                fits[f"compiled_{name}"] = (twin, twin.configure_optimizers())
+                steps[f"compiled_{name}"] = (dm.batch, bf16)
+            timings: dict[str, list[float]] = {k: [] for k in steps}
             for k in range(batches + 2):
                 rows = order[(k * size) % max(1, len(order) - size):][:size]
-                for side, (gather, autocast) in sides.items():
+                for side, (gather, autocast) in steps.items():
+                    fitted, opt = fits[side]
                     t0 = time.perf_counter()
                     batch = gather(rows)
                     with torch.autocast("cpu", dtype=torch.bfloat16, enabled=autocast):  # Lightning's precision
-                        policy_loss, value_loss, _ = module._losses(batch)
+                        policy_loss, value_loss, _ = fitted._losses(batch)
                     opt.zero_grad()
                     (policy_loss + value_loss).backward()
                     opt.step()
-                    if k >= 2:  # warm-up
+                    if k >= 2:  # warm-up (a compiled network compiles in its first steps)
                         timings[side].append(time.perf_counter() - t0)
             row = {f"samples_per_s_{side}": round(size / float(np.median(t)), 1) for side, t in timings.items()}
             for side in (f"new_{name}", f"shift{pad}_{name}"):

@@ -19,17 +19,13 @@ import torch
 
 from dronekt.pipeline.agents.checkpoints import load_agent
 from dronekt.pipeline.agents.policies import logits_and_value
-from dronekt.pipeline.config import (
-    SENSORS,
-    check_gap_labels,
-    check_number,
-    check_shift,
-    world_diff,
-)
+from dronekt.pipeline.checks import check_gap_labels, check_number, check_shift
+from dronekt.pipeline.config import SENSORS, world_diff
+from dronekt.pipeline.data.cache import FrameStore, decoded, read_array
 from dronekt.pipeline.data.dataset import Dataset, dataset_source
 from dronekt.pipeline.errors import ConfigError, DatasetError
 from dronekt.pipeline.sim.env import ACTION_NAMES
-from dronekt.pipeline.sim.views import NAV_GRID, stack_index, target_in_view
+from dronekt.pipeline.sim.views import NAV_GRID, stack_index
 
 
 def check_sensor(sensor: str) -> str:
@@ -76,12 +72,14 @@ class TransferDataModule(L.LightningDataModule):
     with the target a quarter turn to the left (search_logits); "source" keeps its own.
     `depth_grid` adds to each batch the source's coarse depth grid of each sample's state (the
     auxiliary target of PretrainConfig.depth_aux).
+    `max_memory_gb`: the frames are held in memory if they take at most this much (None: always), else
+    each batch reads its frames from the decoded shards on disk; the batches are the same either way.
     """
 
     def __init__(self, datasets: str | Path | Sequence[str | Path], sensor: str, batch_size: int = 256,
                  val_fraction: float = 0.1, seed: int = 0, frame_stack: int | None = None,
                  gap_weight: float = 1.0, gap_labels: str = "source", shift: int = 0,
-                 depth_grid: bool = False) -> None:
+                 depth_grid: bool = False, max_memory_gb: float | None = None) -> None:
         super().__init__()
         self.paths = [Path(datasets)] if isinstance(datasets, (str, Path)) else [Path(d) for d in datasets]
         if not self.paths:
@@ -98,6 +96,7 @@ class TransferDataModule(L.LightningDataModule):
         self.gap_labels = check_gap_labels(gap_labels)
         self.shift = check_shift(shift)  # the training batches' random shift (batch)
         self.depth_grid = depth_grid
+        self.max_memory_gb = None if max_memory_gb is None else check_number("max_memory_gb", max_memory_gb)
         self.datasets = [Dataset(p) for p in self.paths]
         first = self.datasets[0].env_config
         # The target task's config: the datasets' world with this stack depth (EnvConfig checks it).
@@ -142,35 +141,45 @@ class TransferDataModule(L.LightningDataModule):
         return train, val
 
     def setup(self, stage: str | None = None) -> None:
+        """The samples' labels in memory, and their frames in a FrameStore: from each shard's decoded
+        arrays (data.cache, decoded once), held in memory if they fit `max_memory_gb`, else read per batch."""
         if self.loaded:
             return
         t0 = time.perf_counter()
-        frames, stacks, logits, values, is_val, seen, relabel, nav, offset = [], [], [], [], [], [], [], [], 0
+        folders, order, stacks, logits, values, is_val, seen, relabel, nav = [], [], [], [], [], [], [], [], []
+        offset = 0
         for ds, val_episodes in zip(self.datasets, self.val_episodes):
-            f = ds.load()  # one pass over the shards for both splits
-            if not (np.isfinite(f.logits).all() and np.isfinite(f.value).all()):
+            shards = [decoded(ds, s) for s in sorted(ds.shards)]
+            parts = [read_array(folder / "labels.npz") for folder in shards]
+            label = {k: np.concatenate([part[k] for part in parts]) for k in ("episode", "step", "logits", "value",
+                                                                               "seen")}
+            # the dataset's steps in (episode, step) order, as Dataset.load gives them
+            perm = np.lexsort((label["step"], label["episode"]))
+            label = {k: v[perm] for k, v in label.items()}
+            if not (np.isfinite(label["logits"]).all() and np.isfinite(label["value"]).all()):
                 raise DatasetError(f"{ds.root}: NaN or infinite labels (logits or value)")
-            if f.logits.shape[1] != len(ACTION_NAMES):
-                raise DatasetError(f"{ds.root}: logits of {f.logits.shape[1]} actions, the task has "
+            if label["logits"].shape[1] != len(ACTION_NAMES):
+                raise DatasetError(f"{ds.root}: logits of {label['logits'].shape[1]} actions, the task has "
                                    f"{len(ACTION_NAMES)}")
-            frames.append(f.view(self.sensor))  # NHWC
-            stack = stack_index(f.episode, self.frame_stack)
-            seen.append(target_in_view(f.rgb)[stack].any(1))  # in any frame the student sees at this step
+            folders += shards
+            order.append(perm + offset)  # frame rows in the shards' files, end to end over the datasets
+            stack = stack_index(label["episode"], self.frame_stack)
+            seen.append(label["seen"][stack].any(1))  # in any frame the student sees at this step
             relabel.append(np.full(len(stack), ds.manifest.get("kind") == "relabel"))
             stacks.append(stack + offset)
-            logits.append(f.logits)
-            values.append(f.value)
+            logits.append(label["logits"])
+            values.append(label["value"])
             if self.gap_labels != "source" or self.depth_grid:  # the source's views
-                nav.append(f.source_obs)
-            is_val.append(np.isin(f.episode, val_episodes))
-            offset += len(f.episode)
-        # NCHW, C-contiguous: batch() gathers whole frames as rows of (N, C*H*W). With a shift, each
-        # frame's edges are repeated `shift` pixels out once here, not in every batch, so that
+                nav.append(np.concatenate([part["source_obs"] for part in parts])[perm])
+            is_val.append(np.isin(label["episode"], val_episodes))
+            offset += len(perm)
+        order = np.concatenate(order)
+        size = self.env_config.image_size + 2 * self.shift
+        frame_gb = len(order) * {"depth": 1, "rgb": 3, "rgbd": 4}[self.sensor] * size * size / 1e9
+        # With a shift, each frame's edges are repeated `shift` pixels out once, not in every batch, so that
         # batch() crops each sample's window from the frames it gathers.
-        frames = np.concatenate(frames).transpose(0, 3, 1, 2)
-        if self.shift:
-            frames = np.pad(frames, ((0, 0), (0, 0), (self.shift,) * 2, (self.shift,) * 2), mode="edge")
-        self.frames = torch.from_numpy(np.ascontiguousarray(frames))
+        self.store = FrameStore(folders, self.sensor, order, pad=self.shift,
+                                in_memory=self.max_memory_gb is None or frame_gb <= self.max_memory_gb)
         self.stack = torch.from_numpy(np.concatenate(stacks))
         self.logits, self.value = torch.from_numpy(np.concatenate(logits)), torch.from_numpy(np.concatenate(values))
         self.seen, self.relabel = torch.from_numpy(np.concatenate(seen)), torch.from_numpy(np.concatenate(relabel))
@@ -188,8 +197,13 @@ class TransferDataModule(L.LightningDataModule):
         self.train_rows = torch.from_numpy(np.flatnonzero(~val))
         self.val_rows = torch.from_numpy(np.flatnonzero(val))
         self.load_seconds = time.perf_counter() - t0
-        self.frame_bytes = self.frames.numel()
+        self.frame_bytes = self.store.frame_bytes
         self.loaded = True
+
+    @property
+    def frames(self) -> torch.Tensor | None:
+        """The frames as one (N, C, H, W) tensor where they are held in memory (padded for a shift), else None."""
+        return self.store.frames
 
     def batch(self, rows: torch.Tensor, generator: torch.Generator | None = None
               ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
@@ -197,10 +211,8 @@ class TransferDataModule(L.LightningDataModule):
         the source's depth grid, or None). With a `generator` (training batches of a shift), each
         sample's frame stack is moved whole by its own (dy, dx) in [-shift, shift]^2, the edge rows
         and columns repeated into the gap: DrQ's random shift, in integers (uint8 frames stay exact)."""
-        # index_select on (N, C*H*W) rows copies whole frames: 2x faster than indexing the 4-D tensor
-        # with a 2-D index (RGB-D batch of 256: 5.9 against 12.4 ms, 17-19 % of a training step before).
-        n, c, h, w = self.frames.shape
-        obs = torch.index_select(self.frames.view(n, -1), 0, self.stack[rows].flatten())
+        obs = self.store.gather(self.stack[rows].flatten())
+        _, c, h, w = obs.shape
         obs = obs.view(len(rows), self.frame_stack * c, h, w)  # (B, k*C, H, W), oldest frame first
         pad, (h, w) = self.shift, (h - 2 * self.shift, w - 2 * self.shift)  # the frames' padding, the env's size
         if generator is None:

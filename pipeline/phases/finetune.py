@@ -18,26 +18,16 @@ from torch.nn import functional as F
 
 from dronekt.pipeline.agents.checkpoints import load_agent, pretrained_run
 from dronekt.pipeline.agents.policies import logits_and_value
-from dronekt.pipeline.config import (
-    FINETUNE_OVERRIDES,
-    SENSORS,
-    PPOConfig,
-    check_count,
-    check_number,
-    check_seed,
-    env_config,
-    ppo_config,
-)
+from dronekt.pipeline.checks import check_seed, with_changes
+from dronekt.pipeline.config import FINETUNE_OVERRIDES, SENSORS, PPOConfig, env_config, ppo_config
 from dronekt.pipeline.data.dataset import Dataset, dataset_source
-from dronekt.pipeline.errors import ConfigError, RunError
+from dronekt.pipeline.errors import RunError
+from dronekt.pipeline.methods import Aids
 from dronekt.pipeline.phases.ppo import RunResult, train
 from dronekt.pipeline.runinfo import CHECKPOINT, sum_or_none, write_json
 
+
 # finetune's keyword arguments that a run's config.json records (where set), for `dronekt repeat`
-AID_SETTINGS = ("critic_warmup", "distill", "distill_iterations", "distill_gap_weight", "anneal", "actor_ramp",
-                "source_critic")
-
-
 def iterations_done(model) -> int:
     """Rollouts collected so far, the one about to train included; counted from the step count, which
     a resumed run restores from its checkpoint, so the aids' schedules go on where they were."""
@@ -335,52 +325,37 @@ def pretrained_source(pre: dict[str, Any]):
 
 def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig | None = None,
              sensor: str | None = None, progress_bar: bool = False, callbacks=None, device: str = "auto",
-             overwrite: bool = False, critic_warmup: int = 0, distill: float = 0.0,
-             distill_iterations: int = 10, distill_gap_weight: float = 1.0, anneal: int = 0,
-             actor_ramp: int = 0, source_critic: bool = False, resume: bool = False) -> RunResult:
-    """Phase 3 from a Phase 2 run folder. `critic_warmup` N > 0 freezes the actor for the first N
-    iterations (CriticWarmup); `distill` W > 0 adds the KL to the source, weighed W at first and
-    0 after `distill_iterations`, on the states that hide the target weighed `distill_gap_weight`
-    (Distillation); `anneal` N > 0 takes a sharpened policy's
-    temperature back to 1 over the first N iterations (Anneal); `actor_ramp` N > 0 damps the actor's
-    first N updates after the warm-up (ActorRamp); `source_critic` takes PPO's advantages from a critic
-    on the source's view (SourceCritic). 0 and False for all five, the default, is the paper's
-    fine-tuning.
+             overwrite: bool = False, aids: Aids | None = None, resume: bool = False, **changes: Any) -> RunResult:
+    """Phase 3 from a Phase 2 run folder. `aids` (methods.Aids; default none, the paper's fine-tuning), with
+    `changes` to its fields (e.g. `critic_warmup=2`): `critic_warmup` N > 0 freezes the actor for the first N
+    iterations (CriticWarmup); `distill` W > 0 adds the KL to the source, weighed W at first and 0 after
+    `distill_iterations`, on the states that hide the target weighed `distill_gap_weight` (Distillation);
+    `anneal` N > 0 takes a sharpened policy's temperature back to 1 over the first N iterations (Anneal);
+    `actor_ramp` N > 0 damps the actor's first N updates after the warm-up (ActorRamp); `source_critic` takes
+    PPO's advantages from a critic on the source's view (SourceCritic).
     `resume` continues a killed run in `out` from its checkpoint (train's `resume`)."""
     check_seed("finetune seed", seed)
-    check_count("finetune critic_warmup", critic_warmup, zero=True)
-    check_number("finetune distill", distill, zero=True)
-    check_count("finetune distill_iterations", distill_iterations)
-    check_number("finetune distill_gap_weight", distill_gap_weight, zero=True)
-    if distill_gap_weight != 1 and not distill:
-        raise ConfigError(f"finetune distill_gap_weight {distill_gap_weight} weighs the distillation term, "
-                          "which is off (distill 0): give distill > 0 too")
-    check_count("finetune anneal", anneal, zero=True)
-    check_count("finetune actor_ramp", actor_ramp, zero=True)
+    a = with_changes(aids or Aids(), changes, "finetune")
     model, meta, pre = pretrained_run(pretrained, sensor)
     if sensor is not None and SENSORS[sensor] != meta["task"]:
         raise RunError(f"{pretrained}: a checkpoint of task {meta['task']}, not {SENSORS[sensor]}")
     cfg = env_config(meta["env_config"])
     ppo = ppo or ppo_config("default", **FINETUNE_OVERRIDES)
-    aids = [CriticWarmup(critic_warmup)] if critic_warmup else []
-    if actor_ramp:  # before Anneal: it damps an update before the head is rescaled for the next rollout
-        aids.append(ActorRamp(actor_ramp, after=critic_warmup))
-    if distill:
-        aids.append(Distillation(pretrained_source(pre), distill, distill_iterations, pre.get("temperature", 1.0),
-                                 distill_gap_weight))
-    if anneal:
-        aids.append(Anneal(pre.get("temperature", 1.0), anneal))
-    if source_critic:
+    aids = [CriticWarmup(a.critic_warmup)] if a.critic_warmup else []
+    if a.actor_ramp:  # before Anneal: it damps an update before the head is rescaled for the next rollout
+        aids.append(ActorRamp(a.actor_ramp, after=a.critic_warmup))
+    if a.distill:
+        aids.append(Distillation(pretrained_source(pre), a.distill, a.distill_iterations,
+                                 pre.get("temperature", 1.0), a.distill_gap_weight))
+    if a.anneal:
+        aids.append(Anneal(pre.get("temperature", 1.0), a.anneal))
+    if a.source_critic:
         aids.append(SourceCritic(pretrained_source(pre), out))
-    settings = {"critic_warmup": critic_warmup, "distill": distill, "distill_iterations": distill_iterations,
-                **({"distill_gap_weight": distill_gap_weight} if distill_gap_weight != 1 else {}),
-                # recorded where used: older checkpoints still resume
-                **({"anneal": anneal} if anneal else {}), **({"actor_ramp": actor_ramp} if actor_ramp else {}),
-                **({"source_critic": True} if source_critic else {})}
+    settings = a.recorded()
     result = train(meta["task"], seed, out, cfg, ppo, arch=meta["arch"], init_from=model, progress_bar=progress_bar,
                    extra_config={"phase": "finetune", "pretrained": str(pretrained), **settings},
                    callbacks=[*aids, *(callbacks or [])], device=device, overwrite=overwrite,
-                   source_view=bool(distill or source_critic), resume=resume, trained_from=str(pretrained))
+                   source_view=bool(a.distill or a.source_critic), resume=resume, trained_from=str(pretrained))
     s = result.summary
     for aid in aids:
         if isinstance(aid, Distillation):

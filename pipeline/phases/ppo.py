@@ -22,14 +22,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMoni
 
 from dronekt.pipeline.agents.checkpoints import resolve_device, save_agent
 from dronekt.pipeline.agents.policies import policy_logits, policy_spec, sample_action
-from dronekt.pipeline.config import (
-    EnvConfig,
-    PPOConfig,
-    check_count,
-    check_seed,
-    check_temperature,
-    env_config,
-)
+from dronekt.pipeline.checks import check_count, check_seed, check_temperature
+from dronekt.pipeline.config import EnvConfig, PPOConfig, env_config
 from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.runinfo import (
     CHECKPOINT,

@@ -17,18 +17,8 @@ import torch
 
 from dronekt.pipeline.agents.checkpoints import pretrained_run, save_agent
 from dronekt.pipeline.agents.policies import sharpen
-from dronekt.pipeline.config import (
-    MAX_FRAME_STACK,
-    SENSORS,
-    WORKERS,
-    EnvConfig,
-    PretrainConfig,
-    check_count,
-    check_seed,
-    env_config,
-    with_changes,
-    world_diff,
-)
+from dronekt.pipeline.checks import check_count, check_seed, with_changes
+from dronekt.pipeline.config import MAX_FRAME_STACK, SENSORS, WORKERS, EnvConfig, PretrainConfig, env_config, world_diff
 from dronekt.pipeline.data.dataset import dataset_source
 from dronekt.pipeline.errors import ConfigError, DatasetError, RunError
 from dronekt.pipeline.phases.datamodule import TransferDataModule, check_sensor
@@ -150,7 +140,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     t0, cpu0 = time.perf_counter(), cpu_seconds()
     dm = TransferDataModule(dataset, sensor, batch_size=settings.batch_size, seed=seed, frame_stack=frame_stack,
                             gap_weight=settings.gap_weight, gap_labels=settings.gap_labels, shift=settings.shift,
-                            depth_grid=settings.depth_aux > 0)
+                            depth_grid=settings.depth_aux > 0, max_memory_gb=settings.max_memory_gb)
     cfg = _world(dm, env_cfg)
     earlier = check_round0(round0, dm, seed) if round0 is not None else {}
     source = dataset_source(dm.datasets[0]) if settings.rounds else None

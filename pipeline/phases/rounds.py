@@ -73,7 +73,7 @@ def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: Pretrain
                              beta) if record is None else Path(record["dataset"]))
     dm = TransferDataModule([*dm.paths, flown.root], dm.sensor, batch_size=dm.batch_size, seed=seed,
                             frame_stack=dm.frame_stack, gap_weight=dm.gap_weight, gap_labels=dm.gap_labels,
-                            shift=dm.shift, depth_grid=dm.depth_grid)
+                            shift=dm.shift, depth_grid=dm.depth_grid, max_memory_gb=dm.max_memory_gb)
     if record is not None:
         return dm, record
     run.save(0)
