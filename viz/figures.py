@@ -99,9 +99,11 @@ def fig3_transfer(runs, folder: Path, title: str = "Fig. 3: from scratch against
         ax.set_xlabel("env steps (thousands, log)")
     axes[0][0].set_ylabel("success per iteration (%), EMA 0.3")
     handles = {label: h for ax in axes[0] for h, label in zip(*ax.get_legend_handles_labels())}
-    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=2, fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.12, 1, 1))  # the legend below the panels, off the curves
-    fig.savefig(folder / name)
+    # below the panels (the saved picture grows to hold it); one column under a single panel
+    fig.tight_layout()
+    fig.legend(handles.values(), handles.keys(), loc="upper center", bbox_to_anchor=(0.5, 0.0),
+               ncol=min(2, len(present)), fontsize=8, frameon=False)
+    fig.savefig(folder / name, bbox_inches="tight")  # the legend inside the picture, however many panels
     plt.close(fig)
     return [f"## {title}", "", "One line per seed. The transfer's curve starts after its dataset (the thick "
             "segment on the axis: the env steps of Phase 1 and of any relabel rounds); what it saves is the "
@@ -141,9 +143,11 @@ def fig4_seconds(runs, folder: Path) -> list[str]:
         ax.margins(y=0.2)
     axes[0][0].set_ylabel("wall seconds, mean of converged seeds")
     handles = {label: h for ax in axes[0] for h, label in zip(*ax.get_legend_handles_labels())}
-    fig.legend(handles.values(), handles.keys(), loc="lower center", ncol=2, fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.12, 1, 1))
-    fig.savefig(folder / "fig4_seconds.png")
+    # below the panels (the saved picture grows to hold it); one column under a single panel
+    fig.tight_layout()
+    fig.legend(handles.values(), handles.keys(), loc="upper center", bbox_to_anchor=(0.5, 0.0),
+               ncol=min(2, len(present)), fontsize=8, frameon=False)
+    fig.savefig(folder / "fig4_seconds.png", bbox_inches="tight")
     plt.close(fig)
     return [f"## {title}", "", "Mean wall seconds of the converged seeds, each transfer method stacked by phase; "
             "under each bar the CPU its runs ran on, above it its total and its reduction against PPO from scratch "
