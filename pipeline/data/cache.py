@@ -82,25 +82,21 @@ def clean(ds: Dataset) -> list[Path]:
 class FrameStore:
     """The frames of one image view over several decoded shards, in one row order (`order`: row r is frame
     order[r] of the shards' frames end to end), padded by `pad` pixels with their edges repeated (Phase
-    2's random shift). `in_memory`: held as one tensor; else each batch reads its frames from the files."""
+    2's random shift). Held as one tensor where the padded frames take at most `max_gb` (None: always),
+    else each batch reads its frames from the files."""
 
-    def __init__(self, folders: list[Path], view: str, order: np.ndarray, pad: int = 0, in_memory: bool = True):
-        self.view, self.pad, self.in_memory = view, pad, in_memory
+    def __init__(self, folders: list[Path], view: str, order: np.ndarray, pad: int = 0, max_gb: float | None = None):
+        self.view, self.pad = view, pad
         self.files = [[folder / f"{name}.npy" for name in CHANNELS[view]] for folder in folders]
-        counts, shapes = [], []
-        for parts in self.files:
-            heads = [_header(p) for p in parts]
-            counts.append(heads[0][1][0])
-            shapes.append((sum(h[1][1] for h in heads), *heads[0][1][2:]))
-        self.c, self.h, self.w = shapes[0]
-        self.starts = np.concatenate([[0], np.cumsum(counts)])
+        self.heads = [[_header(p) for p in parts] for parts in self.files]  # (data offset, shape) of each file
+        self.c = sum(shape[1] for _, shape in self.heads[0])
+        self.h, self.w = self.heads[0][0][1][2:]
+        self.starts = np.concatenate([[0], np.cumsum([heads[0][1][0] for heads in self.heads])])
         self.order = np.asarray(order, dtype=np.int64)
         self.frame_bytes = len(self.order) * self.c * (self.h + 2 * pad) * (self.w + 2 * pad)
-        self.frames = None
-        if in_memory:
-            self.frames = torch.from_numpy(self._held())
-        else:
-            self._handles = [[(os.open(p, os.O_RDONLY), _header(p)) for p in parts] for parts in self.files]
+        self.in_memory = max_gb is None or self.frame_bytes <= max_gb * 1e9
+        self.frames = torch.from_numpy(self._held()) if self.in_memory else None
+        self._handles = [] if self.in_memory else [[os.open(p, os.O_RDONLY) for p in parts] for parts in self.files]
 
     def __len__(self) -> int:
         return len(self.order)
@@ -143,7 +139,7 @@ class FrameStore:
         part = np.searchsorted(self.starts, unique, side="right") - 1
         for i, (k, local) in enumerate(zip(part, unique - self.starts[part])):
             c0 = 0
-            for fd, (offset, shape) in self._handles[k]:
+            for fd, (offset, shape) in zip(self._handles[k], self.heads[k]):
                 size = shape[1] * self.h * self.w
                 data = os.pread(fd, size, offset + int(local) * size)
                 if len(data) != size:
@@ -155,7 +151,7 @@ class FrameStore:
 
     def close(self) -> None:
         for parts in getattr(self, "_handles", []):
-            for fd, _ in parts:
+            for fd in parts:
                 os.close(fd)
         self._handles = []
 

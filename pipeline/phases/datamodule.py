@@ -173,23 +173,20 @@ class TransferDataModule(L.LightningDataModule):
                 nav.append(np.concatenate([part["source_obs"] for part in parts])[perm])
             is_val.append(np.isin(label["episode"], val_episodes))
             offset += len(perm)
-        order = np.concatenate(order)
-        size = self.env_config.image_size + 2 * self.shift
-        frame_gb = len(order) * {"depth": 1, "rgb": 3, "rgbd": 4}[self.sensor] * size * size / 1e9
         # With a shift, each frame's edges are repeated `shift` pixels out once, not in every batch, so that
         # batch() crops each sample's window from the frames it gathers.
-        self.store = FrameStore(folders, self.sensor, order, pad=self.shift,
-                                in_memory=self.max_memory_gb is None or frame_gb <= self.max_memory_gb)
+        self.store = FrameStore(folders, self.sensor, np.concatenate(order), pad=self.shift, max_gb=self.max_memory_gb)
         self.stack = torch.from_numpy(np.concatenate(stacks))
         self.logits, self.value = torch.from_numpy(np.concatenate(logits)), torch.from_numpy(np.concatenate(values))
         self.seen, self.relabel = torch.from_numpy(np.concatenate(seen)), torch.from_numpy(np.concatenate(relabel))
         self.weight = torch.where(self.relabel & ~self.seen, self.gap_weight, 1.0).float()
+        nav = np.concatenate(nav) if nav else None
         # the source's view opens with its depth grid over [0, 1] (views.nav_view)
-        self.grid = torch.from_numpy(np.concatenate(nav)[:, :math.prod(NAV_GRID)]) if self.depth_grid else None
+        self.grid = torch.from_numpy(nav[:, :math.prod(NAV_GRID)]) if self.depth_grid else None
         if self.gap_labels != "source":
             hidden = ~self.seen
             source, _ = load_agent(dataset_source(self.datasets[0]))
-            views = np.concatenate(nav)[hidden.numpy()]
+            views = nav[hidden.numpy()]
             labels = (marginal_logits(source, views, self.logits[hidden].numpy()) if self.gap_labels == "marginal"
                       else search_logits(source, views))
             self.logits[hidden] = torch.from_numpy(labels)
