@@ -64,7 +64,7 @@ if not any(isinstance(f, _OldNames) for f in sys.meta_path):
 # The Python API (dronekt.pipeline.api), the settings it takes and the architecture registry, loaded on
 # first use so that `import dronekt` stays light (no torch, no simulator).
 _LAZY = {"DroneEnv": "dronekt.pipeline.sim.env", "register_architecture": "dronekt.pipeline.agents.policies",
-         "Aids": "dronekt.pipeline.methods",
+         **{name: "dronekt.pipeline.aids" for name in ("PretrainAids", "Rounds", "FinetuneAids")},
          **{name: "dronekt.pipeline.api" for name in ("collect", "pretrain", "finetune", "evaluate", "CollectResult",
                                                       "PretrainResult", "FinetuneResult", "EvaluateResult")},
          **{name: "dronekt.pipeline.config" for name in ("CollectConfig", "PretrainConfig", "PPOConfig", "EnvConfig")}}

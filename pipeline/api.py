@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dronekt.pipeline.aids import FinetuneAids
 from dronekt.pipeline.config import FINETUNE_OVERRIDES, WORKERS, CollectConfig, PPOConfig, PretrainConfig, ppo_config
-from dronekt.pipeline.methods import Aids
 
 
 @dataclass(frozen=True)
@@ -85,9 +85,9 @@ def pretrain(dataset: str | Path | list[str | Path], sensor: str, out: str | Pat
 
 
 def finetune(pretrained: str | Path, out: str | Path, settings: PPOConfig | None = None, *, seed: int = 0,
-             aids: Aids | None = None, resume: bool = False) -> FinetuneResult:
+             aids: FinetuneAids | None = None, resume: bool = False) -> FinetuneResult:
     """Phase 3: PPO from a Phase 2 run folder until the stopping rule (settings: the fine-tuning's PPOConfig,
-    by default the paper's PPO with FINETUNE_OVERRIDES; aids: methods.Aids, by default none, the paper's)."""
+    by default the paper's PPO with FINETUNE_OVERRIDES; aids: aids.FinetuneAids, by default none, the paper's)."""
     from dronekt.pipeline.phases.finetune import finetune as run
 
     s = run(pretrained, seed, out, settings or ppo_config(**FINETUNE_OVERRIDES), aids=aids, resume=resume).summary

@@ -55,29 +55,36 @@ def check_fraction(name: str, value: Any) -> Any:
 
 
 def with_changes(settings: Any, changes: dict[str, Any], what: str) -> Any:
-    """`settings` (a frozen settings dataclass) with `changes` to its fields, which it checks itself;
-    a name it does not have is refused, naming `what` was asked and the fields there are."""
+    """`settings` (a frozen settings dataclass) with `changes` to its fields, which it checks itself. A field
+    that is itself a settings dataclass takes an instance, or a dict of changes to its own fields; a name it
+    does not have is refused, naming `what` was asked and the fields there are."""
     names = [f.name for f in dataclasses.fields(settings)]
     unknown = sorted(set(changes) - set(names))
     if unknown:
         raise ConfigError(f"{what}: unknown setting(s) {unknown}; {type(settings).__name__} has {names}")
-    return dataclasses.replace(settings, **changes)
+    merged = {}
+    for name, value in changes.items():
+        inner = getattr(settings, name)
+        if dataclasses.is_dataclass(inner) and isinstance(value, dict):
+            value = with_changes(inner, value, f"{what} {name}")
+        merged[name] = value
+    return dataclasses.replace(settings, **merged)
 
 
-GAP_LABELS = ("source", "marginal", "search")  # PretrainConfig.gap_labels
+GAP_LABELS = ("source", "marginal", "search")  # PretrainAids.gap_labels
 
 
 def check_shift(value: Any) -> int:
     """`value` if it is a shift of Phase 2's images that fits them (0 to 16 pixels), else a ValueError naming it."""
     if not isinstance(value, int) or isinstance(value, bool) or not 0 <= value <= 16:
-        raise ConfigError(f"pretrain shift must be an integer from 0 to 16 pixels, got {value!r}")
+        raise ConfigError(f"pretrain aids.shift must be an integer from 0 to 16 pixels, got {value!r}")
     return value
 
 
 def check_gap_labels(value: Any) -> str:
     """`value` if it is one of GAP_LABELS, else a ValueError naming it."""
     if value not in GAP_LABELS:
-        raise ConfigError(f"pretrain gap_labels must be one of {list(GAP_LABELS)}, got {value!r}")
+        raise ConfigError(f"pretrain aids.gap_labels must be one of {list(GAP_LABELS)}, got {value!r}")
     return value
 
 

@@ -8,15 +8,8 @@ import os
 from dataclasses import dataclass
 from typing import Any, Literal
 
-from dronekt.pipeline.checks import (
-    check_count,
-    check_fraction,
-    check_gap_labels,
-    check_number,
-    check_rate,
-    check_shift,
-    check_temperature,
-)
+from dronekt.pipeline.aids import PretrainAids, Rounds
+from dronekt.pipeline.checks import check_count, check_fraction, check_number, check_rate, with_changes
 from dronekt.pipeline.errors import ConfigError
 
 # The paper's tasks and the view each observes: target navigation (the source) and target search
@@ -258,93 +251,74 @@ class PPOConfig:
 # each kept resetting the paper's rule, which counts any fall), zero-shot 68 % against 66 %.
 MIN_DELTA = 0.02
 
-# Phase 2's learning rate (fit.PretrainModule): "constant" is the paper's Adam at 5e-4 under patience 30;
-# "cosine" (the dagger method's) warms up to LEARNING_RATE (the paper's alpha) over WARMUP_EPOCHS and
-# anneals it to 0 at SCHEDULE_EPOCHS, where the fit ends (nothing can change at rate 0). A peak of 2e-3 over
-# 30 epochs under-fitted RGB-D seed 2 (57 % zero-shot); measured in reports/lab/phase2.md.
-LR_SCHEDULES = ("constant", "cosine")
 # A target network: a registered name (policies.ARCHITECTURES: "nature_cnn", "impala") or the import path
 # "package.module:Class" of any SB3 BaseFeaturesExtractor (policies.architecture resolves it).
 Arch = str
-LEARNING_RATE, WARMUP_EPOCHS, SCHEDULE_EPOCHS = 5e-4, 1, 60
+LEARNING_RATE = 5e-4  # the paper's alpha: Adam's rate in Phase 2
 
 
 @dataclass(frozen=True)
 class PretrainConfig:
-    """Phase 2's settings (`pretrain`), as its config.json records them: the fit (the paper's Adam,
-    MSE losses and early stopping, with the learning-rate schedule), the saved policy's temperature,
-    the relabel rounds beyond the paper (0: the paper's Phase 2) and the evaluation after it."""
+    """Phase 2's settings (`pretrain`): the paper's fit (Adam, MSE losses, early stopping), the machine it runs
+    on and the evaluation after it; then what goes beyond the paper, each group its own dataclass (aids.py):
+    `aids` to the fit and the relabel `rounds` after it, all off by default. config.json records them flat
+    (`to_dict`, `from_dict`), under the names runs have always recorded."""
 
     # the target's network: nature_cnn, impala (IMPALA's deeper residual CNN), or package.module:Class
     arch: Arch = "nature_cnn"
     max_epochs: int = 1000  # upper bound on the fit's epochs (early stopping ends it first)
     patience: int = 30  # the paper's early stopping on the validation loss
     min_delta: float = 0.0  # the least fall of the validation loss that resets the patience (0: any, the paper's)
-    learning_rate: float = LEARNING_RATE  # Adam's peak rate (the paper's alpha)
+    learning_rate: float = LEARNING_RATE  # Adam's (peak) rate, the paper's alpha
     batch_size: int = 256  # samples per minibatch
     # "auto": bfloat16 autocast where the device computes in it natively (a CUDA GPU that supports it, a CPU
     # with AVX512-BF16 or AMX: 2.4x faster there), else float32, since a CPU without them emulates bfloat16
     # 9-15x slower than float32 (reports/lab/phase2.md, "Precision"). Or either by name.
     precision: Literal["auto", "bf16-mixed", "32-true"] = "auto"
-    temperature: float = 1.0  # the saved policy samples from softmax(logits / T)
-    lr_schedule: Literal["constant", "cosine"] = "constant"  # constant: the paper's Adam; cosine: warm up, anneal to 0
-    warmup_epochs: int = WARMUP_EPOCHS  # cosine: epochs of linear warm-up to the peak rate
-    schedule_epochs: int = SCHEDULE_EPOCHS  # cosine: the epoch where the rate reaches 0 and the fit ends
     accelerator: Literal["auto", "cpu", "gpu", "cuda"] = "auto"  # Lightning's: a GPU where there is one
     # The frames in memory if they take at most this many GB, else read from disk per batch (the same batches):
     # Phase 2's memory then no longer grows with the dataset's frames (data.cache). None: always in memory
     max_memory_gb: float | None = None
-    rounds: int = 0  # relabel rounds (DAgger) after the fit
-    round_episodes: int = 100  # episodes the target agent flies in each relabel round
-    round_epochs: int = 10  # each round's cosine schedule (lr_schedule cosine; constant: early stopping per round)
-    round_beta: float = 0.0  # the chance that a round's step is flown by the source (CollectConfig.beta)
-    # Round k's chance is round_beta x round_beta_decay^(k-1): both at p give Ross et al.'s beta_i = p^(i-1),
-    # round 0 being their first, expert-only iteration; 1 keeps one beta for every round
-    round_beta_decay: float = 1.0
-    gap_weight: float = 1.0  # policy-loss weight of relabelled states whose frames never show the target
-    # The policy labels of states whose frames never show the target: the source's own ("source"),
-    # ("marginal") its action distribution averaged over the target's bearing, which the student cannot see,
-    # or ("search") the source's with the target put a quarter turn to the left (SEARCH_BEARING): one
-    # sweep that the student's frames can tell, round the obstacles the source sees
-    gap_labels: Literal["source", "marginal", "search"] = "source"
-    # Training images moved by up to this many pixels each way, the edge rows repeated (DrQ's random
-    # shift, Kostrikov et al. 2020), a new shift per sample and batch; 0 is the paper's fit
-    shift: int = 0
-    # Weight of an auxiliary loss beyond the paper: the actor's features predict the source's coarse depth
-    # grid (its privileged view of the obstacles), as Mirowski et al. 2017 predict depth from RGB; 0 is none
-    depth_aux: float = 0.0
     eval_episodes: int = 100  # the pre-trained agent's success rate (Table 5); 0: none
+    aids: PretrainAids = PretrainAids()  # beyond the paper: the fit's aids (off: the paper's fit)
+    rounds: Rounds = Rounds()  # beyond the paper: relabel rounds after the fit (count 0: the paper's Phase 2)
 
     def __post_init__(self) -> None:
         if not isinstance(self.arch, str) or not self.arch:
             raise ConfigError(f"pretrain arch must be a registered architecture's name or package.module:Class, "
                               f"got {self.arch!r}")
-        check_temperature("pretrain temperature", self.temperature)
         check_rate("pretrain learning_rate", self.learning_rate)
         check_number("pretrain min_delta", self.min_delta, zero=True)
-        check_number("pretrain gap_weight", self.gap_weight, zero=True)
-        check_fraction("pretrain round_beta", self.round_beta)
-        check_fraction("pretrain round_beta_decay", self.round_beta_decay)
-        check_number("pretrain depth_aux", self.depth_aux, zero=True)
         if self.max_memory_gb is not None:
             check_number("pretrain max_memory_gb", self.max_memory_gb)
-        for name in ("max_epochs", "batch_size", "patience", "schedule_epochs", "round_episodes", "round_epochs"):
+        for name in ("max_epochs", "batch_size", "patience"):
             check_count(f"pretrain {name}", getattr(self, name))
-        if not isinstance(self.rounds, int) or isinstance(self.rounds, bool) or not 0 <= self.rounds <= 9:
-            raise ConfigError(f"pretrain rounds must be an integer from 0 to 9, got {self.rounds!r}")
-        limit = min(self.schedule_epochs, self.round_epochs)
-        if not isinstance(self.warmup_epochs, int) or not 0 <= self.warmup_epochs < limit:
-            raise ConfigError(f"pretrain warmup_epochs must be an integer below schedule_epochs and round_epochs "
-                              f"({limit}), got {self.warmup_epochs!r}")
-        check_gap_labels(self.gap_labels)
-        check_shift(self.shift)
-        if self.lr_schedule not in LR_SCHEDULES:
-            raise ConfigError(f"unknown lr_schedule {self.lr_schedule!r}; choose from {list(LR_SCHEDULES)}")
         if not isinstance(self.eval_episodes, int) or self.eval_episodes < 0:
             raise ConfigError(f"pretrain eval_episodes must be a non-negative integer, got {self.eval_episodes!r}")
+        for name, kind in (("aids", PretrainAids), ("rounds", Rounds)):
+            if not isinstance(getattr(self, name), kind):
+                raise ConfigError(f"pretrain {name} must be a {kind.__name__}, got {getattr(self, name)!r}")
+        limit = min(self.aids.schedule_epochs, self.rounds.epochs)
+        if self.aids.warmup_epochs >= limit:
+            raise ConfigError(f"pretrain aids.warmup_epochs must be below aids.schedule_epochs and rounds.epochs "
+                              f"({limit}), got {self.aids.warmup_epochs!r}")
 
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """The settings as config.json records them: one flat dict, the rounds' under their recorded names."""
+        flat = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("aids", "rounds")}
+        return {**flat, **dataclasses.asdict(self.aids),
+                **{Rounds.RECORDED[k]: v for k, v in dataclasses.asdict(self.rounds).items()}}
+
+    @classmethod
+    def from_dict(cls, recorded: dict[str, Any]) -> PretrainConfig:
+        """The settings a config.json records (`to_dict`); a setting it does not name (a run recorded before
+        that setting was) takes its default, and keys that are no setting (the run's dataset, seed) are left."""
+        names = {f.name for f in dataclasses.fields(cls)} - {"aids", "rounds"}
+        aids = {f.name for f in dataclasses.fields(PretrainAids)}
+        rounds = {v: k for k, v in Rounds.RECORDED.items()}
+        return cls(**{k: v for k, v in recorded.items() if k in names},
+                   aids=PretrainAids(**{k: v for k, v in recorded.items() if k in aids}),
+                   rounds=Rounds(**{rounds[k]: v for k, v in recorded.items() if k in rounds}))
 
 
 # Phase 1 writes a shard per EPISODES_PER_SHARD episodes; a relabel round k of a seed flies the
@@ -400,7 +374,7 @@ PRESETS: dict[str, Preset] = {
     "tiny": Preset(EnvConfig(room_size=4.0, n_pillars=1, n_distractors=0, n_partitions=0, min_start_distance=1.2,
                              max_steps=40),
                    ppo=dict(n_envs=1, n_steps=128, batch_size=64, n_epochs=2, max_steps=256),
-                   pretrain=dict(max_epochs=2, eval_episodes=2, round_episodes=3, round_epochs=2)),
+                   pretrain=dict(max_epochs=2, eval_episodes=2, rounds=dict(episodes=3, epochs=2))),
     "default": Preset(EnvConfig()),
     # The difficulty ladder (reports/lab/ladder.md): what makes search hard for PPO from scratch (a larger
     # room, the target farther from the start, more pillars and distractors, partitions that hide
@@ -437,10 +411,10 @@ def ppo_config(name: str = "default", **overrides: Any) -> PPOConfig:
 def pretrain_config(name: str = "default", **method: Any) -> PretrainConfig:
     """Phase 2's settings under a preset, over a method's (`method`, e.g. methods.DAGGER's rounds): the preset
     wins, so that the tiny world's grid keeps its rounds tiny."""
-    return PretrainConfig(**{**method, **preset(name).pretrain})
+    return with_changes(with_changes(PretrainConfig(), method, "pretrain"), preset(name).pretrain, f"preset {name}")
 
 
 __all__ = ["CollectConfig", "EPISODES_PER_SHARD", "ROUND_SEEDS", "ENV_IDS", "LADDER", "SOURCE_SUCCESS_THRESHOLD",
-           "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "PretrainConfig", "MIN_DELTA", "LR_SCHEDULES",
-           "LEARNING_RATE", "WARMUP_EPOCHS", "SCHEDULE_EPOCHS", "PRESETS", "Preset", "env_config", "ppo_config",
+           "WORKERS", "SENSORS", "TASKS", "EnvConfig", "PPOConfig", "PretrainConfig", "MIN_DELTA",
+           "LEARNING_RATE", "PRESETS", "Preset", "env_config", "ppo_config",
            "preset", "pretrain_config", "recorded_world"]

@@ -1,7 +1,7 @@
 """The transfer methods of the benchmark grid, each one named object: its Phase 2 settings (changes to
-PretrainConfig, whose defaults are the paper's) and its Phase 3 aids (finetune's keyword arguments),
-for every sensor and per sensor. `proposed` is the paper's method and changes nothing; `dagger` goes
-beyond it with the options that measured best (docs/method.md, reports/lab/dagger.md)."""
+PretrainConfig, whose defaults are the paper's, its `aids` and `rounds` among them) and its Phase 3 aids
+(aids.FinetuneAids' fields), for every sensor and per sensor. `proposed` is the paper's method and changes
+nothing; `dagger` goes beyond it with the options that measured best (docs/method.md, reports/lab/dagger.md)."""
 
 from __future__ import annotations
 
@@ -9,54 +9,10 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-from dronekt.pipeline.checks import check_count, check_number
+from dronekt.pipeline.aids import FinetuneAids
+from dronekt.pipeline.checks import with_changes
 from dronekt.pipeline.config import MIN_DELTA, SENSORS, PretrainConfig
 from dronekt.pipeline.errors import ConfigError
-
-
-@dataclass(frozen=True)
-class Aids:
-    """Phase 3's aids beyond the paper's PPO (`finetune --aids.NAME`), defined once for the command line,
-    `finetune` and the methods. Each is off by default: all off is the paper's fine-tuning."""
-
-    critic_warmup: int = 0
-    """freeze the actor for the first N iterations while the critic learns (CriticWarmup)"""
-    distill: float = 0.0
-    """weight of the KL to the source's actions inside PPO's loss at the first update (Distillation)"""
-    distill_iterations: int = 10
-    """updates over which the distillation weight falls linearly to 0"""
-    distill_gap_weight: float = 1.0
-    """weight in the distillation term of the states whose frames never show the target (0: left out)"""
-    anneal: int = 0
-    """take a policy pre-trained at temperature T < 1 back to 1 over the first N iterations (Anneal)"""
-    actor_ramp: int = 0
-    """damp the actor's first N updates after the warm-up to 1/(N+1), 2/(N+1), ... of their step (ActorRamp)"""
-    source_critic: bool = False
-    """PPO's advantages from a critic on the source's view (distance and bearing to the target), started from
-    the source's value network (SourceCritic; False: the paper's camera critic)"""
-
-    def __post_init__(self) -> None:
-        check_count("finetune critic_warmup", self.critic_warmup, zero=True)
-        check_number("finetune distill", self.distill, zero=True)
-        check_count("finetune distill_iterations", self.distill_iterations)
-        check_number("finetune distill_gap_weight", self.distill_gap_weight, zero=True)
-        if self.distill_gap_weight != 1 and not self.distill:
-            raise ConfigError(f"finetune distill_gap_weight {self.distill_gap_weight} weighs the distillation "
-                              "term, which is off (distill 0): give distill > 0 too")
-        check_count("finetune anneal", self.anneal, zero=True)
-        check_count("finetune actor_ramp", self.actor_ramp, zero=True)
-        if not isinstance(self.source_critic, bool):
-            raise ConfigError(f"finetune source_critic must be true or false, got {self.source_critic!r}")
-
-    def recorded(self) -> dict[str, Any]:
-        """The aids as a run's config.json records them: the warm-up and the distillation always, the others
-        where they are on (so that runs recorded before them still resume and are reused)."""
-        return {"critic_warmup": self.critic_warmup, "distill": self.distill,
-                "distill_iterations": self.distill_iterations,
-                **({"distill_gap_weight": self.distill_gap_weight} if self.distill_gap_weight != 1 else {}),
-                **({"anneal": self.anneal} if self.anneal else {}),
-                **({"actor_ramp": self.actor_ramp} if self.actor_ramp else {}),
-                **({"source_critic": True} if self.source_critic else {})}
 
 
 @dataclass(frozen=True)
@@ -71,21 +27,29 @@ class Method:
     by_sensor: dict[str, dict[str, dict[str, Any]]] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        fields = {f.name for f in dataclasses.fields(PretrainConfig)}
         for sensor in (None, *self.by_sensor):
             if sensor is not None and sensor not in SENSORS:
                 raise ConfigError(f"method {self.name}: unknown sensor {sensor!r}; choose from {list(SENSORS)}")
-            unknown = set(self.pretrain_changes(sensor)) - fields
-            unknown |= set(self.aids(sensor)) - {f.name for f in dataclasses.fields(Aids)}
-            if unknown:
-                raise ConfigError(f"method {self.name}: unknown setting(s) {sorted(unknown)}")
+            self.pretrain_settings(sensor)  # each refuses a setting it does not have
+            with_changes(FinetuneAids(), self.aids(sensor), f"method {self.name} finetune")
 
     def pretrain_changes(self, sensor: str | None) -> dict[str, Any]:
-        """Phase 2's settings that differ from the paper's, for `sensor`."""
-        return {**self.pretrain, **self.by_sensor.get(sensor, {}).get("pretrain", {})}
+        """Phase 2's settings that differ from the paper's, for `sensor` (its `aids` and `rounds` merged)."""
+        changes = {k: dict(v) if isinstance(v, dict) else v for k, v in self.pretrain.items()}
+        for name, value in self.by_sensor.get(sensor, {}).get("pretrain", {}).items():
+            changes[name] = {**changes.get(name, {}), **value} if isinstance(value, dict) else value
+        return changes
+
+    def pretrain_settings(self, sensor: str | None, base: PretrainConfig | None = None) -> PretrainConfig:
+        """`base` (default: the paper's PretrainConfig) under this method's changes for `sensor`."""
+        return with_changes(base or PretrainConfig(), self.pretrain_changes(sensor), f"method {self.name} pretrain")
+
+    def flies_rounds(self, sensor: str | None) -> bool:
+        """Whether this method's Phase 2 flies a relabel round for `sensor`."""
+        return self.pretrain_settings(sensor).rounds.count > 0
 
     def aids(self, sensor: str | None) -> dict[str, Any]:
-        """Phase 3's aids for `sensor` that differ from the paper's (Aids' fields)."""
+        """Phase 3's aids for `sensor` that differ from the paper's (FinetuneAids' fields)."""
         return {**self.finetune, **self.by_sensor.get(sensor, {}).get("finetune", {})}
 
 
@@ -101,8 +65,8 @@ PROPOSED = Method("proposed", "the paper's three phases: Phase 2 under early sto
 # cosine to 0 at epoch 60 with a least fall of MIN_DELTA, where the fit ends (reports/lab/phase2.md).
 DAGGER = Method(
     "dagger", "beyond the paper: a cosine fit, relabel rounds, a sharpened policy, a critic warm-up",
-    pretrain=dict(lr_schedule="cosine", min_delta=MIN_DELTA, temperature=0.5, rounds=1, round_episodes=50,
-                  round_epochs=3, gap_weight=0.0),
+    pretrain=dict(min_delta=MIN_DELTA, aids=dict(lr_schedule="cosine", temperature=0.5),
+                  rounds=dict(count=1, episodes=50, epochs=3, gap_weight=0.0)),
     finetune=dict(critic_warmup=2, distill=0.0, distill_iterations=10),
     by_sensor={
         # Shifting RGB's training images by up to 4 pixels lifted its agent from 85 to 90 % before any round
@@ -110,10 +74,10 @@ DAGGER = Method(
         # target take search labels, its round's too (gap weight 1): its agent of seed 1 then met the rule in
         # 5 iterations with 3 of 3 fine-tuning seeds, against 8-11 with the source's labels ("Search labels
         # for the hidden target").
-        "rgb": {"pretrain": dict(shift=4, gap_labels="search", gap_weight=1.0)},
+        "rgb": {"pretrain": dict(aids=dict(shift=4, gap_labels="search"), rounds=dict(gap_weight=1.0))},
         # RGB-D flies no round: its fit already succeeds 92-93 %, and the round's flight and fit cost more
         # seconds than Phase 3 saved (world 3, 3 seeds: "RGB-D without the round").
-        "rgbd": {"pretrain": dict(rounds=0)},
+        "rgbd": {"pretrain": dict(rounds=dict(count=0))},
     })
 # Phase 3's aids per sensor: none. Annealing T back to 1 halved RGB's Phase 3 when its agents started at
 # 64-80 %; from the better teacher (86-90 %) it took 10.75 iterations against 9.75 without (4 seeds).

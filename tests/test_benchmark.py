@@ -250,7 +250,7 @@ def test_a_dagger_cell_counts_its_rounds_and_warms_up_the_critic(tiny_dataset, t
     relabel = json.loads((runs / "dagger" / "pretrain" / "depth" / "s0" / "round-1" / "dataset" /
                           "manifest.json").read_text())
     assert r["method"] == "dagger" and all(r[k] == v for k, v in DAGGER.aids("depth").items())
-    assert [x["round"] for x in r["rounds"]] == list(range(1, DAGGER.pretrain["rounds"] + 1))
+    assert [x["round"] for x in r["rounds"]] == list(range(1, DAGGER.pretrain["rounds"]["count"] + 1))
     # Every env step counts: the source's dataset, the agent's own flights, and Phase 3.
     assert r["relabel_steps"] == relabel["counts"]["steps"] > 0
     assert r["dataset_steps"] == manifest["counts"]["steps"] + r["relabel_steps"]
@@ -265,7 +265,7 @@ def test_a_dagger_cell_counts_its_rounds_and_warms_up_the_critic(tiny_dataset, t
 
 def test_a_method_that_changes_only_the_rounds_takes_the_papers_fit_as_round_0(tiny_dataset, tiny_source, tmp_path,
                                                                                  monkeypatch):
-    rounds = {k: v for k, v in DAGGER.pretrain.items() if k not in ("lr_schedule", "min_delta")}
+    rounds = {"aids": {"temperature": 0.5}, "rounds": DAGGER.pretrain["rounds"]}
     monkeypatch.setitem(METHODS_BY_NAME, "dagger", dataclasses.replace(DAGGER, pretrain=rounds))
     assert shares_round0("tiny", "dagger", "depth")
     runs, results = tmp_path / "runs", tmp_path / "results"
@@ -385,24 +385,26 @@ def test_a_finished_folder_from_before_a_setting_existed_is_reused_at_its_old_be
 def test_proposed_is_the_papers_phase_2_and_dagger_goes_beyond_it():
     # `proposed` changes nothing of the paper's settings: Adam at a constant rate, any fall resets the patience.
     paper = pretrain_settings("default", "proposed", "depth")
-    assert (paper.lr_schedule, paper.min_delta, paper.patience, paper.rounds) == ("constant", 0.0, 30, 0)
+    assert (paper.aids.lr_schedule, paper.min_delta, paper.patience, paper.rounds.count) == ("constant", 0.0, 30, 0)
     assert PROPOSED.pretrain_changes("rgb") == {} and PROPOSED.aids("rgb") == {"critic_warmup": 0}
-    assert pretrain_settings("default", "dagger", "depth").lr_schedule == "cosine"  # dagger's own fit
+    assert pretrain_settings("default", "dagger", "depth").aids.lr_schedule == "cosine"  # dagger's own fit
     with pytest.raises(ValueError, match="unknown method 'ours'"):
         method("ours")
-    with pytest.raises(ValueError, match=r"method x: unknown setting\(s\) \['round'\]"):
+    with pytest.raises(ValueError, match=r"method x pretrain: unknown setting\(s\) \['round'\]"):
         dataclasses.replace(DAGGER, name="x", pretrain={"round": 1})
+    with pytest.raises(ValueError, match=r"method x pretrain rounds: unknown setting\(s\) \['round'\]"):
+        dataclasses.replace(DAGGER, name="x", by_sensor={"rgb": {"pretrain": {"rounds": {"round": 1}}}})
     # Shifted images lifted RGB's agent (reports/lab/dagger.md).
     rgb = pretrain_settings("default", "dagger", "rgb")
-    assert rgb.shift == 4
-    assert (rgb.gap_labels, rgb.gap_weight) == ("search", 1.0)  # RGB's round keeps its hidden states
-    assert pretrain_settings("default", "dagger", "depth").gap_labels == "source"
-    assert pretrain_settings("default", "proposed", "rgb").gap_labels == "source"
+    assert rgb.aids.shift == 4 and rgb.aids.temperature == 0.5 and rgb.rounds.episodes == 50  # merged, not replaced
+    assert (rgb.aids.gap_labels, rgb.rounds.gap_weight) == ("search", 1.0)  # RGB's round keeps its hidden states
+    assert pretrain_settings("default", "dagger", "depth").aids.gap_labels == "source"
+    assert pretrain_settings("default", "proposed", "rgb").aids.gap_labels == "source"
     # RGB-D's paper's fit flies 92-93 %: its round cost more seconds than it saved, so it flies none.
-    assert pretrain_settings("default", "dagger", "rgbd").rounds == 0
-    assert pretrain_settings("default", "dagger", "depth").rounds == DAGGER.pretrain["rounds"] >= 1
+    assert pretrain_settings("default", "dagger", "rgbd").rounds.count == 0 and not DAGGER.flies_rounds("rgbd")
+    assert pretrain_settings("default", "dagger", "depth").rounds.count == DAGGER.pretrain["rounds"]["count"] >= 1
     for sensor in ("depth", "rgbd", "rgb"):
-        assert pretrain_settings("default", "proposed", sensor).shift == 0  # the paper's fit, unchanged
+        assert pretrain_settings("default", "proposed", sensor).aids.shift == 0  # the paper's fit, unchanged
         assert not shares_round0("default", "dagger", sensor)  # a cosine fit is not the paper's
         assert "anneal" not in DAGGER.aids(sensor)  # no per-sensor Phase 3 aid measured better
         assert DAGGER.aids(sensor)["critic_warmup"] == DAGGER.finetune["critic_warmup"]
@@ -487,8 +489,11 @@ def test_every_preset_sets_the_world_ppo_and_phase_2():
     with pytest.raises(dataclasses.FrozenInstanceError):  # a caller cannot change it for the next run
         settings.max_epochs = 10**6
     # The preset wins over a method's settings: the tiny world's grid keeps dagger's rounds tiny.
-    assert pretrain_config("tiny", **DAGGER.pretrain).round_episodes == PRESETS["tiny"].pretrain["round_episodes"]
-    assert pretrain_config("default", **DAGGER.pretrain).temperature == DAGGER.pretrain["temperature"]
+    tiny = pretrain_config("tiny", **DAGGER.pretrain)
+    episodes = PRESETS["tiny"].pretrain["rounds"]["episodes"]
+    assert tiny.rounds.episodes == episodes < DAGGER.pretrain["rounds"]["episodes"]
+    assert tiny.rounds.count == DAGGER.pretrain["rounds"]["count"]  # the preset's rounds merge into the method's
+    assert pretrain_config("default", **DAGGER.pretrain).aids.temperature == DAGGER.pretrain["aids"]["temperature"]
     for make in (env_config, ppo_config, pretrain_config):
         with pytest.raises(ValueError, match="preset 'huge'"):
             make("huge")

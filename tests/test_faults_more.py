@@ -162,7 +162,7 @@ def test_a_collection_into_a_run_folder_is_refused(tiny_source, tmp_path, capsys
     (["--learning-rate", "-1"], "got -1"),
     (["--min-delta", "nan"], "pretrain min_delta must be a non-negative number, got nan"),
     (["--min-delta", "-1"], "got -1"),
-    (["--temperature", "1e-300"], "temperature must be a number from 1e-06 to 100"),
+    (["--aids.temperature", "1e-300"], "aids.temperature must be a number from 1e-06 to 100"),
 ])
 def test_phase2_settings_that_would_train_nan_weights_are_refused(tiny_dataset, tmp_path, capsys, flags, match):
     _error(["pretrain", "--dataset", str(tiny_dataset), "--sensor", "rgb", "--out", str(tmp_path / "r"), *flags],

@@ -14,10 +14,10 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from dronekt.pipeline.agents.checkpoints import load_agent, pretrained_run
 from dronekt.pipeline.agents.policies import logits_and_value
+from dronekt.pipeline.aids import FinetuneAids
 from dronekt.pipeline.config import ppo_config
 from dronekt.pipeline.data.dataset import Dataset
 from dronekt.pipeline.errors import ConfigError, RunError
-from dronekt.pipeline.methods import Aids
 from dronekt.pipeline.phases.datamodule import TransferDataModule
 from dronekt.pipeline.phases.finetune import ActorRamp, Distillation, actor_parameters, finetune
 from dronekt.pipeline.phases.ppo import SourceView
@@ -276,7 +276,7 @@ class RolloutLogits(BaseCallback):
 def test_anneal_takes_a_sharpened_policy_back_to_temperature_1_and_is_off_by_default(pretrained, tiny_dataset,
                                                                                     tmp_path):
     sharp = tmp_path / "sharp"  # the same fit, saved at T = 0.5 (no new fit: round0 with no rounds)
-    pretrain(tiny_dataset, "rgb", sharp, round0=pretrained, temperature=0.5, eval_episodes=0)
+    pretrain(tiny_dataset, "rgb", sharp, round0=pretrained, aids=dict(temperature=0.5), eval_episodes=0)
     env = DroneEnv(view="rgb", config="tiny")
     obs = np.stack([env.reset(seed=s)[0] for s in range(3)])
     env.close()
@@ -353,7 +353,7 @@ def test_the_source_critic_values_the_states_from_the_sources_view_and_is_off_by
     critic = torch.load(run.run_dir / "source-critic.pt", weights_only=True)["critic"]
     assert not torch.equal(critic["1.weight"], source.policy.value_net.weight)  # it learnt
 
-    assert Aids().source_critic is False  # the paper's critic
+    assert FinetuneAids().source_critic is False  # the paper's critic
 
     out, lost = tmp_path / "crashed", tmp_path / "lost"
     with pytest.raises(RuntimeError, match="crash"):

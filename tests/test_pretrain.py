@@ -53,7 +53,7 @@ def test_model_zip_equals_the_lightning_checkpoint(rgbd_run, tiny_dataset):
 
 def test_a_temperature_sharpens_the_saved_policy_only(tiny_dataset, tmp_path):
     out = tmp_path / "t"
-    s = pretrain(tiny_dataset, "depth", out, max_epochs=1, eval_episodes=0, temperature=0.5)
+    s = pretrain(tiny_dataset, "depth", out, max_epochs=1, eval_episodes=0, aids=dict(temperature=0.5))
     assert s["temperature"] == 0.5 and json.loads((out / "config.json").read_text())["temperature"] == 0.5
     dm = TransferDataModule(tiny_dataset, "depth")
     dm.setup()
@@ -67,7 +67,7 @@ def test_a_temperature_sharpens_the_saved_policy_only(tiny_dataset, tmp_path):
     torch.testing.assert_close(logits, fit_logits / 0.5)  # the saved policy: the fit at T = 0.5
     assert torch.equal(value, fit_value) and torch.equal(logits.argmax(-1), fit_logits.argmax(-1))
     with pytest.raises(ValueError, match="temperature must be a number from 1e-06 to 100, got -1"):
-        pretrain(tiny_dataset, "depth", tmp_path / "bad", temperature=-1)
+        pretrain(tiny_dataset, "depth", tmp_path / "bad", aids=dict(temperature=-1))
     assert not (tmp_path / "bad").exists()  # refused before the run folder is made
 
 
@@ -77,7 +77,7 @@ def test_short_pretraining_lowers_the_validation_loss(tiny_dataset, tmp_path, se
     # A warm-up keeps the first steps small: at the paper's constant 5e-4 from the first step, RGB-D's value
     # loss on the tiny dataset's 2 validation episodes rose above the untrained network's.
     s = pretrain(tiny_dataset, sensor, tmp_path / "r", arch=arch, max_epochs=8, eval_episodes=0, batch_size=32,
-                 lr_schedule="cosine", schedule_epochs=8)
+                 aids=dict(lr_schedule="cosine", schedule_epochs=8))
     before = s["untrained_val_policy_loss"] + s["untrained_val_value_loss"]
     assert s["val_policy_loss"] + s["val_value_loss"] < before
     channels = {"depth": 1, "rgb": 3, "rgbd": 4}[sensor] * s["frame_stack"]
@@ -135,7 +135,7 @@ def test_training_observations_are_the_envs(tiny_dataset):
 
 
 def test_shifted_training_stacks_are_the_envs_moved_whole_and_validation_is_not(tiny_dataset):
-    """--shift: every training sample is its frame stack moved by one (dy, dx) within the shift, the
+    """--aids.shift: every training sample is its frame stack moved by one (dy, dx) within the shift, the
     edges repeated (np.pad "edge"); the shifts vary; validation batches and shift 0 are untouched."""
     pad = 3
     dm = TransferDataModule(tiny_dataset, "rgbd", batch_size=64, shift=pad)
@@ -162,7 +162,7 @@ def test_shifted_training_stacks_are_the_envs_moved_whole_and_validation_is_not(
 
 @pytest.mark.filterwarnings("ignore:You are trying to `self.log\\(\\)`")
 def test_the_depth_aux_loss_fits_the_sources_depth_grid_through_the_actors_features(tiny_dataset, tmp_path):
-    """--depth-aux W: W x ||g - h(f(o))||^2 joins the training loss, g the source's 16x12 depth grid of
+    """--aids.depth-aux W: W x ||g - h(f(o))||^2 joins the training loss, g the source's 16x12 depth grid of
     the state (its view's first entries), f the actor's features; the critic's do not feel it, early
     stopping watches eq. 2 + eq. 3 alone, the head stays out of model.zip, and 0 (the paper's) adds nothing."""
     dm = TransferDataModule(tiny_dataset, "rgb", depth_grid=True)
@@ -190,7 +190,7 @@ def test_the_depth_aux_loss_fits_the_sources_depth_grid_through_the_actors_featu
     assert PretrainModule(policy).per_sample(plain.batch(plain.train_rows[:4]))[2] is None
     # A run: the head learns the grid, the validation loss stays eq. 2 + eq. 3, model.zip is the policy's.
     out = tmp_path / "aux"
-    s = pretrain(tiny_dataset, "rgb", out, max_epochs=4, warmup_epochs=0, eval_episodes=0, depth_aux=1.0)
+    s = pretrain(tiny_dataset, "rgb", out, max_epochs=4, aids=dict(warmup_epochs=0, depth_aux=1.0), eval_episodes=0)
     assert s["val_depth_loss"] < s["untrained_val_depth_loss"]
     with open(out / "logs" / "metrics.csv") as f:
         rows = [r for r in csv.DictReader(f) if r["val/loss"]]
@@ -371,7 +371,7 @@ def test_the_schedule_sets_adams_rate_at_every_step(tiny_dataset, tmp_path, sche
     from dronekt.pipeline.phases.fit import lr_factor
 
     s = pretrain(tiny_dataset, "depth", tmp_path / "r", max_epochs=4, eval_episodes=0, batch_size=32,
-                 learning_rate=2e-3, lr_schedule=schedule, warmup_epochs=1, schedule_epochs=3, patience=10)
+                 learning_rate=2e-3, aids=dict(lr_schedule=schedule, warmup_epochs=1, schedule_epochs=3), patience=10)
     rows = [r for r in csv.DictReader(open(tmp_path / "r" / "logs" / "metrics.csv")) if r.get("lr-Adam")]
     steps = -(-s["samples"]["train"] // 32)  # batches per epoch
     epochs = 3 if schedule == "cosine" else 4  # a cosine fit ends where its rate reaches 0
@@ -396,12 +396,16 @@ def test_phase_2_computes_in_bfloat16_only_where_the_cpu_does_natively(tiny_data
 
 
 def test_bad_phase2_settings_are_refused_before_the_run_folder(tiny_dataset, tmp_path):
-    for kwargs, message in [({"lr_schedule": "step"}, "unknown lr_schedule 'step'"),
+    for kwargs, message in [({"aids": {"lr_schedule": "step"}}, "aids.lr_schedule 'step' is unknown"),
                             ({"batch_size": 0}, "batch_size must be a positive integer, got 0"),
                             ({"max_epochs": 0}, "max_epochs must be a positive integer, got 0"),
-                            ({"warmup_epochs": 20, "schedule_epochs": 20}, "warmup_epochs must be an integer below"),
-                            ({"shift": -1}, "shift must be an integer from 0 to 16 pixels, got -1"),
-                            ({"depth_aux": -0.5}, "depth_aux must be a non-negative number, got -0.5")]:
+                            ({"aids": {"warmup_epochs": 20, "schedule_epochs": 20}},
+                             "aids.warmup_epochs must be below aids.schedule_epochs and rounds.epochs"),
+                            ({"aids": {"shift": -1}}, "aids.shift must be an integer from 0 to 16 pixels, got -1"),
+                            ({"aids": {"depth_aux": -0.5}}, "aids.depth_aux must be a non-negative number, got -0.5"),
+                            ({"aids": {"temperature": 0.5, "shfit": 1}},
+                             r"pretrain aids: unknown setting\(s\) \['shfit'\]"),
+                            ({"rounds": 1}, "pretrain rounds must be a Rounds, got 1")]:
         with pytest.raises(ValueError, match=message):
             pretrain(tiny_dataset, "depth", tmp_path / "bad", **kwargs)
         assert not (tmp_path / "bad").exists()

@@ -32,7 +32,7 @@ def test_a_rerun_of_ppo_from_scratch_is_the_same_run(tiny_source, tmp_path, caps
 def test_a_rerun_of_pretrain_and_finetune_repeats_their_settings_and_results(tiny_dataset, tmp_path):
     pre = tmp_path / "pre"
     first = pretrain(tiny_dataset, "depth", pre, max_epochs=2, eval_episodes=2, learning_rate=1e-3,
-                     temperature=0.5)
+                     aids=dict(temperature=0.5))
     again = repeat(pre, tmp_path / "pre-again")
     config = json.loads((tmp_path / "pre-again" / "config.json").read_text())
     assert config["learning_rate"] == 1e-3 and config["temperature"] == 0.5 and config["eval_episodes"] == 2

@@ -18,6 +18,7 @@ import torch
 
 from dronekt.pipeline.agents.checkpoints import load_agent, pretrained_run
 from dronekt.pipeline.agents.policies import logits_and_value
+from dronekt.pipeline.aids import PretrainAids, Rounds
 from dronekt.pipeline.cli import main
 from dronekt.pipeline.data.dataset import Dataset
 from dronekt.pipeline.phases.datamodule import SEARCH_BEARING, TransferDataModule, marginal_logits, search_logits
@@ -30,8 +31,9 @@ from dronekt.pipeline.sim.views import imitation_gap, target_in_view
 @pytest.fixture(scope="module")
 def round_run(tiny_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("rounds") / "depth"
-    return out, pretrain(tiny_dataset, "depth", out, max_epochs=2, eval_episodes=0, rounds=1, round_episodes=3,
-                         round_epochs=2, warmup_epochs=0, workers=1, lr_schedule="cosine")  # as dagger's rounds
+    return out, pretrain(tiny_dataset, "depth", out, max_epochs=2, eval_episodes=0, workers=1,
+                         rounds=Rounds(count=1, episodes=3, epochs=2),
+                         aids=PretrainAids(warmup_epochs=0, lr_schedule="cosine"))  # as dagger's rounds
 
 
 def test_a_round_is_a_dataset_of_the_actors_states_with_the_sources_labels(round_run, tiny_source):
@@ -82,9 +84,10 @@ def test_the_round_continues_from_the_fit_and_counts_its_steps(round_run, tiny_d
 
 def test_rounds_can_start_from_a_finished_phase_2_and_count_its_seconds(round_run, tiny_dataset, tmp_path):
     first = tmp_path / "paper"
-    r0 = pretrain(tiny_dataset, "depth", first, max_epochs=2, eval_episodes=0, warmup_epochs=0, temperature=0.5)
-    s = pretrain(tiny_dataset, "depth", tmp_path / "more", eval_episodes=0, rounds=1, round_episodes=3,
-                 round_epochs=2, warmup_epochs=0, workers=1, round0=first)
+    r0 = pretrain(tiny_dataset, "depth", first, max_epochs=2, eval_episodes=0,
+                  aids=dict(warmup_epochs=0, temperature=0.5))
+    s = pretrain(tiny_dataset, "depth", tmp_path / "more", eval_episodes=0, workers=1, round0=first,
+                 rounds=Rounds(count=1, episodes=3, epochs=2), aids=dict(warmup_epochs=0))
     # Round 1's actor is the finished run's fit (its logits before the temperature), and no fit ran again.
     fitted, _ = load_agent(first / "model.zip")
     actor, _ = load_agent(tmp_path / "more" / "round-1" / "actor.zip")
@@ -95,15 +98,17 @@ def test_rounds_can_start_from_a_finished_phase_2_and_count_its_seconds(round_ru
     assert zero["from"] == str(first) and zero["epochs"] == r0["epochs"] and zero["seconds"] == r0["wall_seconds"]
     assert s["epochs"] == r0["epochs"] + s["rounds"][1]["epochs"] and s["wall_seconds"] > r0["wall_seconds"]
     # Without rounds it is the same fit at another temperature.
-    cooler = pretrain(tiny_dataset, "depth", tmp_path / "cool", eval_episodes=0, round0=first, temperature=0.25)
+    cooler = pretrain(tiny_dataset, "depth", tmp_path / "cool", eval_episodes=0, round0=first,
+                      aids=dict(temperature=0.25))
     assert cooler["epochs"] == r0["epochs"] and not cooler["rounds"][1:]
     again, _ = load_agent(tmp_path / "cool" / "model.zip")
     assert torch.allclose(again.policy.action_net.weight, fitted.policy.action_net.weight * 2)
     # A run with rounds of its own is not a round 0, and round0 is not an init.
     with pytest.raises(ValueError, match="not round 0"):
-        pretrain(tiny_dataset, "depth", tmp_path / "x", rounds=1, round_episodes=3, workers=1, round0=round_run[0])
+        pretrain(tiny_dataset, "depth", tmp_path / "x", rounds=Rounds(count=1, episodes=3), workers=1,
+                 round0=round_run[0])
     with pytest.raises(ValueError, match="round0 does not go with init"):
-        pretrain(tiny_dataset, "depth", tmp_path / "y", rounds=1, round0=first, init=first)
+        pretrain(tiny_dataset, "depth", tmp_path / "y", rounds=Rounds(count=1), round0=first, init=first)
     assert not (tmp_path / "y").exists()
 
 
@@ -148,21 +153,21 @@ def test_a_mixed_round_lets_the_source_fly_some_steps_and_labels_them_all(round_
         collect(tiny_source, tmp_path / "x", episodes=1, beta=0.5)
     with pytest.raises(ConfigError, match="beta must be a number from 0 to 1, got 1.5"):
         collect(tiny_source, tmp_path / "x", episodes=1, actor=actor_zip, beta=1.5)
-    with pytest.raises(ConfigError, match="round_beta must be a number from 0 to 1, got -0.1"):
-        pretrain(tiny_dataset, "depth", tmp_path / "x", rounds=1, round_beta=-0.1)
+    with pytest.raises(ConfigError, match="rounds.beta must be a number from 0 to 1, got -0.1"):
+        pretrain(tiny_dataset, "depth", tmp_path / "x", rounds=dict(count=1, beta=-0.1))
     assert not (tmp_path / "x").exists()
-    # Phase 2's rounds fly the mixture with round_beta, falling by round_beta_decay from round to round (Ross
+    # Phase 2's rounds fly the mixture with rounds.beta, falling by rounds.beta_decay from round to round (Ross
     # et al.'s beta_i = p^(i-1)), and count the source's steps.
-    s = pretrain(tiny_dataset, "depth", tmp_path / "r", max_epochs=1, eval_episodes=0, rounds=2, round_episodes=3,
-                 round_epochs=1, warmup_epochs=0, workers=1, round_beta=0.5, round_beta_decay=0.5)
+    s = pretrain(tiny_dataset, "depth", tmp_path / "r", max_epochs=1, eval_episodes=0, workers=1,
+                 rounds=Rounds(count=2, episodes=3, epochs=1, beta=0.5, beta_decay=0.5), aids=dict(warmup_epochs=0))
     for k, beta in ((1, 0.5), (2, 0.25)):
         mixed = Dataset(tmp_path / "r" / f"round-{k}" / "dataset")
         assert mixed.manifest["collect_config"]["beta"] == s["rounds"][k]["beta"] == beta
         actors = [r["step"].actor for e in mixed.episodes for r in mixed.steps(e.index)]
         assert s["rounds"][k]["source_steps"] == actors.count("source")
     assert s["rounds"][1]["source_steps"] > 0
-    with pytest.raises(ConfigError, match="round_beta_decay must be a number from 0 to 1, got 2"):
-        pretrain(tiny_dataset, "depth", tmp_path / "x", rounds=2, round_beta=0.5, round_beta_decay=2)
+    with pytest.raises(ConfigError, match="rounds.beta_decay must be a number from 0 to 1, got 2"):
+        pretrain(tiny_dataset, "depth", tmp_path / "x", rounds=dict(count=2, beta=0.5, beta_decay=2))
 
 
 def test_adding_a_round_keeps_the_first_datasets_split(round_run, tiny_dataset):
@@ -286,8 +291,8 @@ def test_dataset_gap_reports_the_hidden_steps_phase_2_splits_by(tiny_dataset, ca
 
 def test_a_cosine_fit_ends_at_the_schedules_end(tiny_dataset, tmp_path):
     """At rate 0 nothing changes: the fit stops there, not `patience` epochs later."""
-    s = pretrain(tiny_dataset, "depth", tmp_path / "c", max_epochs=10, patience=10, lr_schedule="cosine",
-                 schedule_epochs=3, eval_episodes=0, batch_size=32)
+    s = pretrain(tiny_dataset, "depth", tmp_path / "c", max_epochs=10, patience=10,
+                 aids=dict(lr_schedule="cosine", schedule_epochs=3), eval_episodes=0, batch_size=32)
     assert (s["epochs"], s["stopped_by"]) == (3, "schedule end")
     s = pretrain(tiny_dataset, "depth", tmp_path / "k", max_epochs=4, patience=10, eval_episodes=0,
                  batch_size=32)  # the paper's constant rate
@@ -295,10 +300,13 @@ def test_a_cosine_fit_ends_at_the_schedules_end(tiny_dataset, tmp_path):
 
 
 def test_bad_round_settings_are_refused(tiny_dataset, tmp_path):
-    with pytest.raises(ValueError, match="rounds must be"):
-        pretrain(tiny_dataset, "depth", tmp_path / "r", rounds=-1)
-    with pytest.raises(ValueError, match="round_episodes"):
-        pretrain(tiny_dataset, "depth", tmp_path / "r", rounds=1, round_episodes=0)
+    with pytest.raises(ValueError, match="rounds.count must be an integer from 0 to 9, got -1"):
+        pretrain(tiny_dataset, "depth", tmp_path / "r", rounds=dict(count=-1))
+    with pytest.raises(ValueError, match="rounds.episodes"):
+        pretrain(tiny_dataset, "depth", tmp_path / "r", rounds=dict(count=1, episodes=0))
+    # config.json's name of rounds.episodes is no setting of PretrainConfig
+    with pytest.raises(ValueError, match=r"unknown setting\(s\) \['round_episodes'\]"):
+        pretrain(tiny_dataset, "depth", tmp_path / "r", round_episodes=3)
     assert not (tmp_path / "r").exists()
 
 
@@ -327,8 +335,9 @@ def test_a_killed_phase_2_resumes_its_rounds_and_fits_to_the_weights_of_an_unbro
     finished round is kept, and the agent is, bit for bit, the one the same command makes unbroken."""
     def args(out, *more, epochs=10):
         return ["pretrain", "--dataset", str(tiny_dataset), "--sensor", "depth", "--out", str(out),
-                "--max-epochs", str(epochs), "--patience", "100", "--lr-schedule", "constant", "--eval-episodes", "0",
-                "--rounds", "1", "--round-episodes", "3", "--workers", "1", "--no-progress", *more]
+                "--max-epochs", str(epochs), "--patience", "100", "--aids.lr-schedule", "constant",
+                "--eval-episodes", "0", "--rounds.count", "1", "--rounds.episodes", "3", "--workers", "1",
+                "--no-progress", *more]
 
     whole, out = tmp_path / "whole", tmp_path / "killed"
     # Each run in a process of its own, the unbroken one too: the same torch threads, the same arithmetic.

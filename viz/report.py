@@ -65,7 +65,7 @@ def summary_table(rs: list[dict]) -> list[str]:
                 saved = f"{100 * (1 - statistics.fmean(r['timesteps'] for r in moved) / b):.1f} %"
             if b and floored:
                 saved += f" ({100 * (1 - floored[1] / b):.1f} %)"
-            label = "the paper's method" if m == "proposed" else f"`{m}`"
+            label = "the paper's method" if m == "proposed" else f"`{m}`{no_round(runs(m, SENSORS[sensor]))}"
             # The zero-shot figure is the policy that Phase 3 starts from, at its temperature.
             temps = "/".join(sorted({f"{r.get('pretrain_temperature', 1.0):g}" for r in moved})) or "-"
             lines.append(f"| {name} | {label} | {len(runs(m, SENSORS[sensor]))} | {mean_of(moved, 'timesteps')} | "
@@ -73,6 +73,12 @@ def summary_table(rs: list[dict]) -> list[str]:
                          f"{mean_of(moved, 'iterations', digits=1)} | {saved} | "
                          f"{paired_reduction(base, runs(m, SENSORS[sensor]), 'cpu_seconds')} |")
     return lines
+
+
+def no_round(rs: list[dict]) -> str:
+    """A method beyond the paper whose cells here flew no relabel round says so beside its name (dagger on
+    RGB-D: its round cost more seconds than it saved), so that a row named dagger is not read as DAgger."""
+    return " (no relabel round)" if rs and not any(r.get("rounds") for r in rs) else ""
 
 
 def header(rs: list[dict], results: str | Path) -> list[str]:
@@ -224,7 +230,7 @@ def table4(runs) -> list[str]:
                      f"{PAPER['value_loss'][sensor]} |")
     lines += ["", "Losses are on the validation episodes; our policy loss sums the squared error over the 5 "
               "logits (eq. 2's squared norm). Learning rate: constant is the paper's Adam at 5e-4; cosine warms "
-              "up and anneals to 0 (`dronekt pretrain --lr-schedule`). Seconds exclude the 100 evaluation "
+              "up and anneals to 0 (`dronekt pretrain --aids.lr-schedule`). Seconds exclude the 100 evaluation "
               "episodes.", ""]
     return lines
 
@@ -411,7 +417,8 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
     runs = grid_runs(rs)
     shown = [m for m in TRANSFER if any(r["method"] == m for r in rs)] or ["proposed"]
     # (sensor, row label, that method's runs): "depth" is the paper's method, "depth, dagger" ours.
-    transfer_rows = [(sensor, sensor if m == "proposed" else f"{sensor}, {m}", runs(m, SENSORS[sensor]))
+    transfer_rows = [(sensor, sensor if m == "proposed" else f"{sensor}, {m}{no_round(runs(m, SENSORS[sensor]))}",
+                      runs(m, SENSORS[sensor]))
                      for sensor in SENSORS for m in shown]
     levels = load_ladder(rs, ladder or Path(results).parent / "ladder")
     lines = (header(rs, results) + ["## In short (the README's table)", ""] + summary_table(rs) + [""]

@@ -6,10 +6,11 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 import tyro
 
+from dronekt.pipeline.aids import FinetuneAids
 from dronekt.pipeline.config import (
     PRESETS,
     SENSORS,
@@ -23,7 +24,6 @@ from dronekt.pipeline.config import (
     env_config,
 )
 from dronekt.pipeline.errors import ConfigError
-from dronekt.pipeline.methods import Aids
 from dronekt.pipeline.runinfo import SEED_BASE
 
 Task = Literal[tuple(TASKS)]  # type: ignore[valid-type]
@@ -189,7 +189,8 @@ class Pretrain:
     """dataset folder(s) of one world: a collection and its relabel (DAgger) rounds train together"""
     sensor: Sensor
     """the target agent's camera: its observation of each logged state (depth, rgbd or rgb)"""
-    settings: Flat[PretrainConfig] = PretrainConfig()
+    # the paper's settings as plain flags (--max-epochs), those beyond it under their group's (--rounds.count)
+    settings: Annotated[PretrainConfig, tyro.conf.arg(name="")] = PretrainConfig()
     seed: int = 0
     """the seed of the weights' initialisation, the train/validation split and the relabel rounds"""
     out: str | None = None
@@ -201,8 +202,8 @@ class Pretrain:
     init: str | None = None
     """start from this `dronekt pretrain` run's weights (default: a fresh network)"""
     round0: str | None = None
-    """take round 0 from this finished `dronekt pretrain` run (same dataset and seed) instead of fitting it: the
-    rounds (or, with none, --temperature) go on from its weights; its seconds count"""
+    """take round 0 from this finished `dronekt pretrain` run (same dataset and seed) instead of fitting it;
+    the rounds (or, with none, --aids.temperature) go on from its weights, and its seconds count"""
     workers: int = WORKERS
     """processes flying each relabel round"""
     overwrite: bool = False
@@ -243,7 +244,7 @@ class Finetune:
     config: PresetName = "default"
     """the PPO preset, with config.FINETUNE_OVERRIDES over it; the PPO flags change it"""
     ppo: Flat[PPOConfig] = PPOConfig()
-    aids: Aids = Aids()
+    aids: FinetuneAids = FinetuneAids()
     """Phase 3's aids beyond the paper (all off: the paper's fine-tuning)"""
     device: str = "auto"
     """auto (a CUDA GPU for the CNNs where there is one, else the CPU), cpu or cuda[:N]"""

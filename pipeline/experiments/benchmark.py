@@ -10,7 +10,6 @@ run folder (or phase) is reused only if its config.json has the settings the gri
 
 from __future__ import annotations
 
-import dataclasses
 import shutil
 from pathlib import Path
 from typing import Any
@@ -64,8 +63,7 @@ def _fresh(path: Path, resumable: bool = False) -> Path:
 # The Phase 2 settings a finished pre-training folder must share to be reused: PretrainConfig's but
 # the accelerator and the memory budget (the machine's; the same fit) and the evaluation's episodes (not
 # recorded before 163cf77).
-CHECKED = tuple(f.name for f in dataclasses.fields(PretrainConfig)
-                if f.name not in ("accelerator", "max_memory_gb", "eval_episodes"))
+CHECKED = tuple(k for k in PretrainConfig().to_dict() if k not in ("accelerator", "max_memory_gb", "eval_episodes"))
 
 
 def pretrain_settings(config: str, method: str, sensor: str, phase2_epochs: int | None = None) -> PretrainConfig:
@@ -74,11 +72,13 @@ def pretrain_settings(config: str, method: str, sensor: str, phase2_epochs: int 
     The paper's `proposed` keeps its own rule whatever `phase2_epochs` says."""
     if method == "proposed":
         return pretrain_config(config)
-    budget = {} if phase2_epochs is None else {"schedule_epochs": phase2_epochs}
-    return pretrain_config(config, **{**TRANSFER_METHODS[method].pretrain_changes(sensor), **budget})
+    changes = TRANSFER_METHODS[method].pretrain_changes(sensor)
+    if phase2_epochs is not None:
+        changes["aids"] = {**changes.get("aids", {}), "schedule_epochs": phase2_epochs}
+    return pretrain_config(config, **changes)
 
 
-# Phase 2's settings that only relabel rounds (and the saved policy's temperature) use.
+# Phase 2's settings (as config.json names them) that only relabel rounds (and the saved policy's temperature) use.
 ROUND_ONLY = ("temperature", "rounds", "round_episodes", "round_epochs", "round_beta", "round_beta_decay",
               "gap_weight")
 
@@ -88,7 +88,8 @@ def shares_round0(config: str, method: str, sensor: str, phase2_epochs: int | No
     in both): its settings differ from the paper's in ROUND_ONLY alone."""
     ours = pretrain_settings(config, method, sensor, phase2_epochs)
     paper = pretrain_settings(config, "proposed", sensor)
-    return all(getattr(ours, k) == getattr(paper, k) for k in CHECKED if k not in ROUND_ONLY)
+    ours, paper = ours.to_dict(), paper.to_dict()
+    return all(ours[k] == paper[k] for k in CHECKED if k not in ROUND_ONLY)
 
 
 def check_source(dataset: Path, source: Path) -> str:
@@ -145,7 +146,7 @@ def pretrain_cell(folders: Path, method: str, dataset: Path, sensor: str, seed: 
     settings = pretrain_settings(config, method, sensor, phase2_epochs)
     if (pre / "summary.json").exists():
         check_settings(pre, {"sensor": sensor, "seed": seed, "init": None,
-                             **{k: getattr(settings, k) for k in CHECKED}, **extra})
+                             **{k: settings.to_dict()[k] for k in CHECKED}, **extra})
     else:
         pretrain(dataset, sensor, pre, settings, seed=seed, workers=workers, resume=True, **extra)
     return pre
@@ -399,7 +400,11 @@ def run_grid(seeds: int = 3, tasks: tuple[str, ...] = BASELINE_TASKS, runs: str 
 
 def describe(job: Job) -> str:
     method, task, seed = job
-    return f"dataset seed {seed}" if method == "dataset" else f"{method} {task} seed {seed}"
+    if method == "dataset":
+        return f"dataset seed {seed}"
+    # a method beyond the paper that flies no relabel round for this sensor says so (dagger on RGB-D)
+    quiet = method in TRANSFER_METHODS and not TRANSFER_METHODS[method].flies_rounds(sensor_of(task))
+    return f"{method} {task} seed {seed}" + (" (no relabel round)" if quiet and method != "proposed" else "")
 
 
 def outcome(result: dict | None) -> str:

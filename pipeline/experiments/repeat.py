@@ -11,6 +11,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
+from dronekt.pipeline.aids import FinetuneAids
 from dronekt.pipeline.config import (
     EPISODES_PER_SHARD,
     ROUND_SEEDS,
@@ -20,7 +21,6 @@ from dronekt.pipeline.config import (
     PretrainConfig,
 )
 from dronekt.pipeline.errors import RunError
-from dronekt.pipeline.methods import Aids
 from dronekt.pipeline.runinfo import SEED_BASE, read_json, same_agent
 
 
@@ -88,15 +88,14 @@ def repeat(run: str | Path, out: str | Path, overwrite: bool = False, progress: 
         if phase == "pretrain":
             from dronekt.pipeline.phases.pretrain import pretrain
 
-            fields = [f.name for f in dataclasses.fields(PretrainConfig)]
-            settings = PretrainConfig(**{k: config[k] for k in fields if k in config})  # older runs: defaults
+            settings = PretrainConfig.from_dict(config)  # older runs: defaults where they record none
             call = (pretrain, (config["dataset"], config["sensor"], out, settings),
                     dict(seed=config["seed"], env_cfg=EnvConfig.from_dict(config["env"]), progress=progress,
                          **{k: config[k] for k in ("init", "round0", "frame_stack") if k in config}))
         elif phase == "finetune":
             from dronekt.pipeline.phases.finetune import finetune
 
-            aids = {k: config[k] for k in (f.name for f in dataclasses.fields(Aids)) if k in config}
+            aids = {k: config[k] for k in (f.name for f in dataclasses.fields(FinetuneAids)) if k in config}
             call = (finetune, (config["pretrained"], config["seed"], out, PPOConfig(**config["ppo"])),
                     dict(device=config.get("device", "auto"), progress_bar=progress, **aids))
         else:

@@ -18,11 +18,11 @@ from torch.nn import functional as F
 
 from dronekt.pipeline.agents.checkpoints import load_agent, pretrained_run
 from dronekt.pipeline.agents.policies import logits_and_value
+from dronekt.pipeline.aids import FinetuneAids
 from dronekt.pipeline.checks import check_seed, with_changes
 from dronekt.pipeline.config import FINETUNE_OVERRIDES, SENSORS, PPOConfig, env_config, ppo_config
 from dronekt.pipeline.data.dataset import Dataset, dataset_source
 from dronekt.pipeline.errors import RunError
-from dronekt.pipeline.methods import Aids
 from dronekt.pipeline.phases.ppo import RunResult, train
 from dronekt.pipeline.runinfo import CHECKPOINT, sum_or_none, write_json
 
@@ -325,8 +325,9 @@ def pretrained_source(pre: dict[str, Any]):
 
 def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig | None = None,
              sensor: str | None = None, progress_bar: bool = False, callbacks=None, device: str = "auto",
-             overwrite: bool = False, aids: Aids | None = None, resume: bool = False, **changes: Any) -> RunResult:
-    """Phase 3 from a Phase 2 run folder. `aids` (methods.Aids; default none, the paper's fine-tuning), with
+             overwrite: bool = False, aids: FinetuneAids | None = None, resume: bool = False,
+             **changes: Any) -> RunResult:
+    """Phase 3 from a Phase 2 run folder. `aids` (aids.FinetuneAids; default none, the paper's fine-tuning), with
     `changes` to its fields (e.g. `critic_warmup=2`): `critic_warmup` N > 0 freezes the actor for the first N
     iterations (CriticWarmup); `distill` W > 0 adds the KL to the source, weighed W at first and 0 after
     `distill_iterations`, on the states that hide the target weighed `distill_gap_weight` (Distillation);
@@ -335,7 +336,7 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
     PPO's advantages from a critic on the source's view (SourceCritic).
     `resume` continues a killed run in `out` from its checkpoint (train's `resume`)."""
     check_seed("finetune seed", seed)
-    a = with_changes(aids or Aids(), changes, "finetune")
+    a = with_changes(aids or FinetuneAids(), changes, "finetune")
     model, meta, pre = pretrained_run(pretrained, sensor)
     if sensor is not None and SENSORS[sensor] != meta["task"]:
         raise RunError(f"{pretrained}: a checkpoint of task {meta['task']}, not {SENSORS[sensor]}")

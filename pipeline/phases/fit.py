@@ -23,14 +23,8 @@ from torch import nn
 from torch.nn import functional as F
 
 from dronekt.pipeline.agents.policies import features_logits_and_value, logits_and_value
-from dronekt.pipeline.config import (
-    LR_SCHEDULES,
-    SCHEDULE_EPOCHS,
-    WARMUP_EPOCHS,
-    EnvConfig,
-    PretrainConfig,
-    ppo_config,
-)
+from dronekt.pipeline.aids import LR_SCHEDULES, SCHEDULE_EPOCHS, WARMUP_EPOCHS
+from dronekt.pipeline.config import EnvConfig, PretrainConfig, ppo_config
 from dronekt.pipeline.data.dataset import Dataset
 from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.phases.datamodule import TransferDataModule
@@ -297,7 +291,7 @@ def keep_metrics(logs: Path, last: dict[str, Any]) -> None:
 def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progress: bool = False,
         depth_head: DepthHead | None = None, resume: bool = False, run: RunState | None = None
         ) -> dict[str, Any]:
-    """Train `policy` (and `depth_head`, with fs.depth_aux) in place on `dm` under early stopping; it
+    """Train `policy` (and `depth_head`, with fs.aids.depth_aux) in place on `dm` under early stopping; it
     ends with the best checkpoint's weights. Lightning's checkpoints and metrics go to `folder`.
 
     Each epoch saves checkpoints/last.ckpt (weights, Adam, the schedule, early stopping's count, the
@@ -305,9 +299,9 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progre
     continues a killed fit from its last.ckpt, if it has one."""
     t0 = time.perf_counter()
     dm.setup()
-    module = PretrainModule(policy, fs.learning_rate, fs.lr_schedule, fs.warmup_epochs, fs.schedule_epochs,
-                            steps_per_epoch=len(dm.train_dataloader()), depth_head=depth_head,
-                            depth_aux=fs.depth_aux)
+    module = PretrainModule(policy, fs.learning_rate, fs.aids.lr_schedule, fs.aids.warmup_epochs,
+                            fs.aids.schedule_epochs, steps_per_epoch=len(dm.train_dataloader()),
+                            depth_head=depth_head, depth_aux=fs.aids.depth_aux)
     checkpoints, logs = folder / "checkpoints", folder / "logs"
     last = checkpoints / "last.ckpt" if resume and (checkpoints / "last.ckpt").is_file() else None
     resumed = {}

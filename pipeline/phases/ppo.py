@@ -360,7 +360,7 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
              env_cfg: EnvConfig | None = None, seed_base: int = SEED_BASE["eval"],
              temperature: float = 1.0) -> dict[str, Any]:
     """Fly `episodes` episodes on fresh worlds (the evaluation seed range). A `temperature` below 1
-    samples a sharper policy: the one `pretrain --temperature T` saves (`policies.sharpen`).
+    samples a sharper policy: the one `pretrain --aids.temperature T` saves (`policies.sharpen`).
 
     Episode k's world and its action draws both come from seed `seed_base + k`, as in collect: a
     rerun flies the same episodes, and so does `evaluate --log`."""

@@ -37,7 +37,7 @@ from dronekt.pipeline.runinfo import (
 
 
 def load_init(model, init: str | Path, task: str, cfg: EnvConfig) -> str:
-    """Copy a Phase 2 run's weights (its fit, before any --temperature) into `model`."""
+    """Copy a Phase 2 run's weights (its fit, before any --aids.temperature) into `model`."""
 
     source, meta, summary = pretrained_run(init)
     if summary["task"] != task:
@@ -99,29 +99,31 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
              **changes: Any) -> dict[str, Any]:
     """Phase 2 into a run folder: Lightning checkpoint, model.zip (SB3 PPO), metrics CSV, summary.json.
 
-    `settings` (default PretrainConfig()) with `changes` to its fields (e.g. `max_epochs=2`):
+    `settings` (default PretrainConfig(), the paper's Phase 2) with `changes` to its fields (e.g.
+    `max_epochs=2`, `rounds=Rounds(count=1)`, or `aids=dict(temperature=0.5)` to change one aid):
 
     `precision` "bf16-mixed" (bfloat16 autocast) with channels-last frames trains 2.4x faster on a
     CPU with AVX512-BF16 or AMX (1,630 against 675 samples/s, 3 RGB frames) and 9-15x slower on one
     without (AVX2: emulated); "32-true" is plain float32; "auto" (the default) picks by the device.
     `min_delta` is the least fall of the validation loss that counts as better and resets the
     patience (0 is the paper's rule, any fall; see MIN_DELTA).
-    `temperature` below 1 sharpens the saved policy (`sharpen`): it samples from softmax(logits / T),
-    the source's own policy at temperature T where the fit is good; the validation losses are the fit's.
+    `accelerator` "auto" trains on a GPU where there is one (Lightning's choice), else the CPU;
+    model.zip is saved from the CPU either way.
+    `aids` (aids.PretrainAids) go beyond the paper's fit: `temperature` below 1 sharpens the saved policy
+    (`sharpen`: it samples from softmax(logits / T); the validation losses are the fit's), `lr_schedule`
+    cosine anneals the rate (PretrainModule), `shift`, `gap_labels` and `depth_aux` change the data and
+    the losses (TransferDataModule, DepthHead).
+    `rounds` (aids.Rounds) with count K > 0 adds K relabel rounds (DAgger, Ross et al. 2011) after the
+    fit: in each, the agent flies `rounds.episodes` episodes (with `workers` processes), the source labels
+    them, and the fit continues from the current weights on all data so far, with a cosine of
+    `rounds.epochs`. The paper's Phase 2 is count 0.
     `frame_stack` (default: the dataset's env config) sets the target task's observation: a
     dataset holds single frames, so one serves any stack depth. Several datasets of one world
     (a collection and its relabel rounds) train together; the summary sums their steps and seconds.
-    `lr_schedule`, `warmup_epochs`, `schedule_epochs`: see PretrainModule ("constant" is the paper's).
-    `accelerator` "auto" trains on a GPU where there is one (Lightning's choice), else the CPU;
-    model.zip is saved from the CPU either way.
     `init` starts from a Phase 2 run's weights instead of a fresh network.
-    `rounds` K > 0 adds K relabel rounds (DAgger, Ross et al. 2011) after the fit: in each, the
-    agent flies `round_episodes` episodes (with `workers` processes), the source labels them, and
-    the fit continues from the current weights on all data so far, with a cosine of `round_epochs`.
-    `gap_weight`: see TransferDataModule. The paper's Phase 2 is rounds 0.
-    `round0` takes round 0 from a finished Phase 2 run of the same dataset, sensor and seed (rounds
-    0) instead of fitting it again: its weights, and its epochs and seconds, which the summary counts
-    (with rounds 0, the run is that fit at another temperature).
+    `round0` takes round 0 from a finished Phase 2 run of the same dataset, sensor and seed (no rounds)
+    instead of fitting it again: its weights, and its epochs and seconds, which the summary counts
+    (without rounds, the run is that fit at another temperature).
     `resume` continues a killed run in `out` (the same settings, or it is refused; RunState) or starts
     one where there is none: finished rounds are kept, a fit goes on from its last epoch's checkpoint,
     and the summary's `resumed` says where. Resumed, its seconds are those of the work it kept.
@@ -139,11 +141,12 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
         raise ConfigError("pretrain round0 does not go with init: round0 is the fit that init would start from")
     t0, cpu0 = time.perf_counter(), cpu_seconds()
     dm = TransferDataModule(dataset, sensor, batch_size=settings.batch_size, seed=seed, frame_stack=frame_stack,
-                            gap_weight=settings.gap_weight, gap_labels=settings.gap_labels, shift=settings.shift,
-                            depth_grid=settings.depth_aux > 0, max_memory_gb=settings.max_memory_gb)
+                            gap_weight=settings.rounds.gap_weight, gap_labels=settings.aids.gap_labels,
+                            shift=settings.aids.shift, depth_grid=settings.aids.depth_aux > 0,
+                            max_memory_gb=settings.max_memory_gb)
     cfg = _world(dm, env_cfg)
     earlier = check_round0(round0, dm, seed) if round0 is not None else {}
-    source = dataset_source(dm.datasets[0]) if settings.rounds else None
+    source = dataset_source(dm.datasets[0]) if settings.rounds.count else None
     names = [str(p) for p in dm.paths]
     data = names[0] if len(names) == 1 else names
     config = {"phase": "pretrain", "dataset": data, "sensor": sensor, "task": task, "seed": seed,
@@ -160,7 +163,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
     if init is not None:
         load_init(model, init, task, cfg)
     # A round after a round0 from another run starts its head afresh: that run's head was not kept.
-    depth_head = DepthHead(model.policy) if settings.depth_aux else None
+    depth_head = DepthHead(model.policy) if settings.aids.depth_aux else None
     inputs = list(dm.datasets)
     if round0 is not None:
         load_init(model, round0, task, cfg)
@@ -172,14 +175,14 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
                                                          resume=True, run=run)}
             write_json(out / ROUND_RECORD, record)
         history = [record]
-    for k in range(1, settings.rounds + 1):
+    for k in range(1, settings.rounds.count + 1):
         dm, record = relabel_round(k, model, dm, out, settings, progress, source, seed, workers, depth_head, run)
         history.append(record)
-    sharpen(model.policy, settings.temperature)
+    sharpen(model.policy, settings.aids.temperature)
     model.dronekt["trained_from"] = data
     save_agent(model, out / "model.zip")
     summary = {"phase": "pretrain", "task": task, "sensor": sensor, "arch": settings.arch, "seed": seed,
-               "dataset": data, "temperature": settings.temperature,
+               "dataset": data, "temperature": settings.aids.temperature,
                # round0's own seconds count: this run is its fit plus the rounds.
                "wall_seconds": round(run.wall() + earlier.get("wall_seconds", 0), 3),
                "cpu_seconds": round(run.cpu() + earlier.get("cpu_seconds", 0), 3),

@@ -3,7 +3,6 @@ the source labels the states it reached, and the fit goes on over all data so fa
 
 from __future__ import annotations
 
-import dataclasses
 import shutil
 from pathlib import Path
 from typing import Any
@@ -13,6 +12,7 @@ from torch import nn
 
 from dronekt.pipeline.agents.checkpoints import save_agent
 from dronekt.pipeline.agents.policies import sharpen
+from dronekt.pipeline.checks import with_changes
 from dronekt.pipeline.config import (
     CollectConfig,
     PretrainConfig,
@@ -61,15 +61,15 @@ def finished_round(folder: Path, policy, depth_head: DepthHead | None) -> dict[s
 def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: PretrainConfig, progress: bool, source,
                   seed: int, workers: int, depth_head: DepthHead | None, run: RunState
                   ) -> tuple[TransferDataModule, dict[str, Any]]:
-    """Round k (DAgger): the agent flies `fs.round_episodes` episodes, the source labels them, and the
-    fit goes on from the current weights over all data so far, with a cosine of `fs.round_epochs`;
+    """Round k (DAgger): the agent flies `fs.rounds.episodes` episodes, the source labels them, and the
+    fit goes on from the current weights over all data so far, with a cosine of `fs.rounds.epochs`;
     the data so far and the round's record. A round that a killed run finished is taken as it is, one
     it began goes on from its flight (if complete) and its fit's last checkpoint."""
     folder = out / f"round-{k}"
     record = finished_round(folder, model.policy, depth_head)
     run.start_round(k)
-    beta = fs.round_beta * fs.round_beta_decay ** (k - 1)
-    flown = Dataset(fly_round(model, fs.temperature, source, folder, fs.round_episodes, seed, k, workers,
+    beta = fs.rounds.beta * fs.rounds.beta_decay ** (k - 1)
+    flown = Dataset(fly_round(model, fs.aids.temperature, source, folder, fs.rounds.episodes, seed, k, workers,
                              beta) if record is None else Path(record["dataset"]))
     dm = TransferDataModule([*dm.paths, flown.root], dm.sensor, batch_size=dm.batch_size, seed=seed,
                             frame_stack=dm.frame_stack, gap_weight=dm.gap_weight, gap_labels=dm.gap_labels,
@@ -77,11 +77,11 @@ def relabel_round(k: int, model, dm: TransferDataModule, out: Path, fs: Pretrain
     if record is not None:
         return dm, record
     run.save(0)
-    fitted = fit(model.policy, dm, folder, dataclasses.replace(fs, schedule_epochs=fs.round_epochs), progress,
-                 depth_head, resume=True, run=run)
+    schedule = with_changes(fs, {"aids": {"schedule_epochs": fs.rounds.epochs}}, "round")
+    fitted = fit(model.policy, dm, folder, schedule, progress, depth_head, resume=True, run=run)
     mixed = {"beta": beta, "source_steps": sum(e["source_steps"] for e in flown.manifest["episodes"])} if beta else {}
     record = {"round": k, "dataset": str(flown.root), "episodes": len(flown.episodes), "steps": len(flown),
-              "flight_success_rate": flown.manifest["success_rate"], **mixed,  # with round_beta, the mixture's
+              "flight_success_rate": flown.manifest["success_rate"], **mixed,  # with rounds.beta, the mixture's
               "flight_seconds": flown.manifest["collect_seconds"], **fitted,
               "seconds": round(run.wall() - run.round_start, 3)}
     write_json(folder / ROUND_RECORD, record)
