@@ -75,11 +75,15 @@ def collect(source: str | Path, out: str | Path, settings: CollectConfig | None 
 
 
 def pretrain(dataset: str | Path | list[str | Path], sensor: str, out: str | Path,
-             settings: PretrainConfig | None = None, *, seed: int = 0, resume: bool = False) -> PretrainResult:
-    """Phase 2: fit the target network `settings.arch` for `sensor` (depth, rgbd, rgb) to the dataset(s)."""
+             settings: PretrainConfig | None = None, *, seed: int = 0, resume: bool = False) -> PretrainResult | None:
+    """Phase 2: fit the target network `settings.arch` for `sensor` (depth, rgbd, rgb) to the dataset(s).
+    Under DDP (`settings.devices` or `num_nodes` above 1) Lightning runs the calling script again for each
+    rank above 0, where this returns None: rank 0 holds the run."""
     from dronekt.pipeline.phases.pretrain import pretrain as run
 
     s = run(dataset, sensor, out, settings or PretrainConfig(), seed=seed, resume=resume)
+    if s.get("rank"):
+        return None
     return PretrainResult(Path(out), s["epochs"], s["best_epoch"], s["val_policy_loss"], s["val_value_loss"],
                           s.get("success_rate"), s["wall_seconds"], s)
 

@@ -276,6 +276,11 @@ class PretrainConfig:
     # 9-15x slower than float32 (reports/lab/phase2.md, "Precision"). Or either by name.
     precision: Literal["auto", "bf16-mixed", "32-true"] = "auto"
     accelerator: Literal["auto", "cpu", "gpu", "cuda"] = "auto"  # Lightning's: a GPU where there is one
+    # Lightning's DDP (docs/scaling.md): devices per node and nodes, each rank fitting a disjoint share of
+    # every epoch's samples; rank 0 alone writes the run. Recorded only where they are not one device.
+    devices: int = 1
+    num_nodes: int = 1
+    strategy: Literal["auto", "ddp"] = "auto"
     # The frames in memory if they take at most this many GB, else read from disk per batch (the same batches):
     # Phase 2's memory then no longer grows with the dataset's frames (data.cache). None: always in memory
     max_memory_gb: float | None = None
@@ -291,13 +296,18 @@ class PretrainConfig:
         check_number("pretrain min_delta", self.min_delta, zero=True)
         if self.max_memory_gb is not None:
             check_number("pretrain max_memory_gb", self.max_memory_gb)
-        for name in ("max_epochs", "batch_size", "patience"):
+        for name in ("max_epochs", "batch_size", "patience", "devices", "num_nodes"):
             check_count(f"pretrain {name}", getattr(self, name))
         if not isinstance(self.eval_episodes, int) or self.eval_episodes < 0:
             raise ConfigError(f"pretrain eval_episodes must be a non-negative integer, got {self.eval_episodes!r}")
+        if self.strategy not in ("auto", "ddp"):
+            raise ConfigError(f"pretrain strategy must be auto or ddp, got {self.strategy!r}")
         for name, kind in (("aids", PretrainAids), ("rounds", Rounds)):
             if not isinstance(getattr(self, name), kind):
                 raise ConfigError(f"pretrain {name} must be a {kind.__name__}, got {getattr(self, name)!r}")
+        if self.rounds.count and self.devices * self.num_nodes > 1:
+            raise ConfigError(f"pretrain rounds.count {self.rounds.count}: relabel rounds fly on one machine; "
+                              "give --devices 1 --num-nodes 1, or no rounds")
         limit = min(self.aids.schedule_epochs, self.rounds.epochs)
         if self.aids.warmup_epochs >= limit:
             raise ConfigError(f"pretrain aids.warmup_epochs must be below aids.schedule_epochs and rounds.epochs "
@@ -305,7 +315,9 @@ class PretrainConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """The settings as config.json records them: one flat dict, the rounds' under their recorded names."""
-        flat = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("aids", "rounds")}
+        one = {"devices": 1, "num_nodes": 1, "strategy": "auto"}  # one device: recorded as before DDP was
+        flat = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("aids", "rounds")
+                and not (f.name in one and getattr(self, f.name) == one[f.name])}
         return {**flat, **dataclasses.asdict(self.aids),
                 **{Rounds.RECORDED[k]: v for k, v in dataclasses.asdict(self.rounds).items()}}
 

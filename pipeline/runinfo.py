@@ -99,6 +99,13 @@ def steal_fraction(start: tuple[int, int] | None, end: tuple[int, int] | None) -
     return round((end[0] - start[0]) / (end[1] - start[1]), 4)
 
 
+def launched_rank(devices: int) -> int:
+    """This process's global rank in a fit over several processes: 0 in the process a command started; each
+    process that Lightning's DDP launcher starts runs the same command line again, with LOCAL_RANK (and, on
+    the other nodes, NODE_RANK) set."""
+    return int(os.environ.get("NODE_RANK", 0)) * devices + int(os.environ.get("LOCAL_RANK", 0))
+
+
 def cpu_seconds() -> float:
     """User + system CPU seconds so far of this process and every process below it: the live ones
     (env subprocesses, collection workers, which start from multiprocessing's fork server and so

@@ -221,6 +221,8 @@ class Pretrain:
                      env_cfg=env_config(self.config) if self.config else None, frame_stack=self.frame_stack,
                      init=self.init, round0=self.round0, workers=self.workers,
                      progress=show_bar(self.progress, sys.stderr), overwrite=self.overwrite, resume=self.resume)
+        if s.get("rank"):  # a process Lightning's DDP started for another rank: rank 0 reports the run
+            return
         for r in s["rounds"][1:]:
             print(f"round {r['round']}: flew {r['episodes']} episodes ({r['steps']} steps, success "
                   f"{r['flight_success_rate']:.0%}), {r['epochs']} epochs, val policy loss {r['val_policy_loss']:.4f}")

@@ -37,22 +37,42 @@ def check_sensor(sensor: str) -> str:
 class Batches:
     """Shuffled mini-batches straight from in-memory tensors: no DataLoader workers, no per-sample calls.
 
-    Frames are kept once; each batch gathers its samples' frame stacks (the env's observations)."""
+    Frames are kept once; each batch gathers its samples' frame stacks (the env's observations).
+    Under DDP (`data.shard()`: this rank and the world size), every rank draws the same order from the
+    same seeded generator and takes every world-th sample of it from its rank on: disjoint shares, as
+    torch's DistributedSampler gives. `shared` ("train") wraps the order round to a multiple of the world
+    so that every rank takes as many batches (a rank short of one would hang the others); ("val") each
+    rank takes its share as it falls, the losses being reduced across ranks; (None) every rank all rows."""
 
     def __init__(self, data: TransferDataModule, rows: torch.Tensor, batch_size: int, shuffle: bool,
-                 generator: torch.Generator, shifted: bool = False) -> None:
+                 generator: torch.Generator, shifted: bool = False, shared: str | None = None) -> None:
         self.data = data
         self.rows = rows
         self.batch_size = batch_size
         self.shuffle = shuffle
         self.shifted = shifted  # each batch randomly shifted by data.shift (batch, from generator)
         self.generator = generator
+        self.shared = shared
+
+    def share(self, rows: torch.Tensor) -> torch.Tensor:
+        """This rank's rows of `rows` (all of them on one device)."""
+        rank, world = self.data.shard() if self.shared else (0, 1)
+        if world == 1:
+            return rows
+        if self.shared == "train" and len(rows) % world:
+            rows = torch.cat([rows, rows[:world - len(rows) % world]])
+        return rows[rank::world]
 
     def __len__(self) -> int:
-        return math.ceil(len(self.rows) / self.batch_size)
+        return math.ceil(len(self.share(self.rows)) / self.batch_size)
+
+    def epoch_rows(self) -> torch.Tensor:
+        """This rank's rows for the next epoch, in their order (drawn from the generator when shuffled)."""
+        rows = self.rows[torch.randperm(len(self.rows), generator=self.generator)] if self.shuffle else self.rows
+        return self.share(rows)
 
     def __iter__(self):
-        rows = self.rows[torch.randperm(len(self.rows), generator=self.generator)] if self.shuffle else self.rows
+        rows = self.epoch_rows()
         for i in range(0, len(rows), self.batch_size):
             yield self.data.batch(rows[i:i + self.batch_size], self.generator if self.shifted else None)
 
@@ -106,6 +126,7 @@ class TransferDataModule(L.LightningDataModule):
             self._check(ds)
         self.train_episodes, self.val_episodes = self.split()
         self.loaded, self.load_seconds = False, 0.0
+        self.rank, self.world = 0, 1  # the fit's rank and world size (devices x nodes): each rank's batches
         # The training batches' order and shifts: in the fit's checkpoints (state_dict), so that a resumed
         # fit draws the batches the killed one would have.
         self.generator = torch.Generator().manual_seed(seed)
@@ -221,12 +242,18 @@ class TransferDataModule(L.LightningDataModule):
         return (obs.contiguous(memory_format=torch.channels_last), self.logits[rows], self.value[rows],
                 self.weight[rows], grid)
 
+    def shard(self) -> tuple[int, int]:
+        """(this process's rank, the world size) of the fit, which fit() sets: (0, 1) on one device."""
+        return self.rank, self.world
+
     def train_dataloader(self):
         return Batches(self, self.train_rows, self.batch_size, shuffle=True, generator=self.generator,
-                       shifted=self.shift > 0)
+                       shifted=self.shift > 0, shared="train")
 
-    def val_dataloader(self):
-        return Batches(self, self.val_rows, 1024, shuffle=False, generator=torch.Generator())
+    def val_dataloader(self, shared: bool = True):
+        """The validation batches: this rank's share under DDP, or (`shared` False) all of them."""
+        return Batches(self, self.val_rows, 1024, shuffle=False, generator=torch.Generator(),
+                       shared="val" if shared else None)
 
     def state_dict(self) -> dict[str, Any]:
         return {"generator": self.generator.get_state()}

@@ -32,6 +32,7 @@ from dronekt.pipeline.phases.ppo import build_model
 from dronekt.pipeline.runinfo import (
     CHECKPOINT,
     cpu_seconds,
+    launched_rank,
     sum_or_none,
     utc_now,
     write_json,
@@ -125,21 +126,23 @@ class PretrainModule(L.LightningModule):
     def training_step(self, batch, batch_idx):
         policy_loss, value_loss, depth_loss = self._losses(batch)
         n = len(batch[0])
-        self.log("train/policy_loss", policy_loss, on_epoch=True, on_step=False, batch_size=n)
-        self.log("train/value_loss", value_loss, on_epoch=True, on_step=False, batch_size=n)
+        # sync_dist: under DDP the epoch's means over every rank's share (one device: as they are)
+        self.log("train/policy_loss", policy_loss, on_epoch=True, on_step=False, batch_size=n, sync_dist=True)
+        self.log("train/value_loss", value_loss, on_epoch=True, on_step=False, batch_size=n, sync_dist=True)
         if depth_loss is None:
             return policy_loss + value_loss
-        self.log("train/depth_loss", depth_loss, on_epoch=True, on_step=False, batch_size=n)
+        self.log("train/depth_loss", depth_loss, on_epoch=True, on_step=False, batch_size=n, sync_dist=True)
         return policy_loss + value_loss + self.depth_aux * depth_loss
 
     def validation_step(self, batch, batch_idx):
         policy_loss, value_loss, depth_loss = self._losses(batch)
         n = len(batch[0])
-        self.log("val/policy_loss", policy_loss, batch_size=n)
-        self.log("val/value_loss", value_loss, batch_size=n)
-        self.log("val/loss", policy_loss + value_loss, prog_bar=True, batch_size=n)
+        # reduced across ranks before early stopping and the best checkpoint read them (one device: as they are)
+        self.log("val/policy_loss", policy_loss, batch_size=n, sync_dist=True)
+        self.log("val/value_loss", value_loss, batch_size=n, sync_dist=True)
+        self.log("val/loss", policy_loss + value_loss, prog_bar=True, batch_size=n, sync_dist=True)
         if depth_loss is not None:
-            self.log("val/depth_loss", depth_loss, batch_size=n)
+            self.log("val/depth_loss", depth_loss, batch_size=n, sync_dist=True)
 
     def configure_optimizers(self):
         parameters = [*self.policy.parameters(), *(self.depth_head.parameters() if self.depth_head else [])]
@@ -182,7 +185,7 @@ def val_losses(module: PretrainModule, dm: TransferDataModule) -> dict[str, floa
     the second is what the imitation gap costs."""
     module.eval()
     policy, value, weight, depth = [], [], [], []
-    for batch in dm.val_dataloader():
+    for batch in dm.val_dataloader(shared=False):  # every sample, on one process
         p, v, d = module.per_sample(batch)
         policy.append(p.float())
         value.append(v.float())
@@ -298,7 +301,10 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progre
     batches' generator, the seconds so far, `run`'s) and then `run.save`; the fit's end removes it. `resume`
     continues a killed fit from its last.ckpt, if it has one."""
     t0 = time.perf_counter()
+    world = fs.devices * fs.num_nodes
+    rank = launched_rank(fs.devices) if world > 1 else 0  # rank 0 alone writes the fit's files
     dm.setup()
+    dm.rank, dm.world = rank, world  # each rank's share of the batches (Batches): the schedule's steps per epoch
     module = PretrainModule(policy, fs.learning_rate, fs.aids.lr_schedule, fs.aids.warmup_epochs,
                             fs.aids.schedule_epochs, steps_per_epoch=len(dm.train_dataloader()),
                             depth_head=depth_head, depth_aux=fs.aids.depth_aux)
@@ -306,7 +312,7 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progre
     last = checkpoints / "last.ckpt" if resume and (checkpoints / "last.ckpt").is_file() else None
     resumed = {}
     if last is None:  # a fit from its start: nothing of an earlier one stays beside it
-        for stale in (checkpoints, logs):
+        for stale in (checkpoints, logs) if rank == 0 else ():
             shutil.rmtree(stale, ignore_errors=True)
     else:
         try:
@@ -316,9 +322,10 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progre
         except Exception as err:  # torch raises several types on a truncated or altered file
             raise RunError(f"{last}: unreadable ({type(err).__name__}); the fit cannot resume from it: run the "
                            "command again with --overwrite") from None
-        keep_metrics(logs, kept)
+        if rank == 0:
+            keep_metrics(logs, kept)
         resumed = {"resumed_after_epoch": kept["epoch"] + 1}  # the epochs the killed fit kept
-    before = val_losses(module, dm)
+    before = val_losses(module, dm) if rank == 0 else {}
     module.train()  # val_losses (and SB3) leave the policy in eval mode
     # Lightning's INFO lines (accelerator summary, a litlogger advert) and a torch deprecation it
     # triggers say nothing about this run.
@@ -330,11 +337,14 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progre
     early_stopping = EarlyStopping(monitor="val/loss", patience=fs.patience, min_delta=fs.min_delta, mode="min")
     schedule_end, clock = ScheduleEnd(), FitClock()
     trainer = L.Trainer(
-        max_epochs=fs.max_epochs, accelerator=fs.accelerator, devices=1, precision=precision(fs),
+        max_epochs=fs.max_epochs, accelerator=fs.accelerator, precision=precision(fs),
+        # one device as always; several: Lightning's DDP, each rank started as a process of the same command
+        devices=fs.devices, num_nodes=fs.num_nodes, strategy="ddp" if world > 1 else fs.strategy,
         # every row on disk as it is logged (a few per epoch): a killed fit keeps its metrics
         logger=CSVLogger(folder, name="", version="logs", flush_logs_every_n_steps=1),
         # last after best: last.ckpt holds the best checkpoint's record of its own epoch
-        callbacks=[early_stopping, schedule_end, clock, checkpoint, LastCheckpoint(checkpoints, run),
+        callbacks=[early_stopping, schedule_end, clock, checkpoint,
+                   LastCheckpoint(checkpoints, run if rank == 0 else None),
                    LearningRateMonitor("epoch")],
         enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0,
         log_every_n_steps=1, deterministic=False)
@@ -342,6 +352,8 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progre
         trainer.fit(module, datamodule=dm, ckpt_path=last)
     except SystemExit:  # Lightning's answer to Ctrl-C, after it shut down: the epochs saved are kept
         raise KeyboardInterrupt from None
+    if rank > 0:  # the fit's weights and record are rank 0's to keep
+        return {}
     fit_seconds = clock.seconds()
     if last:  # the rows before the resume, then this process's
         _write_rows(logs / METRICS, _rows(logs / EARLIER) + _rows(logs / METRICS))
@@ -355,8 +367,10 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progre
     record = {"epochs": trainer.current_epoch, "best_epoch": int(best["epoch"]) + 1, "stopped_by": stopped_by,
               "seconds": round(time.perf_counter() - t0 + clock.earlier, 3),
               "device": str(trainer.strategy.root_device), "precision": trainer.precision,
+              **({"world_size": world} if world > 1 else {}),
               "seconds_per_epoch": round(fit_seconds / max(1, trainer.current_epoch), 3),
-              "samples": {"train": len(dm.train_rows), "val": len(dm.val_rows)},
+              "samples": {"train": len(dm.train_rows), "val": len(dm.val_rows),
+                          **({"train_per_rank": len(dm.train_dataloader().share(dm.train_rows))} if world > 1 else {})},
               "load_seconds": round(dm.load_seconds, 3), **resumed,
               **val_losses(module, dm), **{f"untrained_{k}": v for k, v in before.items() if k.endswith("_loss")}}
     (checkpoints / "last.ckpt").unlink(missing_ok=True)  # finished: best.ckpt is the fit

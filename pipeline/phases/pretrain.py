@@ -28,6 +28,7 @@ from dronekt.pipeline.phases.rounds import finished_round, relabel_round
 from dronekt.pipeline.runinfo import (
     CHECKPOINT,
     cpu_seconds,
+    launched_rank,
     machine,
     open_run,
     read_json,
@@ -153,7 +154,11 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
               **settings.to_dict(), "init": init and str(init), "round0": round0 and str(round0),
               "frame_stack": dm.frame_stack, "env": cfg.to_dict(),
               "train_episodes": dm.train_episodes, "val_episodes": dm.val_episodes}
-    out, state = open_run(out, config, overwrite, resume, required=RunState.FIELDS)
+    world = settings.devices * settings.num_nodes
+    rank = launched_rank(settings.devices) if world > 1 else 0
+    # A process that Lightning's DDP started for a rank above 0 runs this command again to join the fit;
+    # the run folder is rank 0's to write.
+    out, state = open_run(out, config, overwrite, resume, required=RunState.FIELDS) if rank == 0 else (Path(out), None)
     if state is not None:
         state["resumed"] = [*state["resumed"], {"round": state["round"], "epochs": state["epochs"],
                                                 "utc": utc_now()}]
@@ -173,6 +178,8 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
         if record is None:
             record = {"round": 0, "dataset": data, **fit(model.policy, dm, out, settings, progress, depth_head,
                                                          resume=True, run=run)}
+            if rank > 0:  # its share of the fit is done: the rest of the run is rank 0's
+                return {"phase": "pretrain", "rank": rank}
             write_json(out / ROUND_RECORD, record)
         history = [record]
     for k in range(1, settings.rounds.count + 1):
