@@ -194,14 +194,22 @@ def test_collision_success_and_truncation(layout):
         if terminated or truncated:
             break
     assert terminated and info["outcome"] == "collision" and info["is_success"] is False
+    assert info["hit"] == "pillar"  # what it flew into
     assert r < -env.cfg.collision_penalty + 1
+
+    env.reset(options={"layout": layout(start=(3.0, 0), yaw=0, target=(-2.5, 2.5))})  # straight at the wall
+    for _ in range(40):
+        obs, r, terminated, truncated, info = env.step(0)
+        if terminated or truncated:
+            break
+    assert (info["outcome"], info["hit"]) == ("collision", "wall")
 
     env.reset(options={"layout": layout(start=(-2, 0), yaw=0, target=(0, 0))})
     for _ in range(40):
         obs, r, terminated, truncated, info = env.step(0)
         if terminated or truncated:
             break
-    assert terminated and info["outcome"] == "success" and info["is_success"] is True
+    assert terminated and info["outcome"] == "success" and info["is_success"] is True and "hit" not in info
     assert r > env.cfg.success_bonus - 1
 
     env = DroneEnv(view="nav", config=env_config(EMPTY, max_steps=25))

@@ -16,7 +16,7 @@ from stable_baselines3 import PPO
 from dronekt.pipeline.agents.checkpoints import load_agent, resolve_device
 from dronekt.pipeline.cli import main
 from dronekt.pipeline.config import env_config, ppo_config
-from dronekt.pipeline.phases.ppo import PROGRESS_COLUMNS, StoppingRule, act, evaluate, train
+from dronekt.pipeline.phases.ppo import ENDS, PROGRESS_COLUMNS, StoppingRule, act, evaluate, train
 from dronekt.pipeline.runinfo import cpu_seconds, steal_fraction
 from dronekt.pipeline.sim.env import DroneEnv
 
@@ -165,6 +165,15 @@ def test_run_loads_with_plain_ppo_and_evaluates(tiny_run):
     assert sum(result["outcomes"].values()) == 3 and set(result["outcomes"]) <= {"success", "collision", "flip",
                                                                                  "altitude", "truncated"}
     assert result["outcomes"].get("success", 0) == round(3 * result["success_rate"])
+    # --ends: the same flights (the extra RGB frames change nothing), each end split by the target's sight
+    ends = evaluate(agent, meta, episodes=3, ends=True)
+    assert {k: ends[k] for k in result} == result
+    assert sum(n["seen"] + n["never seen"] for n in ends["ends"].values()) == 3
+    assert set(ends["ends"]) <= set(ENDS) and list(ends["ends"]) == [e for e in ENDS if e in ends["ends"]]
+    for outcome, end in (("success", "success"), ("truncated", "time-out"), ("flip", "flip")):
+        assert result["outcomes"].get(outcome, 0) == sum(ends["ends"].get(end, {}).values())
+    collided = sum(sum(n.values()) for e, n in ends["ends"].items() if e.startswith("collision: "))
+    assert collided == result["outcomes"].get("collision", 0)
 
 
 def test_a_temperature_near_zero_flies_the_argmax_policy(tiny_run, tmp_path):

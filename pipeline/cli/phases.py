@@ -118,6 +118,9 @@ class Evaluate:
     """also write the flights as a dataset folder (the same format as collect)"""
     device: str = "auto"
     """auto (a CUDA GPU for the CNNs where there is one, else the CPU), cpu or cuda[:N]"""
+    ends: bool = False
+    """also how the episodes ended (success, what a collision hit, flip, altitude, time-out), split by whether
+    the target ever showed in the camera's frame"""
 
     def run(self) -> None:
         import json
@@ -127,6 +130,9 @@ class Evaluate:
 
         if self.temperature != 1.0 and self.log:  # evaluate() refuses it with --deterministic
             raise ConfigError("evaluate --temperature does not go with --log, which flies the policy as collect does")
+        if self.ends and self.log:
+            raise ConfigError("evaluate --ends does not go with --log: the logged dataset has each episode's "
+                              "outcome, and `dronekt dataset gap` splits it by whether the target showed")
         if self.seed_base != SEED_BASE["eval"] and self.log:
             raise ConfigError("evaluate --seed-base does not go with --log, which flies the evaluation range as "
                               "collect does")
@@ -139,13 +145,17 @@ class Evaluate:
             result = {**flight_summary(m["episodes"], self.deterministic), "log": self.log}
         else:
             result = evaluate(model, meta, self.episodes, self.deterministic, seed_base=self.seed_base,
-                              temperature=self.temperature)
+                              temperature=self.temperature, ends=self.ends)
         if self.json:
             print(json.dumps(result))
         else:
             print(f"{meta['task']}: success rate {result['success_rate']:.1%} over {self.episodes} episodes, "
                   f"mean return {result['mean_return']:.2f}, mean length {result['mean_length']:.1f}"
                   + (f"; outcomes {result['outcomes']}" if "outcomes" in result else ""))
+            if "ends" in result:
+                print("| episode end | target seen | never seen |\n|---|---|---|")
+                for end, n in result["ends"].items():
+                    print(f"| {end} | {n['seen']} | {n['never seen']} |")
 
 
 @dataclass(frozen=True)

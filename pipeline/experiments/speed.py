@@ -169,7 +169,7 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs
     auto = precision(PretrainConfig(accelerator="cpu"))  # what Phase 2 picks on this CPU
     bf16 = auto == "bf16-mixed"
     name = "bf16" if bf16 else "float32"
-    pad = DAGGER.pretrain_changes("rgb")["shift"]
+    pad = DAGGER.pretrain_settings("rgb").aids.shift
     results: dict = {}
     for sensor in SENSORS:
         dm = TransferDataModule(dataset, sensor, batch_size=batch_size)

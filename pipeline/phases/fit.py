@@ -67,7 +67,7 @@ def lr_factor(step: int, warmup_steps: int, schedule_steps: int, final: float = 
 
 
 class DepthHead(nn.Linear):
-    """The auxiliary head of PretrainConfig.depth_aux: the actor's features -> the source's 16x12
+    """The auxiliary head of PretrainAids.depth_aux: the actor's features -> the source's 16x12
     depth grid. Built once per run, so that a relabel round's fit goes on with the head it left."""
 
     def __init__(self, policy) -> None:

@@ -358,9 +358,11 @@ def act(model: PPO, obs: np.ndarray, rng: np.random.Generator, deterministic: bo
 
 def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: bool = False,
              env_cfg: EnvConfig | None = None, seed_base: int = SEED_BASE["eval"],
-             temperature: float = 1.0) -> dict[str, Any]:
+             temperature: float = 1.0, ends: bool = False) -> dict[str, Any]:
     """Fly `episodes` episodes on fresh worlds (the evaluation seed range). A `temperature` below 1
     samples a sharper policy: the one `pretrain --aids.temperature T` saves (`policies.sharpen`).
+    `ends` adds how the episodes ended (`episode_ends`), split by whether the target ever showed in
+    the camera's RGB frame (views.target_in_view, rendered at every step whatever the agent observes).
 
     Episode k's world and its action draws both come from seed `seed_base + k`, as in collect: a
     rerun flies the same episodes, and so does `evaluate --log`."""
@@ -376,13 +378,17 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
             obs, _ = env.reset(seed=seed_base + k)
             rng = np.random.default_rng(seed_base + k)
             total, done, info, steps = 0.0, False, {}, 0
+            seen = ends and bool(target_in_view(env.observe(("rgb8",))["rgb8"][None])[0])
             while not done:
                 obs, reward, terminated, truncated, info = env.step(act(model, obs, rng, deterministic, temperature))
                 total += reward
                 steps += 1
                 done = terminated or truncated
+                if ends and not seen and not done:  # the frame the camera shows before the next action
+                    seen = bool(target_in_view(env.observe(("rgb8",))["rgb8"][None])[0])
             flights.append({"success": bool(info.get("is_success")), "outcome": info.get("outcome", "truncated"),
-                            "return": total, "length": steps})
+                            "return": total, "length": steps,
+                            **({"seen": seen, "hit": info.get("hit")} if ends else {})})
     finally:
         env.close()
     return flight_summary(flights, deterministic, temperature)
@@ -396,4 +402,20 @@ def flight_summary(flights: list[dict[str, Any]], deterministic: bool, temperatu
             "mean_return": float(np.mean([f["return"] for f in flights])),
             "mean_length": float(np.mean([f["length"] for f in flights])), "episodes": n,
             "deterministic": deterministic, "temperature": temperature,
-            "outcomes": dict(sorted(Counter(f["outcome"] for f in flights).items()))}
+            "outcomes": dict(sorted(Counter(f["outcome"] for f in flights).items())),
+            **({"ends": episode_ends(flights)} if flights and "seen" in flights[0] else {})}
+
+
+ENDS = ("success", "collision: wall", "collision: partition", "collision: pillar", "collision: distractor",
+        "collision: floor", "collision: ceiling", "flip", "altitude", "time-out")
+
+
+def episode_ends(flights: list[dict[str, Any]]) -> dict[str, dict[str, int]]:
+    """How many episodes ended each way (ENDS, in that order), with the target seen at some step and never:
+    what a better teacher (the hidden target's steps), a memory or more RL could each remove."""
+    def end(f: dict[str, Any]) -> str:
+        return {"truncated": "time-out", "collision": f"collision: {f.get('hit')}"}.get(f["outcome"], f["outcome"])
+
+    counts = Counter((end(f), f["seen"]) for f in flights)
+    return {e: {"seen": counts[(e, True)], "never seen": counts[(e, False)]} for e in ENDS
+            if counts[(e, True)] or counts[(e, False)]}

@@ -75,7 +75,9 @@ class DroneEnv(gym.Env):
     Terminated: the drone comes within `success_distance` of the target box or touches it
     (success, `info["is_success"] = True`); it touches anything else, tilts over 60 degrees
     or leaves its altitude band by 0.4 m (failure). Truncated: `max_steps` agent steps
-    (`is_success` False). `info["outcome"]` names which.
+    (`is_success` False). `info["outcome"]` names which (success, collision, flip, altitude, truncated),
+    and after a collision `info["hit"]` what the drone flew into (wall, floor, ceiling, distractor,
+    partition or pillar).
 
     ## Arguments
     `task` (a key of TASKS) or `view`; `config`: an EnvConfig, a preset name or a dict;
@@ -227,12 +229,15 @@ class DroneEnv(gym.Env):
         if terminated or truncated:
             info["outcome"] = outcome or "truncated"
             info["is_success"] = outcome == "success"
+            if outcome == "collision":
+                info["hit"] = self.hit
         return obs, float(reward), terminated, truncated, info
 
     def _outcome(self) -> str | None:
         contacts = p.getContactPoints(bodyA=self.drone.body, physicsClientId=self.client)
         others = {c[2] for c in contacts}
         if others - {self.world.target}:
+            self.hit = self.world.kind(min(others - {self.world.target}))  # info["hit"]: what it flew into
             return "collision"
         pos, quat = self.pose()
         if others or self.world.target_distance(pos[:2]) <= self.cfg.success_distance:

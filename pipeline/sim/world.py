@@ -81,6 +81,17 @@ class World:
             self.pillars.append(p.createMultiBody(0, col, vis, [0, 0, -10], physicsClientId=client))
         self.layout: Layout | None = None
 
+    def kind(self, body: int) -> str:
+        """What the body `body` is: wall, floor, ceiling, target, distractor, partition or pillar."""
+        if body == self.target:
+            return "target"
+        for name, bodies in (("wall", self.walls[:4]), ("floor", self.walls[4:5]), ("ceiling", self.walls[5:]),
+                             ("distractor", self.distractors), ("partition", self.partitions),
+                             ("pillar", self.pillars)):
+            if body in bodies:
+                return name
+        raise ValueError(f"body {body} is not of this world")
+
     def sample_layout(self, rng: np.random.Generator, drone_radius: float) -> Layout:
         """Draw a layout where nothing overlaps and the drone starts clear of everything."""
         cfg = self.cfg
