@@ -276,11 +276,10 @@ class PretrainConfig:
     # 9-15x slower than float32 (reports/lab/phase2.md, "Precision"). Or either by name.
     precision: Literal["auto", "bf16-mixed", "32-true"] = "auto"
     accelerator: Literal["auto", "cpu", "gpu", "cuda"] = "auto"  # Lightning's: a GPU where there is one
-    # Lightning's DDP (docs/scaling.md): devices per node and nodes, each rank fitting a disjoint share of
-    # every epoch's samples; rank 0 alone writes the run. Recorded only where they are not one device.
-    devices: int = 1
-    num_nodes: int = 1
-    strategy: Literal["auto", "ddp"] = "auto"
+    # Lightning's DDP (docs/scaling.md), recorded only where it is not one device:
+    devices: int = 1  # processes per node, each fitting a disjoint share of every epoch (rank 0 writes the run)
+    num_nodes: int = 1  # machines, each with `devices` processes
+    strategy: Literal["auto", "ddp"] = "auto"  # auto: one device, or ddp where there are several
     # The frames in memory if they take at most this many GB, else read from disk per batch (the same batches):
     # Phase 2's memory then no longer grows with the dataset's frames (data.cache). None: always in memory
     max_memory_gb: float | None = None

@@ -102,7 +102,9 @@ def steal_fraction(start: tuple[int, int] | None, end: tuple[int, int] | None) -
 def launched_rank(devices: int) -> int:
     """This process's global rank in a fit over several processes: 0 in the process a command started; each
     process that Lightning's DDP launcher starts runs the same command line again, with LOCAL_RANK (and, on
-    the other nodes, NODE_RANK) set."""
+    the other nodes, NODE_RANK) set; torchrun sets RANK itself."""
+    if "RANK" in os.environ:
+        return int(os.environ["RANK"])
     return int(os.environ.get("NODE_RANK", 0)) * devices + int(os.environ.get("LOCAL_RANK", 0))
 
 

@@ -55,7 +55,7 @@ def test_ddp_settings_are_checked_and_one_device_is_recorded_as_before():
 
 def test_pretrain_on_two_cpu_processes_writes_one_run_that_loads_and_flies(tiny_dataset, tmp_path):
     out = tmp_path / "runs" / "ddp"
-    env = {k: v for k, v in os.environ.items() if k not in ("LOCAL_RANK", "NODE_RANK", "WORLD_SIZE")}
+    env = {k: v for k, v in os.environ.items() if k not in ("RANK", "LOCAL_RANK", "NODE_RANK", "WORLD_SIZE")}
     # Lightning's DDP launcher starts rank 1 as a process of the same command line.
     done = subprocess.run([sys.executable, "-m", "dronekt.pipeline.cli", "pretrain", "--dataset", str(tiny_dataset),
                            "--sensor", "depth", "--out", str(out), "--accelerator", "cpu", "--devices", "2",
