@@ -55,8 +55,7 @@ class PretrainAids:
             raise ConfigError(f"pretrain aids.lr_schedule {self.lr_schedule!r} is unknown; choose from "
                               f"{list(LR_SCHEDULES)}")
         check_count("pretrain aids.schedule_epochs", self.schedule_epochs)
-        if not isinstance(self.warmup_epochs, int) or isinstance(self.warmup_epochs, bool) or self.warmup_epochs < 0:
-            raise ConfigError(f"pretrain aids.warmup_epochs must be a non-negative integer, got {self.warmup_epochs!r}")
+        check_count("pretrain aids.warmup_epochs", self.warmup_epochs, zero=True)
         check_gap_labels(self.gap_labels)
         check_shift(self.shift)
         check_number("pretrain aids.depth_aux", self.depth_aux, zero=True)

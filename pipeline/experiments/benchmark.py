@@ -145,8 +145,9 @@ def pretrain_cell(folders: Path, method: str, dataset: Path, sensor: str, seed: 
     pre = _fresh(folders / "pretrain" / sensor / f"s{seed}", resumable=True)
     settings = pretrain_settings(config, method, sensor, phase2_epochs)
     if (pre / "summary.json").exists():
+        recorded = settings.to_dict()
         check_settings(pre, {"sensor": sensor, "seed": seed, "init": None,
-                             **{k: settings.to_dict()[k] for k in CHECKED}, **extra})
+                             **{k: recorded[k] for k in CHECKED}, **extra})
     else:
         pretrain(dataset, sensor, pre, settings, seed=seed, workers=workers, resume=True, **extra)
     return pre
@@ -402,9 +403,10 @@ def describe(job: Job) -> str:
     method, task, seed = job
     if method == "dataset":
         return f"dataset seed {seed}"
-    # a method beyond the paper that flies no relabel round for this sensor says so (dagger on RGB-D)
-    quiet = method in TRANSFER_METHODS and not TRANSFER_METHODS[method].flies_rounds(sensor_of(task))
-    return f"{method} {task} seed {seed}" + (" (no relabel round)" if quiet and method != "proposed" else "")
+    # a method that flies relabel rounds, but not for this sensor, says so (dagger on RGB-D)
+    m = TRANSFER_METHODS.get(method)
+    quiet = m is not None and any(map(m.flies_rounds, SENSORS)) and not m.flies_rounds(sensor_of(task))
+    return f"{method} {task} seed {seed}" + (" (no relabel round)" if quiet else "")
 
 
 def outcome(result: dict | None) -> str:

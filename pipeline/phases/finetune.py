@@ -27,7 +27,6 @@ from dronekt.pipeline.phases.ppo import RunResult, train
 from dronekt.pipeline.runinfo import CHECKPOINT, sum_or_none, write_json
 
 
-# finetune's keyword arguments that a run's config.json records (where set), for `dronekt repeat`
 def iterations_done(model) -> int:
     """Rollouts collected so far, the one about to train included; counted from the step count, which
     a resumed run restores from its checkpoint, so the aids' schedules go on where they were."""

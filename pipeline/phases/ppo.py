@@ -378,20 +378,25 @@ def evaluate(model: PPO, meta: dict[str, Any], episodes: int, deterministic: boo
             obs, _ = env.reset(seed=seed_base + k)
             rng = np.random.default_rng(seed_base + k)
             total, done, info, steps = 0.0, False, {}, 0
-            seen = ends and bool(target_in_view(env.observe(("rgb8",))["rgb8"][None])[0])
+            seen = ends and shows_target(env)
             while not done:
                 obs, reward, terminated, truncated, info = env.step(act(model, obs, rng, deterministic, temperature))
                 total += reward
                 steps += 1
                 done = terminated or truncated
                 if ends and not seen and not done:  # the frame the camera shows before the next action
-                    seen = bool(target_in_view(env.observe(("rgb8",))["rgb8"][None])[0])
+                    seen = shows_target(env)
             flights.append({"success": bool(info.get("is_success")), "outcome": info.get("outcome", "truncated"),
                             "return": total, "length": steps,
                             **({"seen": seen, "hit": info.get("hit")} if ends else {})})
     finally:
         env.close()
     return flight_summary(flights, deterministic, temperature)
+
+
+def shows_target(env: DroneEnv) -> bool:
+    """Whether the target shows in the camera's RGB frame now (views.target_in_view), whatever the agent sees."""
+    return bool(target_in_view(env.observe(("rgb8",))["rgb8"][None])[0])
 
 
 def flight_summary(flights: list[dict[str, Any]], deterministic: bool, temperature: float = 1.0) -> dict[str, Any]:
