@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from dronekt.pipeline.cli import main
-from dronekt.pipeline.data.cache import cache_root, decoded, shard_folder
+from dronekt.pipeline.data.cache import cache_root, decoded, memory_budget_gb, shard_folder
 from dronekt.pipeline.data.dataset import Dataset
 from dronekt.pipeline.phases.datamodule import TransferDataModule
 from dronekt.pipeline.phases.pretrain import pretrain
@@ -70,3 +70,5 @@ def test_a_fit_streaming_its_frames_is_the_fit_in_memory(tiny_dataset, tmp_path)
     held = pretrain(tiny_dataset, "depth", tmp_path / "held", max_epochs=2, eval_episodes=0)
     read = pretrain(tiny_dataset, "depth", tmp_path / "read", max_epochs=2, eval_episodes=0, max_memory_gb=1e-6)
     assert read["val_policy_loss"] == held["val_policy_loss"] and read["val_value_loss"] == held["val_value_loss"]
+    # by default the frames stay in memory where they take at most half of what the system has available
+    assert held["frames_in_memory"] and not read["frames_in_memory"] and memory_budget_gb() > 0

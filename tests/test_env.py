@@ -279,7 +279,7 @@ def test_bench_env_json(capsys):
         assert row["steps_per_s"] > 0 and row["steps_per_s_2proc"] > 0 and row["render_ms"] > 0
 
 
-def test_bench_pretrain_times_the_shifted_batches_beside_the_plain_ones(tiny_dataset, capsys):
+def test_bench_pretrain_times_the_shifted_and_disk_batches_beside_the_plain_ones(tiny_dataset, capsys):
     from dronekt.pipeline.cli import main
     from dronekt.pipeline.config import SENSORS
 
@@ -291,5 +291,6 @@ def test_bench_pretrain_times_the_shifted_batches_beside_the_plain_ones(tiny_dat
     for sensor in SENSORS:
         assert results[f"{sensor}/load"]["train_samples"] > 0
         row = results[f"{sensor}/nature_cnn"]
-        assert {f"samples_per_s_{side}_{name}" for side in ("old", "new", "shift4")} <= set(row)
+        assert {f"samples_per_s_{side}_{name}" for side in ("old", "new", "disk", "shift4")} <= set(row)
+        assert f"epoch_seconds_disk_{name}" in row
         assert min(row.values()) > 0

@@ -150,11 +150,13 @@ def _gather_4d(dm, rows):
 def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs=None, compiled: bool = False) -> dict:
     """Seconds to load a dataset, then per sensor and architecture the training samples/s of whole
     Phase 2 steps (batch gather, forward, backward, Adam), alternated, in the precision Phase 2's
-    "auto" picks on this CPU: "old" (the 4-D gather), "new" (TransferDataModule.batch) and "shift"
+    "auto" picks on this CPU: "old" (the 4-D gather), "new" (TransferDataModule.batch, the frames in
+    memory), "disk" (the same batches, each reading its frames from the decoded shards on disk, as a
+    dataset larger than `--max-memory-gb` trains) and "shift"
     (the same, each sample moved by up to methods.DAGGER's RGB shift, as dagger's RGB fit
     trains); where that precision is bfloat16, the new gather in float32 too (a CPU without native
     bfloat16 emulates it an order of magnitude slower: reports/lab/phase2.md, "Precision"). Then the
-    seconds of one epoch at the new gather's and the shift's rates. With `compiled`, the new gather's steps
+    seconds of one epoch at the new gather's, the disk's and the shift's rates. With `compiled`, the new gather's steps
     through networks that torch.compile made too (from the same weights; compiling is not timed). What an
     epoch costs, times the epochs early stopping runs, is Phase 2's seconds."""
     import torch
@@ -164,8 +166,10 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs
     from dronekt.pipeline.methods import DAGGER
     from dronekt.pipeline.phases.datamodule import TransferDataModule
     from dronekt.pipeline.phases.fit import PretrainModule, build_policy, precision
+    from dronekt.pipeline.phases.ppo import hold_freed_memory
 
     torch.set_num_threads(max(1, __import__("os").cpu_count() or 1))
+    hold_freed_memory()  # as Phase 2 runs
     auto = precision(PretrainConfig(accelerator="cpu"))  # what Phase 2 picks on this CPU
     bf16 = auto == "bf16-mixed"
     name = "bf16" if bf16 else "float32"
@@ -180,8 +184,11 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs
                                      "train_samples": len(dm.train_rows)}
         moved = TransferDataModule(dataset, sensor, batch_size=batch_size, shift=pad)
         moved.setup()  # its frames padded once for the shift
+        disk = TransferDataModule(dataset, sensor, batch_size=batch_size, max_memory_gb=1e-9)
+        disk.setup()  # no frame fits in memory: each batch reads its own
         generator = torch.Generator().manual_seed(0)
         sides = {f"old_{name}": (functools.partial(_gather_4d, dm), bf16), f"new_{name}": (dm.batch, bf16),
+                 f"disk_{name}": (disk.batch, bf16),
                  f"shift{pad}_{name}": (functools.partial(moved.batch, generator=generator), bf16)}
         if bf16:
             sides["new_float32"] = (dm.batch, False)
@@ -213,7 +220,7 @@ def bench_pretrain(dataset: str, batch_size: int = 256, batches: int = 20, archs
                     if k >= 2:  # warm-up (a compiled network compiles in its first steps)
                         timings[side].append(time.perf_counter() - t0)
             row = {f"samples_per_s_{side}": round(size / float(np.median(t)), 1) for side, t in timings.items()}
-            for side in (f"new_{name}", f"shift{pad}_{name}"):
+            for side in (f"new_{name}", f"disk_{name}", f"shift{pad}_{name}"):
                 row[f"epoch_seconds_{side}"] = round(len(dm.train_rows) / row[f"samples_per_s_{side}"], 2)
             results[f"{sensor}/{arch}"] = row
     results["auto_precision"] = auto
@@ -231,9 +238,10 @@ def bench_ppo(task: str = "search-rgb", config: str = "default", repeats: int = 
 
     from dronekt.pipeline.agents.policies import TargetCnnPolicy
     from dronekt.pipeline.config import env_config, ppo_config
-    from dronekt.pipeline.phases.ppo import build_model, make_vec_env
+    from dronekt.pipeline.phases.ppo import build_model, hold_freed_memory, make_vec_env
 
     cfg, ppo = env_config(config), ppo_config(config)
+    hold_freed_memory()  # as train() runs
     env = make_vec_env(task, cfg, ppo.n_envs, seed=0)
     try:
         model = build_model(task, env, ppo, seed=0, env_cfg=cfg)

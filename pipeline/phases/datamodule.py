@@ -92,7 +92,8 @@ class TransferDataModule(L.LightningDataModule):
     with the target a quarter turn to the left (search_logits); "source" keeps its own.
     `depth_grid` adds to each batch the source's coarse depth grid of each sample's state (the
     auxiliary target of PretrainAids.depth_aux).
-    `max_memory_gb`: the frames are held in memory if they take at most this much (None: always), else
+    `max_memory_gb`: the frames are held in memory if they take at most this much (None: half the memory
+    available), else
     each batch reads its frames from the decoded shards on disk; the batches are the same either way.
     """
 

@@ -28,7 +28,7 @@ from dronekt.pipeline.config import EnvConfig, PretrainConfig, ppo_config
 from dronekt.pipeline.data.dataset import Dataset
 from dronekt.pipeline.errors import ConfigError, RunError
 from dronekt.pipeline.phases.datamodule import TransferDataModule
-from dronekt.pipeline.phases.ppo import build_model
+from dronekt.pipeline.phases.ppo import build_model, hold_freed_memory
 from dronekt.pipeline.runinfo import (
     CHECKPOINT,
     cpu_seconds,
@@ -303,6 +303,7 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progre
     t0 = time.perf_counter()
     world = fs.devices * fs.num_nodes
     rank = launched_rank(fs.devices) if world > 1 else 0  # rank 0 alone writes the fit's files
+    hold_freed_memory()  # before the frames are loaded: they stay in the heap with the batches
     dm.setup()
     dm.rank, dm.world = rank, world  # each rank's share of the batches (Batches): the schedule's steps per epoch
     module = PretrainModule(policy, fs.learning_rate, fs.aids.lr_schedule, fs.aids.warmup_epochs,
@@ -371,7 +372,7 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progre
               "seconds_per_epoch": round(fit_seconds / max(1, trainer.current_epoch), 3),
               "samples": {"train": len(dm.train_rows), "val": len(dm.val_rows),
                           **({"train_per_rank": len(dm.train_dataloader().share(dm.train_rows))} if world > 1 else {})},
-              "load_seconds": round(dm.load_seconds, 3), **resumed,
+              "load_seconds": round(dm.load_seconds, 3), "frames_in_memory": dm.store.in_memory, **resumed,
               **val_losses(module, dm), **{f"untrained_{k}": v for k, v in before.items() if k.endswith("_loss")}}
     (checkpoints / "last.ckpt").unlink(missing_ok=True)  # finished: best.ckpt is the fit
     return record

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import ctypes
 import math
 import os
 import shutil
@@ -49,6 +50,23 @@ PROGRESS_COLUMNS = [
 _LOSS_KEYS = {"policy_loss": "train/policy_gradient_loss", "value_loss": "train/value_loss",
               "entropy_loss": "train/entropy_loss", "approx_kl": "train/approx_kl",
               "clip_fraction": "train/clip_fraction", "explained_variance": "train/explained_variance"}
+
+
+def hold_freed_memory() -> bool:
+    """Keep the memory that tensors free in this process's heap for the next batch to reuse (glibc only;
+    False where it has no effect). glibc's malloc maps each allocation over its mmap threshold (at most
+    32 MB) afresh and hands it back to the system when it is freed, so every update's input (an RGB-D
+    batch of 256 in float32: 87 MB) and the activations beside it page-fault anew: 21,000 faults per step
+    and 10-14 % of a Phase 2 epoch on a 2-core EPYC, 8 % of a PPO iteration. So no allocation is mapped on
+    its own (M_MMAP_MAX 0) and the heap's free top is kept (M_TRIM_THRESHOLD). The process keeps its
+    peak of memory resident, which it reaches each batch anyway."""
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # not glibc (macOS, Windows, musl)
+        return False
+    M_TRIM_THRESHOLD, M_MMAP_MAX = -1, -4  # malloc.h
+    return bool(mallopt(M_MMAP_MAX, 0)) and bool(mallopt(M_TRIM_THRESHOLD, 2**31 - 1))
 
 
 class StoppingRule:
@@ -296,6 +314,7 @@ def train(task: str, seed: int, out: str | Path, env_cfg: EnvConfig, ppo: PPOCon
         state["resumed"] = [*state["resumed"], {"iteration": state["iteration"], "timesteps": state["timesteps"],
                                                 "dropped_iterations": dropped, "utc": utc_now()}]
     torch.set_num_threads(max(1, os.cpu_count() or 1))
+    hold_freed_memory()
     t_start, cpu_start = time.perf_counter(), cpu_seconds()
     cpu_before = state["cpu_seconds"] if state else 0.0
     resumes = len(state["resumed"]) if state else 0

@@ -69,6 +69,8 @@ def round0_record(run: str | Path, summary: dict[str, Any]) -> dict[str, Any]:
     return {"round": 0, "from": str(run), "seconds": summary["wall_seconds"],
             "success_rate": summary.get("success_rate"), "precision": summary.get("precision"),
             **{k: summary[k] for k in fields}, **{k: v for k, v in summary.items() if k.startswith("val_")}}
+
+
 def fit_summary(history: list[dict[str, Any]], dm: TransferDataModule, inputs: list) -> dict[str, Any]:
     """The summary of a Phase 2 run's fits: its epochs and last fit, and the data it fitted; the
     rounds' flights (the datasets after `inputs`) are env steps of the method, added to its dataset's."""
@@ -78,7 +80,8 @@ def fit_summary(history: list[dict[str, Any]], dm: TransferDataModule, inputs: l
     return {"epochs": sum(h["epochs"] for h in history), "best_epoch": last["best_epoch"],
             "stopped_by": last["stopped_by"], "device": last["device"], "precision": last.get("precision"),
             "seconds_per_epoch": last["seconds_per_epoch"],
-            "load_seconds": last.get("load_seconds", 0.0), "samples": last["samples"], "frame_stack": dm.frame_stack,
+            "load_seconds": last.get("load_seconds", 0.0), "frames_in_memory": last.get("frames_in_memory"),
+            "samples": last["samples"], "frame_stack": dm.frame_stack,
             **{k: v for k, v in last.items() if k.startswith(("val_", "untrained_"))},
             **totals, "dataset_steps": totals["dataset_steps"] + relabel, "relabel_steps": relabel,
             "rounds": history}
