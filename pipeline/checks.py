@@ -71,6 +71,15 @@ def with_changes(settings: Any, changes: dict[str, Any], what: str) -> Any:
     return dataclasses.replace(settings, **merged)
 
 
+def merged(changes: dict[str, Any], more: dict[str, Any]) -> dict[str, Any]:
+    """`changes` to settings and `more` on top, a nested group's dicts merged name by name (as with_changes
+    applies them), neither dict altered."""
+    out = {name: merged(value, {}) if isinstance(value, dict) else value for name, value in changes.items()}
+    for name, value in more.items():
+        out[name] = merged(out[name], value) if isinstance(value, dict) and isinstance(out.get(name), dict) else value
+    return out
+
+
 GAP_LABELS = ("source", "marginal", "search")  # PretrainAids.gap_labels
 
 

@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from dronekt.pipeline.aids import FinetuneAids
-from dronekt.pipeline.checks import with_changes
+from dronekt.pipeline.checks import merged, with_changes
 from dronekt.pipeline.config import MIN_DELTA, SENSORS, PretrainConfig
 from dronekt.pipeline.errors import ConfigError
 
@@ -35,10 +35,7 @@ class Method:
 
     def pretrain_changes(self, sensor: str | None) -> dict[str, Any]:
         """Phase 2's settings that differ from the paper's, for `sensor` (its `aids` and `rounds` merged)."""
-        changes = {k: dict(v) if isinstance(v, dict) else v for k, v in self.pretrain.items()}
-        for name, value in self.by_sensor.get(sensor, {}).get("pretrain", {}).items():
-            changes[name] = {**changes.get(name, {}), **value} if isinstance(value, dict) else value
-        return changes
+        return merged(self.pretrain, self.by_sensor.get(sensor, {}).get("pretrain", {}))
 
     def pretrain_settings(self, sensor: str | None, base: PretrainConfig | None = None) -> PretrainConfig:
         """`base` (default: the paper's PretrainConfig) under this method's changes for `sensor`."""

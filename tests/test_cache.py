@@ -1,5 +1,7 @@
 """Phase 2's decoded shards on disk (data.cache) and the frames it gathers from them, in memory or from disk."""
 
+import shutil
+
 import numpy as np
 import pytest
 import torch
@@ -72,3 +74,18 @@ def test_a_fit_streaming_its_frames_is_the_fit_in_memory(tiny_dataset, tmp_path)
     assert read["val_policy_loss"] == held["val_policy_loss"] and read["val_value_loss"] == held["val_value_loss"]
     # by default the frames stay in memory where they take at most half of what the system has available
     assert held["frames_in_memory"] and not read["frames_in_memory"] and memory_budget_gb() > 0
+
+
+def test_a_shard_changed_after_its_decoding_is_refused_not_read_from_the_cache(tiny_dataset, tmp_path, capsys):
+    copy = tmp_path / "copy"
+    shutil.copytree(tiny_dataset, copy)
+    ds = Dataset(copy)
+    name = sorted(ds.shards)[0]
+    decoded(ds, name)  # its arrays in the cache, under the sha256 the manifest gives
+    shard = copy / name
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # the same size, another content
+    shard.write_bytes(bytes(data))
+    assert main(["dataset", "gap", str(copy)]) == 2
+    err = capsys.readouterr().err
+    assert f"{shard}: sha256 does not match the manifest" in err and len(err.strip().splitlines()) == 1

@@ -61,7 +61,7 @@ def test_finetuning_starts_from_the_pretrained_weights(pretrained, tmp_path):
     for a, b in zip(probe.outputs, expected):
         assert torch.equal(a, b)
     s = result.summary
-    assert s["method"] == "proposed" and s["task"] == "search-rgb"
+    assert s["phase"] == "finetune" and s["task"] == "search-rgb" and s["pretrained"] == str(pretrained)
     assert s["total_seconds"] == pytest.approx(s["collect_seconds"] + s["pretrain_seconds"] + s["finetune_seconds"],
                                                abs=0.01)
     assert s["total_timesteps"] == s["dataset_steps"] + s["finetune_timesteps"]

@@ -20,6 +20,7 @@ from dronekt.pipeline.agents.checkpoints import load_agent, pretrained_run
 from dronekt.pipeline.agents.policies import logits_and_value
 from dronekt.pipeline.aids import PretrainAids, Rounds
 from dronekt.pipeline.cli import main
+from dronekt.pipeline.data.cache import seen_steps
 from dronekt.pipeline.data.dataset import Dataset
 from dronekt.pipeline.phases.datamodule import SEARCH_BEARING, TransferDataModule, marginal_logits, search_logits
 from dronekt.pipeline.phases.fit import EARLIER, METRICS, PretrainModule, RunState, keep_metrics, val_losses
@@ -281,6 +282,10 @@ def test_dataset_gap_reports_the_hidden_steps_phase_2_splits_by(tiny_dataset, ca
     out = capsys.readouterr().out
     hidden = 1 - dm.seen.float().mean().item()
     assert "2 frames per observation" in out and f"{hidden:.1%} of the steps" in out
+    # the steps' `seen` it reads from the decoded shards are what their frames show
+    episode, seen = seen_steps(Dataset(tiny_dataset))
+    frames = Dataset(tiny_dataset).load()
+    assert np.array_equal(seen, target_in_view(frames.rgb)) and np.array_equal(episode, frames.episode)
     failed = [e for e in Dataset(tiny_dataset).episodes if not e.success]
     lines = re.findall(r"(\w+) episodes: (\d+), of which (\d+) never", out)
     assert sum(int(n) for _, n, _ in lines) == len(failed)

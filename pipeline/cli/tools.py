@@ -39,12 +39,13 @@ def _info(ds) -> list[str]:
 def _gap(ds, frame_stack: int | None) -> list[str]:
     import numpy as np
 
-    from dronekt.pipeline.sim.views import imitation_gap, target_in_view
+    from dronekt.pipeline.data.cache import seen_steps
+    from dronekt.pipeline.sim.views import imitation_gap
 
     k = ds.env_config.frame_stack if frame_stack is None else check_count("frame_stack", frame_stack)
-    f = ds.load()
-    g = imitation_gap(target_in_view(f.rgb), f.episode, k)
-    outcomes = np.array([e.outcome for e in sorted(ds.episodes, key=lambda e: e.index)])  # load()'s order
+    episode, seen = seen_steps(ds)
+    g = imitation_gap(seen, episode, k)
+    outcomes = np.array([e.outcome for e in sorted(ds.episodes, key=lambda e: e.index)])  # episode order
     failures = [(o, int((outcomes == o).sum()), int((~g["episode_shown"][outcomes == o]).sum()))
                 for o in sorted(set(outcomes) - {"success"})]
     hidden = g["hidden"] or float("nan")

@@ -43,6 +43,7 @@ def decoded(ds: Dataset, shard: str) -> Path:
     """The folder of a shard's decoded arrays, decoding the shard first if it has none. Written into a
     temporary folder and renamed, so that a killed decode leaves nothing that looks finished."""
     folder = shard_folder(ds, shard)
+    ds.check_shard(shard)  # the shard is still the one its folder was decoded from (its sha256)
     if (folder / "labels.npz").is_file():
         return folder
     folder.parent.mkdir(parents=True, exist_ok=True)
@@ -69,6 +70,16 @@ def read_array(path: Path, mmap: bool = False):
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as err:
         raise DatasetError(f"{path}: a damaged decoded shard ({type(err).__name__}: {err}); remove it with "
                            "`dronekt dataset clean` to decode it again") from None
+
+
+def seen_steps(ds: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    """(episode, seen) of each of the dataset's steps in (episode, step) order, `seen` whether the target
+    shows in that step's frame (views.target_in_view): from the decoded shards, decoding any that have
+    none, so that no more than one shard's frames are in memory at once."""
+    parts = [read_array(decoded(ds, s) / "labels.npz") for s in sorted(ds.shards)]
+    episode, step, seen = (np.concatenate([part[k] for part in parts]) for k in ("episode", "step", "seen"))
+    order = np.lexsort((step, episode))
+    return episode[order], seen[order]
 
 
 def clean(ds: Dataset) -> list[Path]:

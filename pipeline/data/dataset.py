@@ -147,7 +147,9 @@ class Dataset:
                        f"indices {self.episodes[0].index if self.episodes else '-'}.."
                        f"{self.episodes[-1].index if self.episodes else '-'})")
 
-    def _check_shard(self, name: str) -> Path:
+    def check_shard(self, name: str) -> Path:
+        """The shard's path, once its size, sha256 and world are the manifest's (checked once per Dataset with
+        `verify`); a DatasetError that names it where they are not."""
         path = self.root / name
         if not path.is_file():
             raise DatasetError(f"{path}: shard listed in the manifest is missing")
@@ -183,7 +185,7 @@ class Dataset:
             raise DatasetError(f"{path}: flown in another world than the manifest says ({told})")
 
     def _messages(self, name: str, start_ns: int | None = None, end_ns: int | None = None):
-        path = self._check_shard(name)
+        path = self.check_shard(name)
         try:
             with open(path, "rb") as f:
                 reader = make_reader(f, validate_crcs=True)
@@ -282,7 +284,7 @@ class Dataset:
         if len(set(listed)) != len(listed):
             raise DatasetError(f"{self.manifest_path}: an episode index appears twice")
         for name, entry in sorted(self.shards.items()):
-            path = self._check_shard(name)
+            path = self.check_shard(name)
             counts: dict[str, int] = {}
             meta = None
             try:

@@ -14,7 +14,7 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from dronekt.pipeline.checks import check_count
+from dronekt.pipeline.checks import check_count, merged
 from dronekt.pipeline.config import (
     FINETUNE_OVERRIDES,
     SENSORS,
@@ -74,7 +74,7 @@ def pretrain_settings(config: str, method: str, sensor: str, phase2_epochs: int 
         return pretrain_config(config)
     changes = TRANSFER_METHODS[method].pretrain_changes(sensor)
     if phase2_epochs is not None:
-        changes["aids"] = {**changes.get("aids", {}), "schedule_epochs": phase2_epochs}
+        changes = merged(changes, {"aids": {"schedule_epochs": phase2_epochs}})
     return pretrain_config(config, **changes)
 
 

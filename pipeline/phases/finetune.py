@@ -368,8 +368,8 @@ def finetune(pretrained: str | Path, seed: int, out: str | Path, ppo: PPOConfig 
             s["source_critic_value_loss"] = aid.value_losses  # each fit's since the last start
     collect_s = pre.get("collect_seconds") or 0.0
     s.update({
-        "phase": "finetune", "method": "dagger" if aids or len(pre.get("rounds", [])) > 1 else "proposed",
-        "pretrained": str(pretrained), "sensor": pre["sensor"], **settings,
+        # which method this is (the grid's name) is the caller's to say: here the settings, which the summary holds
+        "phase": "finetune", "pretrained": str(pretrained), "sensor": pre["sensor"], **settings,
         "collect_seconds": collect_s, "pretrain_seconds": pre["wall_seconds"], "finetune_seconds": s["wall_seconds"],
         "total_seconds": round(collect_s + pre["wall_seconds"] + s["wall_seconds"], 3),
         "dataset_steps": pre["dataset_steps"], "finetune_timesteps": s["timesteps"],

@@ -32,7 +32,6 @@ from dronekt.pipeline.phases.ppo import build_model, hold_freed_memory
 from dronekt.pipeline.runinfo import (
     CHECKPOINT,
     cpu_seconds,
-    launched_rank,
     sum_or_none,
     utc_now,
     write_json,
@@ -292,17 +291,17 @@ def keep_metrics(logs: Path, last: dict[str, Any]) -> None:
 
 
 def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progress: bool = False,
-        depth_head: DepthHead | None = None, resume: bool = False, run: RunState | None = None
+        depth_head: DepthHead | None = None, resume: bool = False, run: RunState | None = None, rank: int = 0
         ) -> dict[str, Any]:
     """Train `policy` (and `depth_head`, with fs.aids.depth_aux) in place on `dm` under early stopping; it
     ends with the best checkpoint's weights. Lightning's checkpoints and metrics go to `folder`.
 
     Each epoch saves checkpoints/last.ckpt (weights, Adam, the schedule, early stopping's count, the
     batches' generator, the seconds so far, `run`'s) and then `run.save`; the fit's end removes it. `resume`
-    continues a killed fit from its last.ckpt, if it has one."""
+    continues a killed fit from its last.ckpt, if it has one. Under DDP `rank` is this process's (its
+    caller's runinfo.launched_rank): the others fit their shares and return {}."""
     t0 = time.perf_counter()
-    world = fs.devices * fs.num_nodes
-    rank = launched_rank(fs.devices) if world > 1 else 0  # rank 0 alone writes the fit's files
+    world = fs.devices * fs.num_nodes  # `rank`: this process's among them; rank 0 alone writes the fit's files
     hold_freed_memory()  # before the frames are loaded: they stay in the heap with the batches
     dm.setup()
     dm.rank, dm.world = rank, world  # each rank's share of the batches (Batches): the schedule's steps per epoch

@@ -180,7 +180,7 @@ def pretrain(dataset: str | Path | Sequence[str | Path], sensor: str, out: str |
         record = finished_round(out, model.policy, depth_head)
         if record is None:
             record = {"round": 0, "dataset": data, **fit(model.policy, dm, out, settings, progress, depth_head,
-                                                         resume=True, run=run)}
+                                                         resume=True, run=run, rank=rank)}
             if rank > 0:  # its share of the fit is done: the rest of the run is rank 0's
                 return {"phase": "pretrain", "rank": rank}
             write_json(out / ROUND_RECORD, record)
