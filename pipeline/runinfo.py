@@ -19,7 +19,8 @@ from typing import Any
 from dronekt.pipeline.errors import RunError
 
 # Disjoint ranges of world seeds.
-SEED_BASE = {"train": 0, "collect": 1_000_000, "eval": 2_000_000, "relabel": 3_000_000}
+SEED_BASE = {"train": 0, "collect": 1_000_000, "eval": 2_000_000, "relabel": 3_000_000,
+             "heldout": 9_000_000}  # heldout: worlds no setting was chosen on (experiments.heldout)
 
 
 def _checkout_revision() -> str:

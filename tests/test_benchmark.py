@@ -583,3 +583,34 @@ def test_the_phase2_trade_study_fits_each_budget_and_draws_its_seconds(tiny_data
     with pytest.raises(ConfigError, match="phase2_epochs must be a positive integer"):
         run_grid(1, ("search-depth",), runs=runs, results=results / "e0", config="tiny", methods=("dagger",),
                  source=tiny_source, phase2_epochs=0, log=lambda _: None)
+
+
+def test_heldout_flies_every_agent_of_the_grid_on_worlds_no_run_evaluates_on(tiny_dataset, tiny_source, tmp_path,
+                                                                            capsys):
+    from dronekt.pipeline.cli import main
+    from dronekt.pipeline.runinfo import SEED_BASE
+
+    runs, results = tmp_path / "runs", tmp_path / "results"
+    shutil.copytree(tiny_source, runs / "source" / "navigation-s0")
+    shutil.copytree(tiny_dataset, runs / "datasets" / "s0")
+    run_grid(1, ("search-depth",), runs=runs, results=results, config="tiny", methods=("baseline", "proposed"),
+             log=lambda _: None)
+    args = ["benchmark", "heldout", "--runs", str(runs), "--results", str(results), "--heldout-episodes", "3"]
+    assert main(args) == 0
+    out = capsys.readouterr().out
+    assert out.count("held-out episodes") == 3  # from scratch; pre-trained and fine-tuned
+    proposed = json.loads((results / "heldout" / "proposed-search-depth-s0.json").read_text())
+    assert proposed["episodes"] == 3 and proposed["seed_base"] == SEED_BASE["heldout"] > SEED_BASE["eval"] + 100_000
+    assert set(proposed["agents"]) == {"pretrained", "finetuned"}
+    for agent in proposed["agents"].values():
+        assert 0 <= agent["success_rate"] <= 1 and sum(sum(e.values()) for e in agent["ends"].values()) == 3
+    assert proposed["agents"]["pretrained"]["temperature"] == 1.0  # the paper's Phase 2 saves its own logits
+    assert proposed["agents"]["pretrained"]["run"] == str(runs / "pretrain" / "depth" / "s0")
+    baseline = json.loads((results / "heldout" / "baseline-search-depth-s0.json").read_text())
+    assert set(baseline["agents"]) == {"from_scratch"}
+    assert main(args) == 0 and "held-out episodes" not in capsys.readouterr().out  # flown already: kept
+    report = build_report(results, tmp_path / "REPORT.md").read_text()
+    assert "## Held-out worlds" in report and "| depth | `proposed` | 1 | s0: " in report
+    (runs / "finetune" / "depth" / "s0" / "model.zip").unlink()  # the paper's cell: in --runs itself
+    assert main(args) == 2
+    assert "no model.zip for the finetuned agent of proposed-search-depth-s0.json" in capsys.readouterr().err

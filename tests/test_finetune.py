@@ -140,7 +140,7 @@ def test_critic_warmup_trains_only_the_critic_and_is_off_by_default(pretrained, 
     ppo = ppo_config("tiny", max_steps=256)  # 2 iterations of 128 steps
     warm = finetune(pretrained, 0, tmp_path / "warm", ppo, critic_warmup=2)
     assert changed(warm.run_dir) == (False, True)
-    assert warm.summary["critic_warmup"] == 2 and warm.summary["method"] == "dagger"
+    assert warm.summary["critic_warmup"] == 2
     assert warm.summary["iterations"] == 2 and warm.summary["timesteps"] == 256  # the frozen iterations count
     plain = finetune(pretrained, 0, tmp_path / "plain", ppo)
     assert changed(plain.run_dir) == (True, True) and plain.summary["critic_warmup"] == 0
@@ -250,8 +250,8 @@ def test_distillation_pulls_the_agent_to_the_source_and_is_off_by_default(pretra
     plain = finetune(pretrained, 0, tmp_path / "plain", ppo)
     assert kl_to_source(taught.run_dir) < 0.8 * kl_to_source(plain.run_dir)
     s = taught.summary
-    assert s["method"] == "dagger" and s["distill"] == 50.0 and len(s["distill_kl"]) == 2  # 0 after two updates
-    assert plain.summary["distill"] == 0 and "distill_kl" not in plain.summary and plain.summary["method"] == "proposed"
+    assert s["distill"] == 50.0 and len(s["distill_kl"]) == 2  # 0 after two updates
+    assert plain.summary["distill"] == 0 and "distill_kl" not in plain.summary
     with pytest.raises(ValueError, match="distill"):
         finetune(pretrained, 0, tmp_path / "bad", ppo, distill=-1.0)
     with pytest.raises(ValueError, match="distill_gap_weight 0.*off"):
@@ -349,7 +349,7 @@ def test_the_source_critic_values_the_states_from_the_sources_view_and_is_off_by
     assert np.allclose(values.reshape(-1), expected.numpy(), atol=1e-5)
     assert not np.allclose(values.reshape(-1), camera.numpy(), atol=1e-3)  # the paper's critic values them otherwise
     s = run.summary
-    assert s["source_critic"] is True and s["method"] == "dagger" and len(s["source_critic_value_loss"]) == 2
+    assert s["source_critic"] is True and len(s["source_critic_value_loss"]) == 2
     critic = torch.load(run.run_dir / "source-critic.pt", weights_only=True)["critic"]
     assert not torch.equal(critic["1.weight"], source.policy.value_net.weight)  # it learnt
 

@@ -28,6 +28,7 @@ from dronekt.viz.results import (
     cell,
     fmt,
     grid_runs,
+    load_heldout,
     load_results,
     mean_of,
     one_world,
@@ -247,6 +248,42 @@ def table5(transfer_rows) -> list[str]:
     return lines
 
 
+def heldout_table(results: str | Path) -> list[str]:
+    """The grid's agents flown again on held-out worlds (`benchmark heldout`), where it has such records."""
+    held = load_heldout(results)
+    if not held:
+        return []
+    episodes = sorted({h["episodes"] for h in held.values()})
+    bases = sorted({h["seed_base"] for h in held.values()})
+    lines = ["## Held-out worlds", "",
+             f"Each agent flown again on {' / '.join(f'{n:,}' for n in episodes)} worlds from seed "
+             f"{' / '.join(f'{b:,}' for b in bases)} on (`dronekt benchmark heldout`), on none of which a setting "
+             "was chosen; the pre-trained agent as Phase 3 starts from it, at the temperature (T) its policy was "
+             "saved at.", "",
+             "| sensor | method | seeds | pre-trained: per seed (T) | mean ± sd | fine-tuned: per seed | mean ± sd |",
+             "|---|---|---|---|---|---|---|"]
+    for sensor, task in SENSORS.items():
+        for method in ("baseline", *TRANSFER):
+            cells = sorted((h for (m, t, _), h in held.items() if (m, t) == (method, task)), key=lambda h: h["seed"])
+            if not cells:
+                continue
+            if method == "baseline":
+                pre, pre_mean, fine_key = "-", "-", "from_scratch"
+            else:
+                got = [h for h in cells if "pretrained" in h["agents"]]
+                pre = ", ".join(f"s{h['seed']}: {100 * h['agents']['pretrained']['success_rate']:.1f} % "
+                                f"(T = {h['agents']['pretrained'].get('temperature', 1.0):g})" for h in got) or "-"
+                pre_mean = fmt(stats([h["agents"]["pretrained"]["success_rate"] for h in got]), 1, pct=True)
+                fine_key = "finetuned"
+            got = [h for h in cells if fine_key in h["agents"]]
+            fine = ", ".join(f"s{h['seed']}: {100 * h['agents'][fine_key]['success_rate']:.1f} %" for h in got) or "-"
+            fine_mean = fmt(stats([h["agents"][fine_key]["success_rate"] for h in got]), 1, pct=True) if got else "-"
+            name = "PPO from scratch" if method == "baseline" else f"`{method}`"
+            lines.append(f"| {SENSOR_NAMES.get(sensor, sensor)} | {name} | {len(cells)} | {pre} | {pre_mean} | "
+                         f"{fine} | {fine_mean} |")
+    return lines + [""]
+
+
 def table6(transfer_rows) -> list[str]:
     """Table 6: Phase 3, fine-tuning."""
     lines = ["## Table 6: Phase 3 fine-tuning", "",
@@ -423,7 +460,7 @@ def build_report(results: str | Path = "reports/results", out: str | Path = "rep
     levels = load_ladder(rs, ladder or Path(results).parent / "ladder")
     lines = (header(rs, results) + ["## In short (the README's table)", ""] + summary_table(rs) + [""]
              + table1(runs) + table2(rs, runs, transfer_rows) + floor_table(runs, transfer_rows)
-             + table3(runs) + table4(runs) + table5(transfer_rows) + table6(transfer_rows)
+             + table3(runs) + table4(runs) + table5(transfer_rows) + heldout_table(results) + table6(transfer_rows)
              + fig2_baseline(runs, out.parent) + fig3_transfer(runs, out.parent) + fig4_seconds(runs, out.parent)
              + ladder_section(levels, out.parent))
     if (top := list(levels)[-1]) != "default":  # the curves behind the ladder's hardest point

@@ -58,6 +58,25 @@ def load_results(results: str | Path) -> list[dict[str, Any]]:
     return out
 
 
+HELDOUT = "heldout"  # a results folder's records of its agents flown on held-out worlds (benchmark heldout)
+
+
+def load_heldout(results: str | Path) -> dict[tuple[str, str, int], dict[str, Any]]:
+    """The held-out records of a results folder by (method, task, seed); none where it has no such folder."""
+    folder = Path(results) / HELDOUT
+    out = {}
+    for path in sorted(folder.glob("*.json")) if folder.is_dir() else []:
+        try:
+            record = json.loads(path.read_text())
+        except json.JSONDecodeError as err:
+            raise GridError(f"{path}: not valid JSON ({err})") from None
+        needed = {"method", "task", "seed", "episodes", "seed_base", "agents"}
+        if not isinstance(record, dict) or not needed <= set(record):
+            raise GridError(f"{path}: not a held-out record (method, task, seed, episodes, seed_base, agents)")
+        out[record["method"], record["task"], record["seed"]] = record
+    return out
+
+
 def stats(values: list[float]) -> tuple[float, float] | None:
     """Mean and sample standard deviation (0 for one value); None for no values."""
     values = [v for v in values if v is not None and not (isinstance(v, float) and math.isnan(v))]

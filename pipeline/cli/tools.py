@@ -212,9 +212,10 @@ class Repeat:
 class Benchmark:
     """The paper's experiment grid (resumable) and its report."""
 
-    action: Pos[Literal["run", "status", "report", "trade"]]
+    action: Pos[Literal["run", "status", "report", "trade", "heldout"]]
     """run: the grid's missing runs; status: how far each run got; report: reports/REPORT.md; trade: the Phase 2
-    trade figure (--out PNG) and table from the cells of `run --phase2-epochs N --results RESULTS/eN`"""
+    trade figure (--out PNG) and table from the cells of `run --phase2-epochs N --results RESULTS/eN`;
+    heldout: fly every search cell's agents of --results (from --runs) on --heldout-episodes held-out worlds"""
     seeds: int = 3
     """N seeds of each cell, from --first-seed"""
     first_seed: int = 0
@@ -244,6 +245,8 @@ class Benchmark:
     """run: dagger's Phase 2 budget in epochs instead of its own (the trade study; give it its own --results)"""
     out: str = "reports/REPORT.md"
     """report: the Markdown file to write; trade: the figure (a .png, default docs/phase2-budget.png)"""
+    heldout_episodes: int = 300
+    """heldout: episodes per agent, on the worlds from 9,000,000 on (no run evaluates there)"""
 
     def run(self) -> None:
         if self.action == "run":
@@ -258,6 +261,12 @@ class Benchmark:
 
             print("\n".join(grid_status(self.seeds, self.tasks, self.methods, self.runs, self.results,
                                          self.first_seed)))
+        elif self.action == "heldout":
+            from dronekt.pipeline.experiments.heldout import fly_heldout
+
+            files = fly_heldout(self.results, self.runs, self.heldout_episodes, phase2_epochs=self.phase2_epochs,
+                                log=lambda line: print(line, flush=True))
+            print(f"{len(files)} cell(s) in {self.results}/heldout")
         elif self.action == "trade":
             from dronekt.viz.figures import budget_figure
 
