@@ -282,7 +282,7 @@ class PretrainConfig:
     strategy: Literal["auto", "ddp"] = "auto"  # auto: one device, or ddp where there are several
     # The frames in memory if they take at most this many GB, else read from disk per batch (the same batches):
     # Phase 2's memory then no longer grows with the dataset's frames (data.cache). None: half the memory
-    # the system has available when the fit starts
+    # the system has available when the fit starts (divided among the ranks of a DDP fit)
     max_memory_gb: float | None = None
     eval_episodes: int = 100  # the pre-trained agent's success rate (Table 5); 0: none
     aids: PretrainAids = PretrainAids()  # beyond the paper: the fit's aids (off: the paper's fit)

@@ -4,7 +4,6 @@ import csv
 import json
 import multiprocessing
 import os
-import resource
 import signal
 import subprocess
 import sys
@@ -12,13 +11,12 @@ import time
 
 import numpy as np
 import pytest
-import torch
 from stable_baselines3 import PPO
 
 from dronekt.pipeline.agents.checkpoints import load_agent, resolve_device
 from dronekt.pipeline.cli import main
 from dronekt.pipeline.config import env_config, ppo_config
-from dronekt.pipeline.phases.ppo import ENDS, PROGRESS_COLUMNS, StoppingRule, act, evaluate, hold_freed_memory, train
+from dronekt.pipeline.phases.ppo import ENDS, PROGRESS_COLUMNS, StoppingRule, act, evaluate, train
 from dronekt.pipeline.runinfo import cpu_seconds, steal_fraction
 from dronekt.pipeline.sim.env import DroneEnv
 
@@ -76,18 +74,31 @@ def _burn_then_wait(seconds: float, done) -> None:
     time.sleep(0.5)  # alive while the parent reads
 
 
+FREED = """
+import resource, sys, torch
+from dronekt.pipeline.phases.ppo import hold_freed_memory
+if not hold_freed_memory():
+    sys.exit(3)
+faults = []
+for _ in range(8):
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    x = torch.ones(256, 12, 84, 84)  # an RGB-D batch's input in float32, 87 MB, and its scaled copy
+    y = x / 255
+    del x, y
+    faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+print(*faults)
+"""
+
+
 def test_a_freed_batch_is_reused_without_page_faults():
     """An update's tensors are larger than glibc's largest mmap threshold (an RGB-D batch's input: 87 MB);
-    held in the heap, the next batch's reuse them without the system mapping and zeroing them again."""
-    if not hold_freed_memory():
+    held in the heap, the next batch's reuse them without the system mapping and zeroing them again.
+    In a fresh process: the test process's heap holds what every test before this one left in it."""
+    done = subprocess.run([sys.executable, "-c", FREED], capture_output=True, text=True, timeout=120)
+    if done.returncode == 3:
         pytest.skip("not glibc: malloc's settings are the platform's")
-    faults = []
-    for _ in range(8):
-        before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-        x = torch.ones(256, 12, 84, 84)  # an RGB-D batch's input in float32, 87 MB, and its scaled copy
-        y = x / 255
-        del x, y
-        faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
+    assert done.returncode == 0, done.stderr
+    faults = [int(f) for f in done.stdout.split()]
     # the heap's layout settles within a few batches; mapped afresh, every batch would take 42,000
     assert sum(f < 2000 for f in faults[4:]) >= 3, faults
 

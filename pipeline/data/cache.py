@@ -105,8 +105,8 @@ def memory_budget_gb() -> float | None:
 class FrameStore:
     """The frames of one image view over several decoded shards, in one row order (`order`: row r is frame
     order[r] of the shards' frames end to end), padded by `pad` pixels with their edges repeated (Phase
-    2's random shift). Held as one tensor where the padded frames take at most `max_gb` (None: half the
-    memory available, memory_budget_gb), else each batch reads its frames from the files."""
+    2's random shift). Held as one tensor where the padded frames take at most `max_gb` (None: always),
+    else each batch reads its frames from the files."""
 
     def __init__(self, folders: list[Path], view: str, order: np.ndarray, pad: int = 0, max_gb: float | None = None):
         self.view, self.pad = view, pad
@@ -117,8 +117,7 @@ class FrameStore:
         self.starts = np.concatenate([[0], np.cumsum([heads[0][1][0] for heads in self.heads])])
         self.order = np.asarray(order, dtype=np.int64)
         self.frame_bytes = len(self.order) * self.c * (self.h + 2 * pad) * (self.w + 2 * pad)
-        budget = memory_budget_gb() if max_gb is None else max_gb
-        self.in_memory = budget is None or self.frame_bytes <= budget * 1e9
+        self.in_memory = max_gb is None or self.frame_bytes <= max_gb * 1e9
         self.frames = torch.from_numpy(self._held()) if self.in_memory else None
         self._handles = [] if self.in_memory else [[os.open(p, os.O_RDONLY) for p in parts] for parts in self.files]
 

@@ -21,7 +21,7 @@ from dronekt.pipeline.agents.checkpoints import load_agent
 from dronekt.pipeline.agents.policies import logits_and_value
 from dronekt.pipeline.checks import check_gap_labels, check_number, check_shift
 from dronekt.pipeline.config import SENSORS, world_diff
-from dronekt.pipeline.data.cache import FrameStore, decoded, read_array
+from dronekt.pipeline.data.cache import FrameStore, decoded, memory_budget_gb, read_array
 from dronekt.pipeline.data.dataset import Dataset, dataset_source
 from dronekt.pipeline.errors import ConfigError, DatasetError
 from dronekt.pipeline.sim.env import ACTION_NAMES
@@ -93,7 +93,7 @@ class TransferDataModule(L.LightningDataModule):
     `depth_grid` adds to each batch the source's coarse depth grid of each sample's state (the
     auxiliary target of PretrainAids.depth_aux).
     `max_memory_gb`: the frames are held in memory if they take at most this much (None: half the memory
-    available), else
+    available, shared among the fit's ranks: data.cache.memory_budget_gb), else
     each batch reads its frames from the decoded shards on disk; the batches are the same either way.
     """
 
@@ -197,7 +197,10 @@ class TransferDataModule(L.LightningDataModule):
             offset += len(perm)
         # With a shift, each frame's edges are repeated `shift` pixels out once, not in every batch, so that
         # batch() crops each sample's window from the frames it gathers.
-        self.store = FrameStore(folders, self.sensor, np.concatenate(order), pad=self.shift, max_gb=self.max_memory_gb)
+        budget = self.max_memory_gb
+        if budget is None and (free := memory_budget_gb()) is not None:
+            budget = free / self.world  # under DDP every rank holds its own frames
+        self.store = FrameStore(folders, self.sensor, np.concatenate(order), pad=self.shift, max_gb=budget)
         self.stack = torch.from_numpy(np.concatenate(stacks))
         self.logits, self.value = torch.from_numpy(np.concatenate(logits)), torch.from_numpy(np.concatenate(values))
         self.seen, self.relabel = torch.from_numpy(np.concatenate(seen)), torch.from_numpy(np.concatenate(relabel))

@@ -303,8 +303,9 @@ def fit(policy, dm: TransferDataModule, folder: Path, fs: PretrainConfig, progre
     t0 = time.perf_counter()
     world = fs.devices * fs.num_nodes  # `rank`: this process's among them; rank 0 alone writes the fit's files
     hold_freed_memory()  # before the frames are loaded: they stay in the heap with the batches
+    # each rank's share of the batches (Batches: the schedule's steps per epoch) and of the memory (setup)
+    dm.rank, dm.world = rank, world
     dm.setup()
-    dm.rank, dm.world = rank, world  # each rank's share of the batches (Batches): the schedule's steps per epoch
     module = PretrainModule(policy, fs.learning_rate, fs.aids.lr_schedule, fs.aids.warmup_epochs,
                             fs.aids.schedule_epochs, steps_per_epoch=len(dm.train_dataloader()),
                             depth_head=depth_head, depth_aux=fs.aids.depth_aux)
