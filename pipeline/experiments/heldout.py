@@ -15,7 +15,7 @@ from pathlib import Path
 from dronekt.pipeline.checks import check_count, check_seed
 from dronekt.pipeline.config import SENSORS
 from dronekt.pipeline.errors import GridError
-from dronekt.pipeline.experiments.benchmark import baseline_dir, method_dir, sensor_of
+from dronekt.pipeline.experiments.benchmark import baseline_dir, method_dir, result_path, sensor_of
 from dronekt.pipeline.runinfo import SEED_BASE, git_revision, machine, read_json, utc_now, weights_sha256, write_json
 from dronekt.viz.results import HELDOUT, load_results
 
@@ -24,14 +24,9 @@ def agent_dirs(runs: Path, method: str, task: str, seed: int, phase2_epochs: int
     """A cell's agents by name, as `benchmark run` lays out their run folders."""
     if method == "baseline":
         return {"from_scratch": baseline_dir(runs, task, seed)}
-    sensor = sensor_of(task)
-    pre = runs if method == "proposed" else method_dir(runs, method, phase2_epochs)
-    return {"pretrained": pre / "pretrain" / sensor / f"s{seed}",
-            "finetuned": method_dir(runs, method, phase2_epochs) / "finetune" / sensor / f"s{seed}"}
-
-
-def heldout_path(results: Path, method: str, task: str, seed: int) -> Path:
-    return results / HELDOUT / f"{method}-{task}-s{seed}.json"
+    folders, sensor = method_dir(runs, method, phase2_epochs), sensor_of(task)  # the paper's: `runs` itself
+    return {"pretrained": folders / "pretrain" / sensor / f"s{seed}",
+            "finetuned": folders / "finetune" / sensor / f"s{seed}"}
 
 
 def fly_heldout(results: str | Path, runs: str | Path, episodes: int = 300, seed_base: int = SEED_BASE["heldout"],
@@ -47,7 +42,7 @@ def fly_heldout(results: str | Path, runs: str | Path, episodes: int = 300, seed
     cells = [r for r in load_results(results) if r["task"] in SENSORS.values()]
     written = []
     for r in sorted(cells, key=lambda r: (r["seed"], r["task"], r["method"])):
-        path = heldout_path(results, r["method"], r["task"], r["seed"])
+        path = result_path(results / HELDOUT, r["method"], r["task"], r["seed"])  # named as the cell's file
         record = read_json(path) if path.is_file() else {}
         if record.get("episodes") != episodes or record.get("seed_base") != seed_base:
             record = {"method": r["method"], "task": r["task"], "seed": r["seed"], "episodes": episodes,
